@@ -1,0 +1,9 @@
+"""softpeg_jax: vectorised PILCO in JAX and an MJX compliant-wrist peg-in-hole model.
+
+Re-implements Hamaya et al., "Learning Robotic Assembly Tasks with Lower
+Dimensional Systems by Leveraging Physical Softness and Environmental
+Constraints". Kernels compute in the dtype of their inputs; enable float64
+with ``jax.config.update("jax_enable_x64", True)`` (the CLI and sweeps do).
+"""
+
+__version__ = "0.1.0"
