@@ -1,16 +1,27 @@
 """Command-line entry point: ``softpeg <command> ...`` (also ``python -m softpeg_jax``).
 
-Each sub-command lives in the module that owns the work; this file only parses
-flags and dispatches, so importing it is cheap.
+Each sub-command lives in the module that owns the work. Such a module exposes
+``add_parser(subparsers)`` (registers its flags; keeps its imports light) and
+``run(args) -> int`` (does the work; heavy imports go here). This file only
+collects them and dispatches.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 
+# sub-command name -> module providing add_parser(subparsers) and run(args)
+COMMANDS: dict[str, str] = {
+    "scripted": "softpeg_jax.envs.scripted_cli",
+    "sweep": "softpeg_jax.sweep_cli",
+    "robot": "softpeg_jax.robot.cli",
+}
 
-def _positive_int(text: str) -> int:
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer > 0, with a message naming the bad value."""
     try:
         value = int(text)
     except ValueError:
@@ -21,30 +32,16 @@ def _positive_int(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="softpeg", description=__doc__)
+    parser = argparse.ArgumentParser(prog="softpeg", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
-    scripted = sub.add_parser(
-        "scripted",
-        help="run the hand-written reference controller over randomised resets",
-    )
-    scripted.add_argument("--episodes", type=_positive_int, default=200)
-    scripted.add_argument("--seed", type=int, default=0)
-    scripted.add_argument(
-        "--jitter-mm", type=float, default=3.0, help="hole position jitter (uniform +-, mm)"
-    )
+    for name, module in COMMANDS.items():
+        importlib.import_module(module).add_parser(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.command == "scripted":
-        from softpeg_jax.envs.scripted import scripted_cli
-
-        return scripted_cli(args)
-    parser.error(f"unknown command {args.command!r}")
-    return 2
+    args = build_parser().parse_args(argv)
+    return int(importlib.import_module(COMMANDS[args.command]).run(args) or 0)
 
 
 if __name__ == "__main__":
