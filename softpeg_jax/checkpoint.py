@@ -1,0 +1,381 @@
+"""Run folders and orbax checkpoints: resume sweeps, restore trained policies.
+
+A run folder holds::
+
+    config.json        the SweepConfig (written once, atomically)
+    checkpoints/<step>/ orbax CheckpointManager steps: item ``state`` (arrays:
+                       sessions, metrics, finished policies) and item ``meta``
+                       (JSON: progress, timing, format version)
+    results.json, table.md, fig4.png   written when the sweep finishes
+
+``restore_policy(run_dir, primitive, variant, session)`` loads one session's
+trained policy as a jittable ``policy(obs (6,)) -> action (2,)`` for deployment.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+FORMAT_VERSION = 1
+CONFIG_FILE = "config.json"
+CHECKPOINT_DIR = "checkpoints"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint or run folder is missing, corrupt or does not match the request."""
+
+
+# --------------------------------------------------------------------------- files
+
+
+def atomic_write_text(path: str, text: str) -> None:
+    """Write ``text`` to ``path`` via a temp file + ``os.replace`` (never half-written)."""
+    directory = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_json(path: str, obj: Any) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=1, allow_nan=True) + "\n")
+
+
+# --------------------------------------------------------------------------- pytrees <-> trees
+
+
+def to_tree(obj: Any) -> Any:
+    """NamedTuples/tuples -> dicts (orbax-friendly, name-keyed), arrays -> numpy."""
+    if isinstance(obj, tuple) and hasattr(obj, "_fields"):
+        return {f: to_tree(getattr(obj, f)) for f in obj._fields}
+    if isinstance(obj, dict):
+        return {str(k): to_tree(v) for k, v in obj.items()}
+    if isinstance(obj, (tuple, list)):
+        return {str(i): to_tree(v) for i, v in enumerate(obj)}
+    return np.asarray(obj)
+
+
+def from_tree(template: Any, tree: Any, path: str = "") -> Any:
+    """Rebuild ``template``'s pytree type from a name-keyed ``tree``, checking shapes.
+
+    Raises:
+      CheckpointError: a field is missing or has another shape/dtype kind.
+    """
+    if isinstance(template, tuple) and hasattr(template, "_fields"):
+        _need_keys(tree, template._fields, path)
+        return type(template)(**{f: from_tree(getattr(template, f), tree[f], f"{path}.{f}")
+                                 for f in template._fields})
+    if isinstance(template, dict):
+        _need_keys(tree, template.keys(), path)
+        return {k: from_tree(v, tree[str(k)], f"{path}.{k}") for k, v in template.items()}
+    if isinstance(template, (tuple, list)):
+        _need_keys(tree, [str(i) for i in range(len(template))], path)
+        return type(template)(from_tree(v, tree[str(i)], f"{path}[{i}]")
+                              for i, v in enumerate(template))
+    arr = np.asarray(tree)
+    want_shape = tuple(template.shape)
+    if arr.shape != want_shape:
+        raise CheckpointError(
+            f"checkpoint field {path or '<root>'} has shape {arr.shape}, expected {want_shape}"
+        )
+    want = np.dtype(template.dtype)
+    if arr.dtype.kind != want.kind:
+        raise CheckpointError(
+            f"checkpoint field {path or '<root>'} has dtype {arr.dtype}, expected {want}"
+        )
+    return jnp.asarray(arr, dtype=want)
+
+
+def _need_keys(tree: Any, keys, path: str) -> None:
+    if not isinstance(tree, dict):
+        raise CheckpointError(f"checkpoint field {path or '<root>'} is not a mapping")
+    missing = [str(k) for k in keys if str(k) not in tree]
+    if missing:
+        raise CheckpointError(f"checkpoint field {path or '<root>'} lacks {missing}")
+
+
+# --------------------------------------------------------------------------- run folder
+
+
+class RunFolder:
+    """A sweep's output folder: config, orbax checkpoints, results."""
+
+    def __init__(self, path: str, max_to_keep: int = 2):
+        self.path = os.path.abspath(path)
+        self.max_to_keep = max_to_keep
+        self._manager = None
+
+    # config -------------------------------------------------------------------
+
+    @property
+    def config_path(self) -> str:
+        return os.path.join(self.path, CONFIG_FILE)
+
+    def create(self, config_json: dict) -> None:
+        """Start a new run: the folder must be absent or empty."""
+        if os.path.exists(self.path):
+            if not os.path.isdir(self.path):
+                raise CheckpointError(f"--out {self.path} exists and is not a folder")
+            if os.listdir(self.path):
+                raise CheckpointError(
+                    f"run folder {self.path} is not empty; pass --resume to continue it "
+                    "or choose another --out"
+                )
+        os.makedirs(self.path, exist_ok=True)
+        atomic_write_json(self.config_path, config_json)
+
+    def read_config(self) -> dict:
+        if not os.path.isdir(self.path):
+            raise CheckpointError(f"run folder {self.path} does not exist")
+        if not os.path.isfile(self.config_path):
+            raise CheckpointError(f"{self.path} has no {CONFIG_FILE}: not a softpeg run folder")
+        try:
+            with open(self.config_path) as f:
+                return json.load(f)
+        except (OSError, json.JSONDecodeError) as e:
+            raise CheckpointError(f"{self.config_path} is unreadable or corrupt: {e}") from e
+
+    def check_config(self, config_json: dict) -> None:
+        """For --resume: the stored config must equal the requested one."""
+        stored = self.read_config()
+        diff = sorted(k for k in set(stored) | set(config_json) if stored.get(k) != config_json.get(k))
+        if diff:
+            detail = ", ".join(f"{k}: stored {stored.get(k)!r} vs requested {config_json.get(k)!r}"
+                               for k in diff)
+            raise CheckpointError(f"cannot resume {self.path}: its config differs ({detail})")
+
+    # checkpoints ----------------------------------------------------------------
+
+    @property
+    def manager(self):
+        if self._manager is None:
+            import orbax.checkpoint as ocp
+
+            self._manager = ocp.CheckpointManager(
+                os.path.join(self.path, CHECKPOINT_DIR),
+                options=ocp.CheckpointManagerOptions(max_to_keep=self.max_to_keep, create=True),
+                item_names=("state", "meta"),
+            )
+        return self._manager
+
+    def save(self, state: dict) -> int:
+        """Save a sweep state (see ``softpeg_jax.sweep._state``); returns the step.
+
+        The step number encodes progress: ``primitive_index * 10_000 + trial``.
+        Blocks until the checkpoint is committed, so an interrupt right after
+        loses nothing.
+        """
+        import orbax.checkpoint as ocp
+
+        prog = state["progress"]
+        step = int(prog["primitive"]) * 10_000 + int(prog["trial"])
+        arrays = {
+            "sessions": to_tree(state["sessions"]),
+            "metrics": to_tree(state["metrics"]),
+            "policies": to_tree(state["policies"]),
+        }
+        meta = {
+            "format_version": FORMAT_VERSION,
+            "progress": {k: int(v) for k, v in prog.items()},
+            "timing": {k: float(v) for k, v in state["timing"].items()},
+            "structure": {
+                "sessions": sorted(state["sessions"]),
+                "metrics": {p: sorted(v) for p, v in state["metrics"].items()},
+                "policies": {p: sorted(v) for p, v in state["policies"].items()},
+            },
+        }
+        # Empty dicts are not valid orbax items; keep a marker leaf in each.
+        for k in arrays:
+            arrays[k] = arrays[k] or {"_empty": np.zeros(())}
+        mngr = self.manager
+        if step in mngr.all_steps():
+            mngr.delete(step)
+        mngr.save(step, args=ocp.args.Composite(
+            state=ocp.args.StandardSave(arrays), meta=ocp.args.JsonSave(meta)))
+        mngr.wait_until_finished()
+        return step
+
+    def latest_step(self) -> int | None:
+        ckdir = os.path.join(self.path, CHECKPOINT_DIR)
+        if not os.path.isdir(ckdir):
+            return None
+        return self.manager.latest_step()
+
+    def restore_latest(self) -> dict | None:
+        """The latest checkpoint as ``{progress, timing, sessions, metrics, policies}``.
+
+        Arrays come back as name-keyed trees of numpy arrays (rebuild typed
+        pytrees with :func:`from_tree`). ``None`` if there is no checkpoint.
+
+        Raises:
+          CheckpointError: the checkpoint is corrupt, truncated or of another format.
+        """
+        import orbax.checkpoint as ocp
+
+        step = self.latest_step()
+        if step is None:
+            return None
+        where = os.path.join(self.path, CHECKPOINT_DIR, str(step))
+        try:
+            restored = self.manager.restore(step, args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore()))
+        except Exception as e:  # orbax raises many types for damaged files
+            raise CheckpointError(f"checkpoint {where} is corrupt or unreadable: {type(e).__name__}: {e}") from e
+        meta, arrays = restored["meta"], restored["state"]
+        if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
+            raise CheckpointError(
+                f"checkpoint {where} has format {meta.get('format_version') if isinstance(meta, dict) else meta!r}, "
+                f"expected {FORMAT_VERSION}")
+        try:
+            arrays = jax.tree_util.tree_map(np.asarray, arrays)
+            for k in ("sessions", "metrics", "policies"):
+                arrays[k].pop("_empty", None)
+            structure = meta["structure"]
+            if sorted(arrays["sessions"]) != structure["sessions"] or {
+                p: sorted(v) for p, v in arrays["policies"].items()} != structure["policies"]:
+                raise CheckpointError(f"checkpoint {where} is inconsistent with its metadata")
+            metrics = {p: {v: dict(m) for v, m in per.items()} for p, per in arrays["metrics"].items()}
+        except (KeyError, TypeError, AttributeError) as e:
+            raise CheckpointError(f"checkpoint {where} is malformed: {e}") from e
+        return {
+            "progress": meta["progress"],
+            "timing": meta["timing"],
+            "sessions": arrays["sessions"],
+            "metrics": metrics,
+            "policies": arrays["policies"],
+        }
+
+    def close(self) -> None:
+        if self._manager is not None:
+            self._manager.close()
+            self._manager = None
+
+    # outputs --------------------------------------------------------------------
+
+    def write_outputs(self, results: dict) -> None:
+        """results.json, table.md and fig4.png (each written atomically)."""
+        from softpeg_jax import report
+
+        atomic_write_json(os.path.join(self.path, "results.json"), results)
+        atomic_write_text(os.path.join(self.path, "table.md"), report.markdown_table(results))
+        report.plot_fig4(results, os.path.join(self.path, "fig4.png"))
+
+
+# --------------------------------------------------------------------------- restore API
+
+
+class RestoredPolicy(NamedTuple):
+    """One session's trained policy, ready to deploy.
+
+    ``policy(obs)`` maps the full observation [y, z, α, ẏ, ż, α̇] (6,) to the full
+    command [ẏ_d, ż_d] (2,) in m/s: it selects the variant's state dims, runs the
+    saturated RBF policy and fills unlearned action dims with the primitive's
+    default. It is jitted and vmappable.
+    """
+
+    policy: Callable[[jax.Array], jax.Array]
+    params: Any
+    primitive: str
+    variant: str
+    session: int
+    train_config: Any  # TrainConfig
+
+    @property
+    def spec(self):
+        return self.train_config.spec
+
+
+def restore_policy(run_dir: str, primitive: str, variant: str = "low", session: int = 0) -> RestoredPolicy:
+    """Load session ``session``'s policy for ``primitive``/``variant`` from a run folder.
+
+    Uses the finished policy if the primitive completed, else the latest
+    (partially trained) one of a primitive in progress.
+
+    Raises:
+      CheckpointError: missing folder/checkpoint, primitive not trained, bad index.
+      ValueError: unknown primitive or variant.
+    """
+    from softpeg_jax.pilco.train import policy_controller
+    from softpeg_jax.sweep import SweepConfig
+
+    run = RunFolder(run_dir)
+    config = SweepConfig.from_json(run.read_config())
+    if primitive not in config.primitives:
+        raise CheckpointError(f"run {run.path} did not train primitive {primitive!r} "
+                              f"(it trained {list(config.primitives)})")
+    if variant not in config.variants:
+        raise CheckpointError(f"run {run.path} did not train variant {variant!r} "
+                              f"(it trained {list(config.variants)})")
+    if not isinstance(session, int) or not 0 <= session < config.n_seeds:
+        raise CheckpointError(f"session {session!r} out of range: the run has {config.n_seeds} sessions")
+    state = run.restore_latest()
+    if state is None:
+        raise CheckpointError(f"run folder {run.path} has no checkpoint yet")
+    pi = config.primitives.index(primitive)
+    if primitive in state["policies"]:
+        tree = state["policies"][primitive][variant]
+    elif state["progress"]["primitive"] == pi and variant in state["sessions"]:
+        tree = state["sessions"][variant]["policy"]
+    else:
+        raise CheckpointError(f"primitive {primitive!r} has not been trained yet in {run.path}")
+    tcfg = config.train_config(primitive, variant)
+    pspec, dims = tcfg.policy_spec, tcfg.dims
+    params_all = from_tree(policy_template(tcfg, config.n_seeds), tree,
+                           f"policies.{primitive}.{variant}")
+    params = jax.tree_util.tree_map(lambda a: a[session], params_all)
+    default = jnp.asarray(tcfg.spec.default_action)
+    controller = policy_controller(pspec, dims, default, params)
+    policy = jax.jit(lambda obs: controller(jnp.asarray(obs))[0])
+    run.close()
+    return RestoredPolicy(policy=policy, params=params, primitive=primitive, variant=variant,
+                          session=session, train_config=tcfg)
+
+
+def policy_template(tcfg, n_seeds: int) -> Any:
+    """Abstract (shape/dtype) policy parameters of ``n_seeds`` sessions of ``tcfg``."""
+    from softpeg_jax.policy import init_policy
+
+    d = len(tcfg.dims.state_idx)
+    tpl = jax.eval_shape(
+        lambda k: init_policy(k, tcfg.policy_spec, jnp.zeros(d), jnp.eye(d)), jax.random.PRNGKey(0))
+    return jax.tree_util.tree_map(lambda t: jax.ShapeDtypeStruct((n_seeds,) + t.shape, t.dtype), tpl)
+
+
+def policies_from_tree(tree: dict, config) -> dict:
+    """Rebuild ``{primitive: {variant: batched policy params}}`` of finished primitives."""
+    out = {}
+    for p, per_var in tree.items():
+        out[p] = {}
+        for v in config.variants:
+            if v not in per_var:
+                raise CheckpointError(f"checkpoint lacks the policies of {p}/{v}")
+            out[p][v] = from_tree(policy_template(config.train_config(p, v), config.n_seeds),
+                                  per_var[v], f"policies.{p}.{v}")
+    return out
+
+
+def sessions_from_tree(tree: dict, progs, config, env_params, prev) -> dict:
+    """Rebuild the per-variant batched Session pytrees of a resumed primitive."""
+    out = {}
+    for v, trainer in progs.trainers.items():
+        if v not in tree:
+            raise CheckpointError(f"checkpoint lacks the sessions of variant {v!r}")
+        keys = jax.random.split(jax.random.PRNGKey(0), config.n_seeds)
+        template = jax.eval_shape(
+            lambda k: jax.vmap(trainer.init, in_axes=(0, None, 0))(k, env_params, prev[v])[0], keys)
+        out[v] = from_tree(template, tree[v], f"sessions.{v}")
+    return out

@@ -1,0 +1,417 @@
+"""PILCO learning sessions against the MJX peg-in-hole model: ``make_train(config)``.
+
+One *session* learns one primitive (fit, align or insertion) in one dimensional
+*variant* (``low``: the paper's lower dimensional system; ``full``: all of
+x = [y, z, α, ẏ, ż, α̇], u = [ẏ_d, ż_d]; ``*_pos``: the same with positions
+only, the paper's real-robot setting). A session is
+
+1. ``n_random_trials`` trials with uniform random actions, then
+2. ``n_learning_trials`` trials of: fit the GP dynamics on all data so far →
+   optimise the policy from the primitive's initial-state Gaussian → run it in
+   the MJX model for T control steps → append the T transitions → record
+   metrics.
+
+Everything is pure: the data buffer has a static capacity
+``(n_random_trials + n_learning_trials) * T`` rows with a validity mask, the
+trials are ``lax.scan`` s, seeds and environment parameters are ``vmap`` ped by
+the caller. ``make_train`` returns a :class:`Trainer` of three functions:
+
+* ``init(key, env_params, prev) -> (Session, TrialMetrics[n_random])``
+* ``learn_trial(session, env_params, prev) -> (Session, TrialMetrics)``
+* ``train(key, env_params, prev) -> (Session, TrialMetrics[n_random + n_learning])``
+
+``prev`` carries the learned policy parameters of the earlier primitives (the
+paper's sequential protocol: align starts where the learned fit ends); it is
+``()`` for direct resets. The sweep driver calls ``init`` once and
+``learn_trial`` per trial so that it can checkpoint in between; ``train`` is the
+same computation as one program.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from softpeg_jax.dims import DimSelection
+from softpeg_jax.envs import PRIMITIVES, PegConfig, make_peg_env
+from softpeg_jax.gp import GPFitConfig, fit_gp
+from softpeg_jax.pilco.optimise import PolicyOptConfig, optimise_policy
+from softpeg_jax.policy import PolicySpec, init_policy, policy_action
+from softpeg_jax.reward import expected_reward
+
+LEARNED_PRIMITIVES = ("fit", "align", "insertion")
+VARIANTS = ("low", "full", "low_pos", "full_pos")
+START_MODES = ("direct", "sequential")
+_N_POSITIONS = 3  # obs = [y, z, α | ẏ, ż, α̇]
+
+
+# --------------------------------------------------------------------------- config
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Static description of one learning session (shapes, counts, budgets).
+
+    Attributes:
+      primitive: 'fit' | 'align' | 'insertion'.
+      variant: 'low' | 'full' | 'low_pos' | 'full_pos' (see module doc).
+      n_random_trials: trials with uniform random actions before learning (paper: 2).
+      n_learning_trials: PILCO trials (paper: 20).
+      horizon: control steps per trial; ``None`` takes the primitive's T (15/10/10).
+      n_basis: RBF policy basis functions H.
+      saturation: 'sin' (the paper's u_max·sin) | 'sin3' (9/8 sin x + 1/8 sin 3x).
+      start: 'direct' (reset straight to the primitive's start distribution) or
+        'sequential' (run the earlier primitives' learned policies first).
+      gp, opt: GP fitting and policy optimisation budgets.
+      env: the MJX model's static configuration (control rate, substeps).
+    """
+
+    primitive: str = "fit"
+    variant: str = "low"
+    n_random_trials: int = 2
+    n_learning_trials: int = 20
+    horizon: int | None = None
+    n_basis: int = 10
+    saturation: str = "sin"
+    start: str = "direct"
+    gp: GPFitConfig = dataclasses.field(default_factory=GPFitConfig)
+    opt: PolicyOptConfig = dataclasses.field(default_factory=PolicyOptConfig)
+    env: PegConfig = dataclasses.field(default_factory=PegConfig)
+
+    def __post_init__(self) -> None:
+        if self.primitive not in LEARNED_PRIMITIVES:
+            raise ValueError(
+                f"unknown primitive {self.primitive!r}; learned primitives are {LEARNED_PRIMITIVES}"
+            )
+        if self.variant not in VARIANTS:
+            raise ValueError(f"unknown variant {self.variant!r}; expected one of {VARIANTS}")
+        if self.start not in START_MODES:
+            raise ValueError(f"unknown start mode {self.start!r}; expected one of {START_MODES}")
+        for name in ("n_random_trials", "n_learning_trials", "n_basis"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < (1 if name != "n_learning_trials" else 0):
+                raise ValueError(f"TrainConfig.{name} must be a positive integer, got {value!r}")
+        if self.horizon is not None and (not isinstance(self.horizon, int) or self.horizon < 1):
+            raise ValueError(f"TrainConfig.horizon must be a positive integer, got {self.horizon!r}")
+        if self.saturation not in ("sin", "sin3"):
+            raise ValueError(f"unknown saturation {self.saturation!r}; expected 'sin' or 'sin3'")
+
+    @property
+    def spec(self):
+        """The primitive's :class:`PrimitiveSpec` (data: dims, T, target, W, bounds)."""
+        return PRIMITIVES[self.primitive]
+
+    @property
+    def T(self) -> int:
+        return self.horizon if self.horizon is not None else int(self.spec.horizon)
+
+    @property
+    def n_trials(self) -> int:
+        return self.n_random_trials + self.n_learning_trials
+
+    @property
+    def capacity(self) -> int:
+        """Rows of the transition buffer: every transition the session will record."""
+        return self.n_trials * self.T
+
+    @property
+    def dims(self) -> DimSelection:
+        return variant_dims(self.primitive, self.variant)
+
+    @property
+    def policy_spec(self) -> PolicySpec:
+        return make_policy_spec(self)
+
+    def previous_primitives(self) -> tuple[str, ...]:
+        """The learned primitives run before this one under ``start='sequential'``."""
+        if self.start == "direct":
+            return ()
+        return LEARNED_PRIMITIVES[: LEARNED_PRIMITIVES.index(self.primitive)]
+
+
+def variant_dims(primitive: str, variant: str) -> DimSelection:
+    """State/action indices of ``variant`` for ``primitive``, into the full obs/action."""
+    if primitive not in PRIMITIVES:
+        raise ValueError(f"unknown primitive {primitive!r}; known: {tuple(PRIMITIVES)}")
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; expected one of {VARIANTS}")
+    spec = PRIMITIVES[primitive]
+    base = variant.split("_")[0]
+    state_idx = tuple(spec.low_state_idx if base == "low" else spec.full_state_idx)
+    action_idx = tuple(spec.low_action_idx if base == "low" else spec.full_action_idx)
+    if variant.endswith("_pos"):
+        state_idx = tuple(i for i in state_idx if i < _N_POSITIONS)
+    return DimSelection(state_idx=state_idx, action_idx=action_idx)
+
+
+def make_policy_spec(config: TrainConfig) -> PolicySpec:
+    """The RBF policy of ``config``: H basis functions over the variant's state dims."""
+    dims = config.dims
+    spec = config.spec
+    u_max = tuple(float(spec.action_high[i]) for i in dims.action_idx)
+    return PolicySpec(
+        kind="rbf",
+        state_dim=len(dims.state_idx),
+        action_dim=len(dims.action_idx),
+        n_basis=config.n_basis,
+        u_max=u_max,
+        saturation=config.saturation,
+    )
+
+
+# --------------------------------------------------------------------------- pytrees
+
+
+class Session(NamedTuple):
+    """The carry of one learning session (all leaves arrays; vmappable).
+
+    Shapes: C = capacity rows, D = state dims, F = action dims of the variant.
+    """
+
+    key: jax.Array  # PRNG key
+    inputs: jax.Array  # (C, D + F) GP training inputs [x_t, u_t]
+    targets: jax.Array  # (C, D) GP targets x_{t+1} - x_t
+    mask: jax.Array  # (C,) bool, valid rows
+    policy: Any  # policy parameter pytree (RBFPolicyParams)
+    trial: jax.Array  # () int32, trials recorded so far
+
+
+class TrialMetrics(NamedTuple):
+    """What one trial of one session records (scan outputs stack a leading trial axis)."""
+
+    error: jax.Array  # () |x_T[important] - x_d[important]|, m or rad
+    success: jax.Array  # () bool, error < the primitive's success tolerance
+    real_return: jax.Array  # () Σ_{t=1..T} r(x_t) on the observed states
+    predicted_return: jax.Array  # () J(θ) the optimiser predicted (nan for random trials)
+    lengthscales: jax.Array  # (D, D + F) GP lengthscales per output (raw units)
+    signal_var: jax.Array  # (D,)
+    noise_var: jax.Array  # (D,)
+    nan: jax.Array  # () bool, a numerical failure was caught this trial
+    final_obs: jax.Array  # (6,) full observation at T
+    learned: jax.Array  # () bool, False for random trials
+
+
+class Trainer(NamedTuple):
+    init: Callable[..., tuple[Session, TrialMetrics]]
+    learn_trial: Callable[..., tuple[Session, TrialMetrics]]
+    train: Callable[..., tuple[Session, TrialMetrics]]
+    run_policy: Callable[..., tuple[Any, jax.Array, jax.Array]]
+    config: TrainConfig
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _saturating_reward(x: jax.Array, target: jax.Array, weights: jax.Array) -> jax.Array:
+    """Eq. (3) at a point: the expected reward with zero covariance (one formula)."""
+    zero = jnp.zeros((x.shape[-1], x.shape[-1]), x.dtype)
+    return expected_reward(x, zero, target, weights)[0]
+
+
+def _tree_where(pred: jax.Array, a: Any, b: Any) -> Any:
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(pred, x, y), a, b)
+
+
+def _all_finite(tree: Any) -> jax.Array:
+    leaves = jax.tree_util.tree_leaves(tree)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+
+def policy_controller(
+    policy_spec: PolicySpec, dims: DimSelection, default_action: jax.Array, params: Any
+) -> Callable[[jax.Array], tuple[jax.Array, jax.Array]]:
+    """A controller obs (6,) -> (full action (2,), selected action (F,)) for ``params``."""
+
+    def controller(obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        u = policy_action(policy_spec, params, dims.select_state(obs))
+        return dims.embed_action(u, default_action), u
+
+    return controller
+
+
+# --------------------------------------------------------------------------- make_train
+
+
+def make_train(config: TrainConfig, env=None) -> Trainer:
+    """Build the pure functions of one learning session described by ``config``.
+
+    Args:
+      config: static session description.
+      env: a ``PegEnv`` to reuse (defaults to ``make_peg_env(config.env)``).
+
+    Returns:
+      A :class:`Trainer`; every function is pure, jit- and vmap-able. ``prev`` is
+      a tuple with one policy-parameter pytree per primitive of
+      ``config.previous_primitives()`` (empty for ``start='direct'``).
+    """
+    env = make_peg_env(config.env) if env is None else env
+    spec = config.spec
+    dims = config.dims
+    pspec = config.policy_spec
+    T = config.T
+    D, F = len(dims.state_idx), len(dims.action_idx)
+    dtype = jnp.zeros(()).dtype  # float64 under jax_enable_x64
+
+    target_full = jnp.asarray(spec.target, dtype)
+    weights_full = jnp.asarray(spec.reward_weights, dtype)
+    target = dims.select_state(target_full)
+    weights = dims.select_state(weights_full)
+    default_action = jnp.asarray(spec.default_action, dtype)
+    act_low = dims.select_action(jnp.asarray(spec.action_low, dtype))
+    act_high = dims.select_action(jnp.asarray(spec.action_high, dtype))
+    m0 = dims.select_state(jnp.asarray(spec.init_mean, dtype))
+    s0 = jnp.diag(dims.select_state(jnp.asarray(spec.init_std, dtype)) ** 2)
+    important = int(spec.important_idx)
+    tol = float(spec.success_tol)
+
+    prev_names = config.previous_primitives()
+    prev_cfgs = tuple(dataclasses.replace(config, primitive=p, start="direct") for p in prev_names)
+
+    # -- episodes -----------------------------------------------------------------
+
+    def run_episode(state, env_params, controller, key):
+        """T control steps; controller(obs, key) -> (full action, selected action)."""
+
+        def body(carry, _):
+            state, key = carry
+            key, k_obs, k_act = jax.random.split(key, 3)
+            obs = env.observe(state, env_params, k_obs)
+            action_full, action_sel = controller(obs, k_act)
+            state = env.step(state, action_full, env_params)
+            return (state, key), (obs, action_sel)
+
+        (state, key), (obs, actions) = jax.lax.scan(body, (state, key), None, length=T)
+        obs_T = env.observe(state, env_params, jax.random.fold_in(key, 1))
+        return state, jnp.concatenate([obs, obs_T[None]], axis=0), actions
+
+    def start_state(key, env_params, prev):
+        """Primitive start: direct reset, or the earlier learned primitives run first."""
+        if not prev_names:
+            return env.reset_to(key, env_params, config.primitive)
+        k_reset, key = jax.random.split(key)
+        state = env.reset_to(k_reset, env_params, prev_names[0])
+        for pcfg, params in zip(prev_cfgs, prev):
+            ctrl = policy_controller(
+                pcfg.policy_spec, pcfg.dims, jnp.asarray(pcfg.spec.default_action, dtype), params
+            )
+            key, k_ep = jax.random.split(key)
+            state, _, _ = _run_fixed(state, env_params, ctrl, k_ep, pcfg.T)
+        return state
+
+    def _run_fixed(state, env_params, ctrl, key, horizon):
+        def body(carry, _):
+            state, key = carry
+            key, k_obs = jax.random.split(key)
+            obs = env.observe(state, env_params, k_obs)
+            state = env.step(state, ctrl(obs)[0], env_params)
+            return (state, key), obs
+
+        (state, _), obs = jax.lax.scan(body, (state, key), None, length=horizon)
+        return state, obs, None
+
+    def record(session, obs, actions, learned, predicted, gp_info, nan):
+        """Append a trial's T transitions to the buffer; compute its metrics."""
+        x = dims.select_state(obs)  # (T+1, D)
+        rows_in = jnp.concatenate([x[:-1], actions], axis=-1)  # (T, D+F)
+        rows_out = x[1:] - x[:-1]  # (T, D)
+        finite = jnp.all(jnp.isfinite(rows_in), -1) & jnp.all(jnp.isfinite(rows_out), -1)
+        start = session.trial * T
+        inputs = jax.lax.dynamic_update_slice(
+            session.inputs, jnp.where(finite[:, None], rows_in, 0.0), (start, 0)
+        )
+        targets = jax.lax.dynamic_update_slice(
+            session.targets, jnp.where(finite[:, None], rows_out, 0.0), (start, 0)
+        )
+        mask = jax.lax.dynamic_update_slice(session.mask, finite, (start,))
+        error = jnp.abs(obs[-1, important] - target_full[important])
+        real_return = jnp.sum(jax.vmap(lambda xt: _saturating_reward(xt, target, weights))(x[1:]))
+        nan = nan | ~jnp.all(finite)
+        metrics = TrialMetrics(
+            error=error,
+            success=error < tol,
+            real_return=real_return,
+            predicted_return=predicted,
+            lengthscales=gp_info[0],
+            signal_var=gp_info[1],
+            noise_var=gp_info[2],
+            nan=nan,
+            final_obs=obs[-1],
+            learned=jnp.asarray(learned),
+        )
+        return session._replace(inputs=inputs, targets=targets, mask=mask, trial=session.trial + 1), metrics
+
+    def no_gp_info():
+        nan = jnp.asarray(jnp.nan, dtype)
+        return (jnp.full((D, D + F), nan), jnp.full((D,), nan), jnp.full((D,), nan))
+
+    # -- public functions -----------------------------------------------------------
+
+    def random_trial(session, env_params, prev):
+        key, k_start, k_ep = jax.random.split(session.key, 3)
+        state = start_state(k_start, env_params, prev)
+
+        def controller(obs, k):
+            u = jax.random.uniform(k, (F,), dtype, act_low, act_high)
+            return dims.embed_action(u, default_action), u
+
+        _, obs, actions = run_episode(state, env_params, controller, k_ep)
+        nan_pred = jnp.asarray(jnp.nan, dtype)
+        return record(session._replace(key=key), obs, actions, False, nan_pred, no_gp_info(),
+                      jnp.asarray(False))
+
+    def init(key, env_params, prev=()):
+        """New session: empty buffer, initial policy, then the random trials."""
+        key, k_pol = jax.random.split(key)
+        session = Session(
+            key=key,
+            inputs=jnp.zeros((config.capacity, D + F), dtype),
+            targets=jnp.zeros((config.capacity, D), dtype),
+            mask=jnp.zeros((config.capacity,), bool),
+            policy=init_policy(k_pol, pspec, m0, s0),
+            trial=jnp.zeros((), jnp.int32),
+        )
+        return jax.lax.scan(
+            lambda s, _: random_trial(s, env_params, prev), session, None,
+            length=config.n_random_trials,
+        )
+
+    def learn_trial(session, env_params, prev=()):
+        """Fit GP → optimise policy → run it → append data → metrics."""
+        key, k_gp, k_opt, k_start, k_ep = jax.random.split(session.key, 5)
+        gp_model, _ = fit_gp(k_gp, session.inputs, session.targets, session.mask, config.gp)
+        params, info = optimise_policy(
+            k_opt, gp_model, pspec, m0, s0, target, weights, config.opt,
+            init_params=session.policy,
+        )
+        predicted = jnp.asarray(info.best_return, dtype)
+        ok = jnp.isfinite(predicted) & _all_finite(params) & _all_finite(gp_model.beta)
+        params = _tree_where(ok, params, session.policy)
+        state = start_state(k_start, env_params, prev)
+        ctrl = policy_controller(pspec, dims, default_action, params)
+        _, obs, actions = run_episode(state, env_params, lambda o, k: ctrl(o), k_ep)
+        gp_info = (gp_model.lengthscales, gp_model.signal_var, gp_model.noise_var)
+        return record(session._replace(key=key, policy=params), obs, actions, True,
+                      predicted, gp_info, ~ok)
+
+    def train(key, env_params, prev=()):
+        """The whole session as one program: random trials, then the learning trials."""
+        session, m_random = init(key, env_params, prev)
+        session, m_learn = jax.lax.scan(
+            lambda s, _: learn_trial(s, env_params, prev), session, None,
+            length=config.n_learning_trials,
+        )
+        metrics = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), m_random, m_learn)
+        return session, metrics
+
+    def run_policy(params, env_params, key, prev=()):
+        """Evaluate ``params`` for one trial (no learning): (final EnvState, obs, actions)."""
+        k_start, k_ep = jax.random.split(key)
+        state = start_state(k_start, env_params, prev)
+        ctrl = policy_controller(pspec, dims, default_action, params)
+        return run_episode(state, env_params, lambda o, k: ctrl(o), k_ep)
+
+    return Trainer(init=init, learn_trial=learn_trial, train=train, run_policy=run_policy,
+                   config=config)

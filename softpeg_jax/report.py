@@ -1,0 +1,178 @@
+"""Fig. 4 plot, markdown table and the statistical comparison of a sweep's results.
+
+Works on the ``results.json`` document (plain lists), so it can re-plot any
+finished run: ``python -m sweeps.fig4 --from-run DIR``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+TABLE_TRIALS = (1, 5, 10, 20)
+UNITS = {"fit": "m", "align": "rad", "insertion": "m"}
+STATE_NAME = {"fit": "y", "align": "α", "insertion": "z"}
+VARIANT_LABEL = {
+    "low": "w/ lower dim. system (proposed)",
+    "full": "w/o lower dim. system",
+    "low_pos": "lower dim., positions only",
+    "full_pos": "full dim., positions only",
+}
+
+
+def trials_to_converge(success: np.ndarray) -> np.ndarray:
+    """Per session, the first learning trial (1-based) from which every trial succeeds.
+
+    Args:
+      success: (sessions, trials) bool.
+    Returns:
+      (sessions,) float: the trial number, or ``nan`` if the last trial failed.
+    """
+    success = np.asarray(success, bool)
+    n = success.shape[1]
+    # suffix_all[:, t] is True iff success[:, t:] are all True
+    suffix_all = np.flip(np.logical_and.accumulate(np.flip(success, 1), axis=1), 1)
+    out = np.full(success.shape[0], np.nan)
+    for s in range(success.shape[0]):
+        idx = np.flatnonzero(suffix_all[s])
+        if idx.size:
+            out[s] = idx[0] + 1
+    del n
+    return out
+
+
+def mann_whitney(a: np.ndarray, b: np.ndarray) -> float:
+    """Two-sided Mann–Whitney U p-value (nan-safe; nan if a side is empty or constant ties)."""
+    from scipy import stats
+
+    a = np.asarray(a, float)
+    b = np.asarray(b, float)
+    a, b = a[np.isfinite(a)], b[np.isfinite(b)]
+    if a.size == 0 or b.size == 0:
+        return float("nan")
+    if np.all(a == a[0]) and np.all(b == a[0]):
+        return 1.0
+    return float(stats.mannwhitneyu(a, b, alternative="two-sided").pvalue)
+
+
+def summarise(results: dict) -> dict:
+    """Per primitive and variant: errors at TABLE_TRIALS, convergence, success, p-values."""
+    out = {}
+    for primitive, per_var in results["results"].items():
+        out[primitive] = {}
+        for v, r in per_var.items():
+            err = np.asarray(r["error"], float)
+            succ = np.asarray(r["success"], bool)
+            conv = trials_to_converge(succ)
+            row = {
+                "n_sessions": int(err.shape[0]),
+                "n_trials": int(err.shape[1]),
+                "error_at": {
+                    t: (float(np.nanmean(err[:, t - 1])), float(np.nanstd(err[:, t - 1])))
+                    for t in TABLE_TRIALS if t <= err.shape[1]
+                },
+                "converged_fraction": float(np.mean(np.isfinite(conv))),
+                "trials_to_converge_median": float(np.nanmedian(conv)) if np.any(np.isfinite(conv)) else math.nan,
+                "final_success_rate": float(np.mean(succ[:, -1])),
+                "nan_sessions": int(np.any(np.asarray(r.get("nan", [[False]]), bool), axis=1).sum()),
+            }
+            ev = results.get("evaluation", {}).get(primitive, {}).get(v)
+            if ev:
+                row["eval_success_rate"] = ev["success_rate"]
+            out[primitive][v] = row
+        vs = list(per_var)
+        if "low" in per_var and "full" in per_var:
+            lo = np.asarray(per_var["low"]["error"], float)
+            fu = np.asarray(per_var["full"]["error"], float)
+            out[primitive]["_test"] = {
+                "final_error_p": mann_whitney(lo[:, -1], fu[:, -1]),
+                "mean_error_p": mann_whitney(np.nanmean(lo, 1), np.nanmean(fu, 1)),
+                "low_mean_error": float(np.nanmean(lo)),
+                "full_mean_error": float(np.nanmean(fu)),
+            }
+        del vs
+    return out
+
+
+def _fmt(mean_std: tuple[float, float], unit: str) -> str:
+    scale, u = (1e3, "mm") if unit == "m" else (1.0, "rad")
+    m, s = mean_std
+    return f"{m * scale:.2f} ± {s * scale:.2f} {u}"
+
+
+def markdown_table(results: dict) -> str:
+    """The sweep's table (markdown): errors, convergence, success, significance."""
+    summ = summarise(results)
+    cfg = results.get("config", {})
+    lines = [
+        f"# Fig. 4 table — {cfg.get('n_seeds', '?')} sessions per variant, "
+        f"{cfg.get('n_random_trials', '?')} random + {cfg.get('n_learning_trials', '?')} learning trials, "
+        f"protocol {cfg.get('protocol', '?')}, device {results.get('device', '?')}",
+        "",
+    ]
+    trials = [t for t in TABLE_TRIALS if t <= int(cfg.get("n_learning_trials", 20))]
+    head = ["primitive", "variant"] + [f"error @ trial {t}" for t in trials] + [
+        "trials to converge (median)", "converged", "success @ last trial", "eval success"]
+    lines.append("| " + " | ".join(head) + " |")
+    lines.append("|" + "---|" * len(head))
+    for primitive, per_var in summ.items():
+        unit = UNITS.get(primitive, "")
+        for v, row in per_var.items():
+            if v.startswith("_"):
+                continue
+            cells = [primitive, v] + [_fmt(row["error_at"][t], unit) for t in trials]
+            conv = row["trials_to_converge_median"]
+            cells += [
+                "—" if not np.isfinite(conv) else f"{conv:.0f}",
+                f"{row['converged_fraction']:.0%}",
+                f"{row['final_success_rate']:.0%}",
+                f"{row['eval_success_rate']:.0%}" if "eval_success_rate" in row else "—",
+            ]
+            lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "Significance (two-sided Mann–Whitney U, low vs full):", ""]
+    for primitive, per_var in summ.items():
+        t = per_var.get("_test")
+        if t:
+            lines.append(
+                f"- {primitive}: final-trial error p = {t['final_error_p']:.3g}; "
+                f"per-session mean error p = {t['mean_error_p']:.3g} "
+                f"(mean error low {t['low_mean_error']:.4g} vs full {t['full_mean_error']:.4g})"
+            )
+    nan_total = sum(row["nan_sessions"] for per in summ.values() for k, row in per.items()
+                    if not k.startswith("_"))
+    lines += ["", f"Sessions with a caught numerical failure: {nan_total}.", ""]
+    return "\n".join(lines)
+
+
+def plot_fig4(results: dict, path: str) -> None:
+    """One panel per primitive: error vs learning trial, mean ± std over sessions."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    prims = list(results["results"])
+    fig, axes = plt.subplots(1, len(prims), figsize=(4.2 * len(prims), 3.4), squeeze=False)
+    colors = {"low": "tab:blue", "full": "tab:red", "low_pos": "tab:cyan", "full_pos": "tab:orange"}
+    for ax, primitive in zip(axes[0], prims):
+        for v, r in results["results"][primitive].items():
+            err = np.asarray(r["error"], float)
+            t = np.arange(1, err.shape[1] + 1)
+            mean, std = np.nanmean(err, 0), np.nanstd(err, 0)
+            ax.errorbar(t, mean, yerr=std, color=colors.get(v), marker="o", ms=3, capsize=2,
+                        label=VARIANT_LABEL.get(v, v))
+        unit = UNITS.get(primitive, "")
+        ax.set_title(primitive)
+        ax.set_xlabel("trial")
+        ax.set_ylabel(f"{STATE_NAME.get(primitive, '')} error [{unit}]")
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    import os
+
+    os.replace(tmp, path)

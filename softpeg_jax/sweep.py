@@ -1,0 +1,383 @@
+"""The Fig. 4 sweep: every seed × dimensional variant of each primitive in one program.
+
+``run_sweep(config, out_dir)`` trains, for each primitive in turn, all
+``n_seeds`` sessions of every variant with ONE jitted call per trial (one
+``vmap`` per variant inside one program; the low-dim variant is not padded to
+full size), checkpoints after every ``checkpoint_every`` trials with orbax,
+and writes ``config.json``, ``results.json``, ``fig4.png`` and ``table.md``
+into ``out_dir``. ``resume=True`` continues from the latest checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from softpeg_jax import checkpoint as ckpt
+from softpeg_jax.envs import default_params, make_peg_env
+from softpeg_jax.gp import GPFitConfig
+from softpeg_jax.pilco.optimise import PolicyOptConfig
+from softpeg_jax.pilco.train import (
+    LEARNED_PRIMITIVES,
+    START_MODES,
+    VARIANTS,
+    TrainConfig,
+    TrialMetrics,
+    make_train,
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    """Static description of a sweep (serialised to ``config.json``).
+
+    Attributes:
+      primitives: learned primitives to train, in order.
+      variants: dimensional variants to compare (``low`` = the paper's method).
+      n_seeds: learning sessions per variant (paper: 30).
+      n_random_trials, n_learning_trials: paper: 2 and 20.
+      n_basis: RBF policy basis functions.
+      protocol: 'direct' (each primitive from its own start distribution) or
+        'sequential' (align starts where the learned fit ends, and so on).
+      gp_restarts, gp_steps, opt_restarts, opt_steps, opt_learning_rate: budgets.
+      checkpoint_every: trials between checkpoints (0: only at the end of a primitive).
+      eval_runs: evaluation runs per session of the learned policies at the end.
+      seed: master seed.
+    """
+
+    primitives: tuple[str, ...] = LEARNED_PRIMITIVES
+    variants: tuple[str, ...] = ("low", "full")
+    n_seeds: int = 30
+    n_random_trials: int = 2
+    n_learning_trials: int = 20
+    n_basis: int = 10
+    protocol: str = "direct"
+    gp_restarts: int = 2
+    gp_steps: int = 100
+    opt_restarts: int = 2
+    opt_steps: int = 50
+    opt_learning_rate: float = 0.05
+    checkpoint_every: int = 1
+    eval_runs: int = 10
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.primitives:
+            raise ValueError("SweepConfig.primitives is empty")
+        for p in self.primitives:
+            if p not in LEARNED_PRIMITIVES:
+                raise ValueError(f"unknown primitive {p!r}; expected some of {LEARNED_PRIMITIVES}")
+        if len(set(self.primitives)) != len(self.primitives):
+            raise ValueError(f"duplicate primitives in {self.primitives}")
+        if self.protocol == "sequential":
+            want = LEARNED_PRIMITIVES[: len(self.primitives)]
+            if tuple(self.primitives) != want:
+                raise ValueError(
+                    f"the sequential protocol learns primitives in order {want}, got {self.primitives}"
+                )
+        if not self.variants:
+            raise ValueError("SweepConfig.variants is empty")
+        for v in self.variants:
+            if v not in VARIANTS:
+                raise ValueError(f"unknown variant {v!r}; expected some of {VARIANTS}")
+        if self.protocol not in START_MODES:
+            raise ValueError(f"unknown protocol {self.protocol!r}; expected one of {START_MODES}")
+        for name in ("n_seeds", "n_random_trials", "n_learning_trials", "n_basis", "gp_restarts",
+                     "gp_steps", "opt_restarts", "opt_steps", "eval_runs"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"SweepConfig.{name} must be a positive integer, got {v!r}")
+        if not isinstance(self.checkpoint_every, int) or self.checkpoint_every < 0:
+            raise ValueError(f"SweepConfig.checkpoint_every must be >= 0, got {self.checkpoint_every!r}")
+        if not self.opt_learning_rate > 0:
+            raise ValueError(f"SweepConfig.opt_learning_rate must be > 0, got {self.opt_learning_rate}")
+
+    def train_config(self, primitive: str, variant: str) -> TrainConfig:
+        return TrainConfig(
+            primitive=primitive,
+            variant=variant,
+            n_random_trials=self.n_random_trials,
+            n_learning_trials=self.n_learning_trials,
+            n_basis=self.n_basis,
+            start=self.protocol,
+            gp=dataclasses.replace(GPFitConfig(), n_restarts=self.gp_restarts, n_steps=self.gp_steps),
+            opt=dataclasses.replace(
+                PolicyOptConfig(),
+                n_restarts=self.opt_restarts,
+                n_steps=self.opt_steps,
+                learning_rate=self.opt_learning_rate,
+            ),
+        )
+
+    def to_json(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_json(cls, data: dict) -> "SweepConfig":
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - fields
+        if unknown:
+            raise ValueError(f"unknown sweep config keys {sorted(unknown)}")
+        kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in data.items()}
+        return cls(**kw)
+
+
+PRESETS: dict[str, SweepConfig] = {
+    "paper": SweepConfig(),
+    "quick": SweepConfig(
+        n_seeds=4, n_learning_trials=5, gp_restarts=1, gp_steps=60, opt_restarts=1, opt_steps=30,
+        eval_runs=4,
+    ),
+}
+
+
+# --------------------------------------------------------------------------- programs
+
+
+class PrimitivePrograms:
+    """Jitted programs training every variant of one primitive at once.
+
+    ``init(keys, env_params, prev)`` and ``learn(sessions, env_params, prev)``
+    take dicts variant -> batched (leading axis = sessions) pytrees and return
+    dicts of the same: one program, one ``vmap`` per variant.
+    """
+
+    def __init__(self, sweep: SweepConfig, primitive: str, env=None):
+        self.trainers = {v: make_train(sweep.train_config(primitive, v), env) for v in sweep.variants}
+
+        def init(keys, env_params, prev):
+            return {
+                v: jax.vmap(t.init, in_axes=(0, None, 0))(keys[v], env_params, prev[v])
+                for v, t in self.trainers.items()
+            }
+
+        def learn(sessions, env_params, prev):
+            return {
+                v: jax.vmap(t.learn_trial, in_axes=(0, None, 0))(sessions[v], env_params, prev[v])
+                for v, t in self.trainers.items()
+            }
+
+        def evaluate(policies, env_params, keys, prev):
+            def one(t):
+                run = lambda p, k, pr: t.run_policy(p, env_params, k, pr)[1][-1]  # final obs
+                per_run = jax.vmap(run, in_axes=(None, 0, None))  # runs
+                return jax.vmap(per_run, in_axes=(0, 0, 0))  # sessions
+
+            return {v: one(t)(policies[v], keys[v], prev[v]) for v, t in self.trainers.items()}
+
+        self.init = jax.jit(init)
+        self.learn = jax.jit(learn)
+        self.evaluate = jax.jit(evaluate)
+
+
+# --------------------------------------------------------------------------- driver
+
+
+def _metrics_to_host(m: TrialMetrics) -> dict[str, np.ndarray]:
+    return {k: np.asarray(v) for k, v in m._asdict().items()}
+
+
+def _session_keys(seed: int, primitive_index: int, variants, n_seeds: int) -> dict[str, jax.Array]:
+    base = jax.random.fold_in(jax.random.PRNGKey(seed), primitive_index)
+    return {
+        v: jax.random.split(jax.random.fold_in(base, i), n_seeds) for i, v in enumerate(variants)
+    }
+
+
+def _log(msg: str) -> None:
+    print(msg, flush=True)
+
+
+def run_sweep(
+    config: SweepConfig,
+    out_dir: str,
+    resume: bool = False,
+    progress: Callable[[str], None] = _log,
+    stop_after_trials: int | None = None,
+) -> dict:
+    """Run (or resume) the sweep; write the run folder; return the results dict.
+
+    Args:
+      config: the sweep.
+      out_dir: run folder (created; must be empty or absent unless ``resume``).
+      resume: continue from the latest checkpoint in ``out_dir``.
+      progress: called with one line per trial.
+      stop_after_trials: stop (as if interrupted) after this many trials in this
+        call, checkpoint included; for tests of resume.
+
+    Returns:
+      ``{"results": {primitive: {variant: {...}}}, "evaluation": ..., "timing": ...}``.
+    """
+    out_dir = os.path.abspath(out_dir)
+    run = ckpt.RunFolder(out_dir)
+    if resume:
+        run.check_config(config.to_json())
+    else:
+        run.create(config.to_json())
+
+    env = make_peg_env(TrainConfig().env)
+    env_params = default_params()
+    n_trials = config.n_random_trials + config.n_learning_trials
+    state = run.restore_latest() if resume else None
+    if resume and state is None:
+        progress(f"no checkpoint in {out_dir} yet; starting from the beginning")
+    policies: dict[str, dict[str, Any]] = (
+        {} if state is None else ckpt.policies_from_tree(state["policies"], config))
+    metrics: dict[str, dict[str, dict[str, np.ndarray]]] = {} if state is None else state["metrics"]
+    timing: dict[str, float] = {} if state is None else dict(state.get("timing", {}))
+    trials_this_call = 0
+
+    start_pi = 0 if state is None else int(state["progress"]["primitive"])
+    for pi, primitive in enumerate(config.primitives):
+        if pi < start_pi:
+            continue  # finished before the interruption
+        progs = PrimitivePrograms(config, primitive, env)
+        prev = _previous_policies(config, primitive, policies)
+        if state is not None and state["progress"]["primitive"] == pi and state["sessions"]:
+            sessions = ckpt.sessions_from_tree(state["sessions"], progs, config, env_params, prev)
+            done = int(state["progress"]["trial"])
+            progress(f"[{primitive}] resumed at trial {done}/{n_trials}")
+        else:
+            t0 = time.perf_counter()
+            keys = _session_keys(config.seed, pi, config.variants, config.n_seeds)
+            out = progs.init(keys, env_params, prev)
+            sessions = {v: o[0] for v, o in out.items()}
+            metrics[primitive] = {
+                v: _alloc_metrics(_metrics_to_host(o[1]), n_trials) for v, o in out.items()
+            }
+            jax.block_until_ready(sessions)
+            timing[f"{primitive}/init_s"] = time.perf_counter() - t0
+            done = config.n_random_trials
+            progress(f"[{primitive}] random trials done ({done}) in {timing[f'{primitive}/init_s']:.1f}s")
+        t_learn = time.perf_counter()
+        while done < n_trials:
+            if stop_after_trials is not None and trials_this_call >= stop_after_trials:
+                run.save(_state(pi, done, sessions, metrics, policies, timing))
+                progress(f"stopped after {trials_this_call} trials (checkpoint at trial {done})")
+                return {}
+            t0 = time.perf_counter()
+            out = progs.learn(sessions, env_params, prev)
+            sessions = {v: o[0] for v, o in out.items()}
+            for v, o in out.items():
+                m = _metrics_to_host(o[1])
+                for k, a in m.items():
+                    metrics[primitive][v][k][:, done] = a
+            done += 1
+            trials_this_call += 1
+            dt = time.perf_counter() - t0
+            summary = "  ".join(
+                f"{v}: err {np.nanmean(metrics[primitive][v]['error'][:, done - 1]):.4f}"
+                f" succ {np.mean(metrics[primitive][v]['success'][:, done - 1]):.2f}"
+                for v in config.variants
+            )
+            progress(f"[{primitive}] trial {done - config.n_random_trials}/{config.n_learning_trials}"
+                     f" ({dt:.1f}s)  {summary}")
+            if config.checkpoint_every and (done - config.n_random_trials) % config.checkpoint_every == 0:
+                run.save(_state(pi, done, sessions, metrics, policies, timing))
+        timing[f"{primitive}/learn_s"] = timing.get(f"{primitive}/learn_s", 0.0) + (
+            time.perf_counter() - t_learn)
+        policies[primitive] = {v: jax.device_get(s.policy) for v, s in sessions.items()}
+        run.save(_state(pi + 1, 0, {}, metrics, policies, timing))
+        state = None
+
+    evaluation = evaluate_policies(config, env, env_params, policies, progress)
+    results = assemble_results(config, metrics, evaluation, timing)
+    run.write_outputs(results)
+    return results
+
+
+def _alloc_metrics(random_part: dict[str, np.ndarray], n_trials: int) -> dict[str, np.ndarray]:
+    """Full (sessions, n_trials, ...) arrays with the random trials filled in."""
+    out = {}
+    for k, a in random_part.items():
+        full_shape = (a.shape[0], n_trials) + a.shape[2:]
+        fill = False if a.dtype == bool else np.nan
+        buf = np.full(full_shape, fill, dtype=a.dtype)
+        buf[:, : a.shape[1]] = a
+        out[k] = buf
+    return out
+
+
+def _previous_policies(config: SweepConfig, primitive: str, policies: dict) -> dict[str, tuple]:
+    if config.protocol != "sequential":
+        return {v: () for v in config.variants}
+    earlier = LEARNED_PRIMITIVES[: LEARNED_PRIMITIVES.index(primitive)]
+    return {v: tuple(policies[p][v] for p in earlier) for v in config.variants}
+
+
+def _state(pi, trial, sessions, metrics, policies, timing) -> dict:
+    return {
+        "progress": {"primitive": pi, "trial": trial},
+        "sessions": {v: s for v, s in sessions.items()},
+        "metrics": metrics,
+        "policies": policies,
+        "timing": timing,
+    }
+
+
+def evaluate_policies(config, env, env_params, policies, progress=_log) -> dict:
+    """Success rates of the learned policies: ``eval_runs`` runs per session.
+
+    Under the sequential protocol each primitive starts where the learned
+    earlier ones end, as in the paper's skill-graph evaluation (8/10, 9/10,
+    10/10 on the real robot); otherwise from its own start distribution.
+    """
+    seq = SweepConfig(**{**dataclasses.asdict(config), "protocol": "sequential"}) \
+        if tuple(config.primitives) == LEARNED_PRIMITIVES[: len(config.primitives)] else config
+    out: dict[str, dict[str, dict]] = {}
+    for pi, primitive in enumerate(config.primitives):
+        progs = PrimitivePrograms(seq, primitive, env)
+        prev = _previous_policies(seq, primitive, policies)
+        base = jax.random.fold_in(jax.random.PRNGKey(config.seed + 10_000), pi)
+        keys = {v: jax.random.split(jax.random.fold_in(base, i), (config.n_seeds, config.eval_runs))
+                for i, v in enumerate(config.variants)}
+        final = progs.evaluate({v: policies[primitive][v] for v in config.variants}, env_params,
+                               keys, prev)
+        spec = progs.trainers[config.variants[0]].config.spec
+        out[primitive] = {}
+        for v, obs in final.items():
+            err = np.abs(np.asarray(obs)[..., spec.important_idx] - spec.target[spec.important_idx])
+            succ = err < spec.success_tol
+            out[primitive][v] = {
+                "success_rate": float(np.mean(succ)),
+                "success_per_session": np.mean(succ, axis=1).tolist(),
+                "error_mean": float(np.nanmean(err)),
+                "start": seq.protocol,
+            }
+            progress(f"[eval {primitive}/{v}] success {np.mean(succ):.2f} over "
+                     f"{succ.size} runs ({seq.protocol} starts)")
+    return out
+
+
+def assemble_results(config: SweepConfig, metrics, evaluation, timing) -> dict:
+    """The ``results.json`` document (learning trials 1..n_learning on the trial axis)."""
+    r = config.n_random_trials
+    res: dict[str, Any] = {}
+    for primitive, per_var in metrics.items():
+        res[primitive] = {}
+        for v, m in per_var.items():
+            res[primitive][v] = {
+                "error": m["error"][:, r:].tolist(),
+                "success": m["success"][:, r:].astype(bool).tolist(),
+                "real_return": m["real_return"][:, r:].tolist(),
+                "predicted_return": m["predicted_return"][:, r:].tolist(),
+                "nan": m["nan"][:, r:].astype(bool).tolist(),
+                "random_error": m["error"][:, :r].tolist(),
+                "gp_noise_var": m["noise_var"][:, r:].tolist(),
+                "gp_signal_var": m["signal_var"][:, r:].tolist(),
+            }
+    return {
+        "config": config.to_json(),
+        "results": res,
+        "evaluation": evaluation,
+        "timing": timing,
+        "device": jax.devices()[0].device_kind,
+        "backend": jax.default_backend(),
+    }
