@@ -1,0 +1,181 @@
+"""A local rosbridge-protocol (v2 JSON) websocket server for tests, with an arm behind it.
+
+Speaks the subset roslibpy uses: ``advertise`` / ``unadvertise`` / ``publish`` /
+``subscribe`` / ``unsubscribe`` / ``call_service`` (answered with
+``service_response``). Runs ``websockets`` on its own asyncio loop in a
+background thread, bound to 127.0.0.1 on a free port.
+
+The arm is :class:`softpeg_jax.robot.kinematic.KinematicArm` (fast, real time):
+a publish on the command topic sets its velocity (twist mapped back to the task
+frame), the SetBool wrist service switches its mode, and a loop at ``pose_hz``
+advances it and publishes its pose as a mocap ``PoseStamped`` on the pose topic.
+
+Controls for tests: ``pause_poses()`` (mocap freezes: watchdog),
+``drop_connections()`` (abort every client socket: disconnect). Everything the
+server received is in ``received`` (ops with a monotonic receive time, and the
+connection number) for assertions.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import json
+import math
+import threading
+import time
+
+import numpy as np
+
+from softpeg_jax.robot.kinematic import KinematicArm
+from softpeg_jax.robot.rosbridge import RosbridgeConfig, parse_axis
+
+
+class RosbridgeFixture:
+    def __init__(self, cfg: RosbridgeConfig, arm: KinematicArm | None = None, pose_hz: float = 50.0):
+        self.cfg = cfg
+        self.arm = arm or KinematicArm()
+        self.pose_hz = pose_hz
+        self.received: list[dict] = []
+        self._lock = threading.Lock()
+        self._poses_on = threading.Event()
+        self._poses_on.set()
+        self._clients: dict[object, dict] = {}  # ws -> {"conn": n, "subs": set()}
+        self._conn_ids = itertools.count(1)
+        self._loop = asyncio.new_event_loop()
+        self._ready = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="rosbridge-fixture", daemon=True)
+        self.port: int | None = None
+
+    # --- controls ----------------------------------------------------------------------
+    def start(self) -> "RosbridgeFixture":
+        self._thread.start()
+        if not self._ready.wait(10):
+            raise RuntimeError("rosbridge fixture did not start")
+        return self
+
+    def close(self) -> None:
+        if self._loop.is_running():
+            asyncio.run_coroutine_threadsafe(self._shutdown(), self._loop).result(5)
+        self._thread.join(5)
+
+    def pause_poses(self) -> None:
+        self._poses_on.clear()
+
+    def resume_poses(self) -> None:
+        self._poses_on.set()
+
+    def drop_connections(self) -> None:
+        def _abort():
+            for ws in list(self._clients):
+                ws.transport.abort()
+        self._loop.call_soon_threadsafe(_abort)
+
+    def ops(self, op: str, name: str | None = None) -> list[dict]:
+        with self._lock:
+            return [r for r in self.received if r["op"] == op and
+                    (name is None or r.get("topic", r.get("service")) == name)]
+
+    def twists(self) -> list[tuple[float, int, np.ndarray]]:
+        """(receive time, connection, task-frame (ydot, zdot)) of every command received."""
+        return [(r["t_rx"], r["conn"], self.task_velocity(r["msg"])) for r in self.ops("publish", self.cfg.cmd_topic)]
+
+    def wait_for(self, predicate, timeout: float = 5.0) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if predicate():
+                return True
+            time.sleep(0.01)
+        return bool(predicate())
+
+    # --- frame mapping (the inverse of what the backend does) --------------------------
+    def task_velocity(self, msg: dict) -> np.ndarray:
+        lin = (msg["twist"] if "twist" in msg else msg)["linear"]
+        v = np.array([lin["x"], lin["y"], lin["z"]])
+        return np.array([v @ parse_axis(self.cfg.cmd_y_axis), v @ parse_axis(self.cfg.cmd_z_axis)])
+
+    def pose_msg(self) -> dict:
+        y, z = self.arm.tip()
+        p = np.asarray(self.cfg.hole_position) + y * parse_axis(self.cfg.pose_y_axis) + z * parse_axis(self.cfg.pose_z_axis)
+        a = self.arm.alpha + self.cfg.alpha_offset
+        n = parse_axis(self.cfg.alpha_axis)
+        qv = math.sin(a / 2) * n
+        now = time.time()
+        return {"header": {"frame_id": "world", "stamp": {"secs": int(now), "nsecs": int((now % 1) * 1e9)}},
+                "pose": {"position": dict(zip("xyz", map(float, p))),
+                         "orientation": {"x": float(qv[0]), "y": float(qv[1]), "z": float(qv[2]), "w": math.cos(a / 2)}}}
+
+    # --- server ------------------------------------------------------------------------
+    def _run(self) -> None:
+        asyncio.set_event_loop(self._loop)
+        self._loop.run_until_complete(self._main())
+
+    async def _main(self) -> None:
+        from websockets.asyncio.server import serve
+
+        self._stop = asyncio.Event()
+        async with serve(self._handler, "127.0.0.1", 0) as server:
+            self.port = server.sockets[0].getsockname()[1]
+            pub = asyncio.ensure_future(self._pose_loop())
+            self._ready.set()
+            await self._stop.wait()
+            pub.cancel()
+
+    async def _shutdown(self) -> None:
+        for ws in list(self._clients):
+            ws.transport.abort()
+        self._stop.set()
+
+    def _record(self, ws, msg: dict) -> None:
+        with self._lock:
+            self.received.append({**msg, "t_rx": time.monotonic(), "conn": self._clients[ws]["conn"]})
+
+    async def _handler(self, ws) -> None:
+        self._clients[ws] = {"conn": next(self._conn_ids), "subs": set()}
+        try:
+            async for raw in ws:
+                msg = json.loads(raw)
+                self._record(ws, msg)
+                op = msg.get("op")
+                if op == "subscribe":
+                    self._clients[ws]["subs"].add(msg["topic"])
+                elif op == "unsubscribe":
+                    self._clients[ws]["subs"].discard(msg["topic"])
+                elif op == "publish" and msg["topic"] == self.cfg.cmd_topic:
+                    self.arm.cmd = self.task_velocity(msg["msg"])
+                elif op == "call_service":
+                    await ws.send(json.dumps(self._service(msg)))
+        except Exception:  # noqa: BLE001 - an aborted client ends its handler
+            pass
+        finally:
+            self._clients.pop(ws, None)
+
+    def _service(self, msg: dict) -> dict:
+        name = msg["service"]
+        if name == self.cfg.wrist_service:
+            self.arm.soft = bool(msg.get("args", {}).get("data"))
+            values, ok = {"success": True, "message": f"soft={self.arm.soft}"}, True
+        elif name == self.cfg.stop_service:
+            self.arm.cmd = np.zeros(2)
+            values, ok = {"success": True, "message": "stopped"}, True
+        else:
+            values, ok = f"service {name} does not exist", False
+        return {"op": "service_response", "id": msg.get("id"), "service": name, "values": values, "result": ok}
+
+    async def _pose_loop(self) -> None:
+        dt = 1.0 / self.pose_hz
+        last = time.monotonic()
+        while True:
+            await asyncio.sleep(dt)
+            now = time.monotonic()
+            self.arm.advance(now - last)
+            last = now
+            if not self._poses_on.is_set():
+                continue
+            frame = json.dumps({"op": "publish", "topic": self.cfg.pose_topic, "msg": self.pose_msg()})
+            for ws, info in list(self._clients.items()):
+                if self.cfg.pose_topic in info["subs"]:
+                    try:
+                        await ws.send(frame)
+                    except Exception:  # noqa: BLE001 - client went away
+                        pass
