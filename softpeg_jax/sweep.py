@@ -11,7 +11,7 @@ into ``out_dir``. ``resume=True`` continues from the latest checkpoint.
 from __future__ import annotations
 
 import dataclasses
-import json
+import functools
 import os
 import time
 from typing import Any, Callable
@@ -50,6 +50,7 @@ class SweepConfig:
       checkpoint_every: trials between checkpoints (0: only at the end of a primitive).
       eval_runs: evaluation runs per session of the learned policies at the end.
       seed: master seed.
+      float64: compute in float64 (needs ``jax_enable_x64``; the CLI sets it).
     """
 
     primitives: tuple[str, ...] = LEARNED_PRIMITIVES
@@ -67,6 +68,7 @@ class SweepConfig:
     checkpoint_every: int = 1
     eval_runs: int = 10
     seed: int = 0
+    float64: bool = True
 
     def __post_init__(self) -> None:
         if not self.primitives:
@@ -177,6 +179,17 @@ class PrimitivePrograms:
         self.evaluate = jax.jit(evaluate)
 
 
+@functools.lru_cache(maxsize=16)
+def primitive_programs(config: SweepConfig, primitive: str) -> PrimitivePrograms:
+    """Cached :class:`PrimitivePrograms` (a resumed or repeated sweep reuses compilations)."""
+    return PrimitivePrograms(config, primitive, _env())
+
+
+@functools.lru_cache(maxsize=1)
+def _env():
+    return make_peg_env(TrainConfig().env)
+
+
 # --------------------------------------------------------------------------- driver
 
 
@@ -216,13 +229,17 @@ def run_sweep(
       ``{"results": {primitive: {variant: {...}}}, "evaluation": ..., "timing": ...}``.
     """
     out_dir = os.path.abspath(out_dir)
+    if config.float64 != bool(jax.config.jax_enable_x64):
+        raise ValueError(
+            f"SweepConfig.float64={config.float64} but jax_enable_x64={jax.config.jax_enable_x64}; "
+            "set jax.config.update('jax_enable_x64', True) before running a float64 sweep")
     run = ckpt.RunFolder(out_dir)
     if resume:
         run.check_config(config.to_json())
     else:
         run.create(config.to_json())
 
-    env = make_peg_env(TrainConfig().env)
+    env = _env()
     env_params = default_params()
     n_trials = config.n_random_trials + config.n_learning_trials
     state = run.restore_latest() if resume else None
@@ -238,7 +255,7 @@ def run_sweep(
     for pi, primitive in enumerate(config.primitives):
         if pi < start_pi:
             continue  # finished before the interruption
-        progs = PrimitivePrograms(config, primitive, env)
+        progs = primitive_programs(config, primitive)
         prev = _previous_policies(config, primitive, policies)
         if state is not None and state["progress"]["primitive"] == pi and state["sessions"]:
             sessions = ckpt.sessions_from_tree(state["sessions"], progs, config, env_params, prev)
@@ -261,6 +278,7 @@ def run_sweep(
             if stop_after_trials is not None and trials_this_call >= stop_after_trials:
                 run.save(_state(pi, done, sessions, metrics, policies, timing))
                 progress(f"stopped after {trials_this_call} trials (checkpoint at trial {done})")
+                run.close()
                 return {}
             t0 = time.perf_counter()
             out = progs.learn(sessions, env_params, prev)
@@ -290,6 +308,7 @@ def run_sweep(
     evaluation = evaluate_policies(config, env, env_params, policies, progress)
     results = assemble_results(config, metrics, evaluation, timing)
     run.write_outputs(results)
+    run.close()
     return results
 
 
@@ -333,7 +352,7 @@ def evaluate_policies(config, env, env_params, policies, progress=_log) -> dict:
         if tuple(config.primitives) == LEARNED_PRIMITIVES[: len(config.primitives)] else config
     out: dict[str, dict[str, dict]] = {}
     for pi, primitive in enumerate(config.primitives):
-        progs = PrimitivePrograms(seq, primitive, env)
+        progs = primitive_programs(seq, primitive)
         prev = _previous_policies(seq, primitive, policies)
         base = jax.random.fold_in(jax.random.PRNGKey(config.seed + 10_000), pi)
         keys = {v: jax.random.split(jax.random.fold_in(base, i), (config.n_seeds, config.eval_runs))

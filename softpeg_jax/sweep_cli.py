@@ -46,6 +46,7 @@ def config_from_args(args: argparse.Namespace):
         "variants": args.variants,
         "protocol": args.protocol,
         "checkpoint_every": args.checkpoint_every,
+        "float64": False if args.float32 else None,
     }
     return dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
 
@@ -53,8 +54,7 @@ def config_from_args(args: argparse.Namespace):
 def run(args: argparse.Namespace) -> int:
     import jax
 
-    if not args.float32:
-        jax.config.update("jax_enable_x64", True)
+    jax.config.update("jax_enable_x64", not args.float32)
     from softpeg_jax.checkpoint import CheckpointError
     from softpeg_jax.sweep import run_sweep
     from softpeg_jax import report

@@ -1,0 +1,197 @@
+"""Vectorised PILCO training, the sweep driver, orbax resume and the restore API.
+
+Small sizes: 2 seeds x 2 variants, 1 random + 2 learning trials, tiny budgets.
+All sweeps here share one SweepConfig so the jitted programs compile once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from softpeg_jax import cli
+from softpeg_jax.checkpoint import CheckpointError, RunFolder, restore_policy
+from softpeg_jax.envs import default_params
+from softpeg_jax.pilco.train import TrainConfig, make_train, variant_dims
+from softpeg_jax.policy import policy_action
+from softpeg_jax.sweep import SweepConfig, run_sweep
+
+TINY = SweepConfig(
+    primitives=("fit",),
+    variants=("low", "full"),
+    n_seeds=2,
+    n_random_trials=1,
+    n_learning_trials=2,
+    n_basis=3,
+    gp_restarts=1,
+    gp_steps=8,
+    opt_restarts=1,
+    opt_steps=4,
+    eval_runs=2,
+)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("runs") / "full")
+    results = run_sweep(TINY, out, progress=lambda s: None)
+    return out, results
+
+
+def test_variant_dims_follow_the_paper():
+    assert variant_dims("fit", "low").state_idx == (0, 3)
+    assert variant_dims("fit", "low").action_idx == (0,)
+    assert variant_dims("align", "low").state_idx == (2, 5)
+    assert variant_dims("insertion", "low").action_idx == (0, 1)
+    assert variant_dims("fit", "full").state_idx == (0, 1, 2, 3, 4, 5)
+    assert variant_dims("fit", "low_pos").state_idx == (0,)
+    assert variant_dims("align", "full_pos").state_idx == (0, 1, 2)
+    with pytest.raises(ValueError, match="variant"):
+        variant_dims("fit", "medium")
+    with pytest.raises(ValueError, match="primitive"):
+        TrainConfig(primitive="wiggle")
+
+
+def test_one_jitted_call_trains_seeds_by_variants_and_matches_unbatched():
+    """2 seeds x 2 variants in one jitted call; each batched session equals its unbatched run."""
+    cfgs = {v: TINY.train_config("fit", v) for v in TINY.variants}
+    trainers = {v: make_train(c) for v, c in cfgs.items()}
+    params = default_params()
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+
+    @jax.jit
+    def all_sessions(keys):
+        return {v: jax.vmap(t.train, in_axes=(0, None))(keys, params) for v, t in trainers.items()}
+
+    out = all_sessions(keys)
+    n_trials = TINY.n_random_trials + TINY.n_learning_trials
+    for v, (session, metrics) in out.items():
+        assert metrics.error.shape == (2, n_trials)
+        assert np.all(np.isfinite(np.asarray(metrics.error)))
+        assert not np.any(np.asarray(metrics.nan))
+        T = cfgs[v].T
+        assert np.asarray(session.mask).sum(axis=1).tolist() == [n_trials * T] * 2
+        assert np.asarray(metrics.learned).tolist() == [[False, True, True]] * 2
+        assert np.all(np.isfinite(np.asarray(metrics.predicted_return)[:, 1:]))
+    # unbatched session 1 of the low variant, same key
+    single = jax.jit(trainers["low"].train)(keys[1], params)
+    np.testing.assert_allclose(np.asarray(single[1].error), np.asarray(out["low"][1].error[1]),
+                               rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(single[0].inputs), np.asarray(out["low"][0].inputs[1]),
+                               rtol=1e-9, atol=1e-12)
+
+
+def test_sweep_writes_the_run_folder(uninterrupted):
+    out, results = uninterrupted
+    for name in ("config.json", "results.json", "table.md", "fig4.png"):
+        assert os.path.isfile(os.path.join(out, name)), name
+    with open(os.path.join(out, "results.json")) as f:
+        doc = json.load(f)
+    for v in ("low", "full"):
+        err = doc["results"]["fit"][v]["error"]
+        succ = doc["results"]["fit"][v]["success"]
+        assert len(err) == 2 and all(len(row) == 2 for row in err)
+        assert all(isinstance(x, float) for row in err for x in row)
+        assert all(isinstance(x, bool) for row in succ for x in row)
+        assert 0.0 <= doc["evaluation"]["fit"][v]["success_rate"] <= 1.0
+    table = open(os.path.join(out, "table.md")).read()
+    assert "| fit | low |" in table and "Mann" in table
+
+
+def test_resume_after_interrupt_equals_uninterrupted(uninterrupted, tmp_path):
+    out_full, results = uninterrupted
+    out = str(tmp_path / "interrupted")
+    assert run_sweep(TINY, out, progress=lambda s: None, stop_after_trials=1) == {}
+    assert not os.path.exists(os.path.join(out, "results.json"))
+    resumed = run_sweep(TINY, out, resume=True, progress=lambda s: None)
+    for v in ("low", "full"):
+        a = np.asarray(resumed["results"]["fit"][v]["error"])
+        b = np.asarray(results["results"]["fit"][v]["error"])
+        np.testing.assert_array_equal(a, b)
+        assert resumed["evaluation"]["fit"][v] == results["evaluation"]["fit"][v]
+
+
+def test_restore_gives_the_same_actions(uninterrupted):
+    out, _ = uninterrupted
+    state = RunFolder(out).restore_latest()
+    for v in ("low", "full"):
+        restored = restore_policy(out, "fit", v, session=1)
+        cfg = TINY.train_config("fit", v)
+        raw = state["policies"]["fit"][v]
+        obs = jnp.asarray([-0.004, 0.001, 0.1, 0.01, 0.0, -0.2])
+        u_sel = policy_action(cfg.policy_spec, restored.params, cfg.dims.select_state(obs))
+        action = restored.policy(obs)
+        assert action.shape == (2,)
+        np.testing.assert_allclose(np.asarray(action)[list(cfg.dims.action_idx)], np.asarray(u_sel))
+        # the restored parameters are session 1's stored ones, field by field
+        for field in restored.params._fields:
+            np.testing.assert_array_equal(np.asarray(getattr(restored.params, field)),
+                                          np.asarray(raw[field])[1])
+    with pytest.raises(CheckpointError, match="session"):
+        restore_policy(out, "fit", "low", session=5)
+    with pytest.raises(CheckpointError, match="align"):
+        restore_policy(out, "align", "low")
+
+
+def test_resume_rejects_a_mismatched_config(uninterrupted, tmp_path):
+    out_full, _ = uninterrupted
+    out = str(tmp_path / "copy")
+    shutil.copytree(out_full, out)
+    with pytest.raises(CheckpointError, match="n_seeds"):
+        run_sweep(dataclasses.replace(TINY, n_seeds=3), out, resume=True, progress=lambda s: None)
+    with pytest.raises(CheckpointError, match="not empty"):
+        run_sweep(TINY, out, progress=lambda s: None)
+
+
+def test_corrupt_checkpoint_gives_a_clear_error(uninterrupted, tmp_path):
+    out_full, _ = uninterrupted
+    out = str(tmp_path / "corrupt")
+    shutil.copytree(out_full, out)
+    ckdir = os.path.join(out, "checkpoints")
+    latest = max(int(d) for d in os.listdir(ckdir) if d.isdigit())
+    # damage every data file of the latest step
+    for root, _, files in os.walk(os.path.join(ckdir, str(latest), "state")):
+        for name in files:
+            with open(os.path.join(root, name), "wb") as f:
+                f.write(b"garbage")
+    with pytest.raises(CheckpointError, match="corrupt|malformed|unreadable"):
+        RunFolder(out).restore_latest()
+    os.remove(os.path.join(out, "config.json"))
+    with pytest.raises(CheckpointError, match="config.json"):
+        restore_policy(out, "fit", "low")
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["sweep", "--preset", "huge", "--out", "x"], "invalid choice"),
+        (["sweep", "--preset", "quick"], "--out"),
+        (["sweep", "--out", "x", "--seeds", "0"], "positive integer"),
+        (["sweep", "--out", "x", "--primitives", "fit,wiggle"], "subset"),
+        (["sweep", "--out", "x", "--variants", "low,medium"], "subset"),
+        (["bogus"], "invalid choice"),
+    ],
+)
+def test_bad_flags_are_rejected(argv, message, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(argv)
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_bad_sweep_configs_are_rejected():
+    with pytest.raises(ValueError, match="n_seeds"):
+        SweepConfig(n_seeds=0)
+    with pytest.raises(ValueError, match="primitive"):
+        SweepConfig(primitives=("fit", "screw"))
+    with pytest.raises(ValueError, match="sequential"):
+        SweepConfig(primitives=("align",), protocol="sequential")
+    with pytest.raises(ValueError, match="unknown sweep config keys"):
+        SweepConfig.from_json({"n_seedz": 3})
