@@ -1,0 +1,142 @@
+"""Policies (RBF / linear) with saturation, deterministic and moment-matched.
+
+``policy_action`` is what runs in the simulator/robot; ``policy_moments`` is
+what PILCO propagates. Both apply the spec's saturation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Tuple, Union
+
+import jax.numpy as jnp
+import numpy as np
+
+from ..gp.validation import check_gaussian, check_shape, concrete
+from .linear import LinearPolicyParams, init_linear, linear_action, linear_moments
+from .rbf import RBFPolicyParams, init_rbf, rbf_action, rbf_moments, rbf_weights
+from .saturation import SATURATIONS, _saturation_moments_core, saturate, saturation_moments, sin_moments
+
+__all__ = [
+    "PolicySpec",
+    "PolicyParams",
+    "RBFPolicyParams",
+    "LinearPolicyParams",
+    "init_policy",
+    "policy_action",
+    "policy_moments",
+    "saturation_moments",
+    "saturate",
+    "sin_moments",
+    "rbf_weights",
+    "validate_policy_params",
+]
+
+PolicyParams = Union[RBFPolicyParams, LinearPolicyParams]
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """Static policy description.
+
+    kind: 'rbf' | 'linear'. state_dim: D. action_dim: F. n_basis: H (RBF
+    only). u_max: F positive floats (action units). saturation: 'sin' |
+    'sin3' | 'none'. noise_var: σ_π², the fixed pseudo-target noise variance
+    of the RBF policy (regulariser of β = (K + σ_π² I)⁻¹ t).
+    """
+
+    kind: str = "rbf"
+    state_dim: int = 2
+    action_dim: int = 1
+    n_basis: int = 10
+    u_max: Tuple[float, ...] = (1.0,)
+    saturation: str = "sin"
+    noise_var: float = 0.01
+
+    def __post_init__(self):
+        object.__setattr__(self, "u_max", tuple(float(u) for u in np.atleast_1d(self.u_max)))
+        if self.kind not in ("rbf", "linear"):
+            raise ValueError(f"PolicySpec.kind must be 'rbf' or 'linear', got {self.kind!r}")
+        if self.saturation not in SATURATIONS:
+            raise ValueError(f"PolicySpec.saturation must be one of {SATURATIONS}, got {self.saturation!r}")
+        if self.state_dim < 1 or self.action_dim < 1 or self.n_basis < 1:
+            raise ValueError("PolicySpec: state_dim, action_dim, n_basis must be >= 1")
+        if len(self.u_max) != self.action_dim:
+            raise ValueError(f"PolicySpec.u_max must have action_dim={self.action_dim} entries, got {len(self.u_max)}")
+        if not all(u > 0 and np.isfinite(u) for u in self.u_max):
+            raise ValueError("PolicySpec.u_max entries must be finite and > 0")
+        if not self.noise_var > 0:
+            raise ValueError("PolicySpec.noise_var must be > 0")
+
+
+def validate_policy_params(spec: PolicySpec, params) -> None:
+    """Raise ValueError if ``params`` does not match ``spec`` (shapes, finiteness)."""
+    D, F, H = spec.state_dim, spec.action_dim, spec.n_basis
+    if spec.kind == "rbf":
+        if not isinstance(params, RBFPolicyParams):
+            raise ValueError(f"rbf policy needs RBFPolicyParams, got {type(params).__name__}")
+        check_shape("params.centres", params.centres, (H, D))
+        check_shape("params.targets", params.targets, (H, F))
+        check_shape("params.log_lengthscales", params.log_lengthscales, (F, D))
+    else:
+        if not isinstance(params, LinearPolicyParams):
+            raise ValueError(f"linear policy needs LinearPolicyParams, got {type(params).__name__}")
+        check_shape("params.weight", params.weight, (F, D))
+        check_shape("params.bias", params.bias, (F,))
+
+
+def init_policy(key, spec: PolicySpec, init_mean, init_cov) -> PolicyParams:
+    """Initial policy parameters.
+
+    RBF: centres ~ N(init_mean, init_cov) (H, D), pseudo-targets 0.1·N(0,1)
+    (H, F), log_lengthscales = log of the per-dimension init std (F, D).
+    Linear: W, b ~ 0.1·N(0, 1). init_mean: (D,); init_cov: (D, D) PSD.
+    """
+    init_mean = jnp.asarray(init_mean)
+    if not jnp.issubdtype(init_mean.dtype, jnp.floating):
+        init_mean = init_mean.astype(jnp.float32)
+    check_gaussian("init_mean", init_mean, "init_cov", init_cov, spec.state_dim)
+    init_cov = jnp.asarray(init_cov, init_mean.dtype)
+    if spec.kind == "rbf":
+        return init_rbf(key, spec.n_basis, spec.action_dim, init_mean, init_cov)
+    return init_linear(key, spec.action_dim, init_mean, init_cov)
+
+
+def _u_max(spec, dtype):
+    return jnp.asarray(spec.u_max, dtype)
+
+
+def policy_action_core(spec: PolicySpec, params, x):
+    if spec.kind == "rbf":
+        u = rbf_action(params, spec.noise_var, x)
+    else:
+        u = linear_action(params, x)
+    return saturate(spec.saturation, u, _u_max(spec, u.dtype))
+
+
+def policy_moments_core(spec: PolicySpec, params, m, s):
+    if spec.kind == "rbf":
+        mu, su, cu = rbf_moments(params, spec.noise_var, m, s)
+    else:
+        mu, su, cu = linear_moments(params, m, s)
+    mean, cov, cs = _saturation_moments_core(spec.saturation, mu, su, _u_max(spec, mu.dtype))
+    return mean, cov, cu @ cs
+
+
+def policy_action(spec: PolicySpec, params, x) -> jnp.ndarray:
+    """Deterministic saturated action u (F,) at state x (D,) (simulator / robot)."""
+    validate_policy_params(spec, params)
+    check_shape("x", x, (spec.state_dim,))
+    return policy_action_core(spec, params, jnp.asarray(x))
+
+
+def policy_moments(spec: PolicySpec, params, m, s):
+    """Moments of the saturated action for x ~ N(m, s).
+
+    Args: m (D,), s (D, D) PSD.
+    Returns: mean (F,), cov (F, F), io (D, F) = s⁻¹cov[x, u]
+      (pre-saturation io chained with the saturation's V⁻¹cov[ũ, u]).
+    """
+    validate_policy_params(spec, params)
+    check_gaussian("m", m, "s", s, spec.state_dim)
+    return policy_moments_core(spec, params, jnp.asarray(m), jnp.asarray(s))

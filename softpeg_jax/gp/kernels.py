@@ -1,0 +1,78 @@
+"""Squared-exponential (ARD) kernel and the masked, jittered Gram matrix.
+
+All functions are pure, compute in the dtype of their inputs and are written
+for a single output; lift them with ``vmap`` over outputs / sessions.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+__all__ = [
+    "default_jitter",
+    "scaled_sq_dist",
+    "se_kernel",
+    "masked_gram",
+    "symmetrise",
+]
+
+
+def default_jitter(dtype) -> float:
+    """Relative diagonal jitter for Cholesky factorisations of Gram matrices.
+
+    ``1e-8`` (times the signal variance) in float64, ``1e-5`` in float32.
+    """
+    return 1e-8 if jnp.dtype(dtype) == jnp.float64 else 1e-5
+
+
+def symmetrise(a: jnp.ndarray) -> jnp.ndarray:
+    """``(a + aᵀ) / 2`` over the last two axes."""
+    return 0.5 * (a + jnp.swapaxes(a, -1, -2))
+
+
+def scaled_sq_dist(x1: jnp.ndarray, x2: jnp.ndarray, lengthscales: jnp.ndarray) -> jnp.ndarray:
+    """Squared Mahalanobis distances ``Σ_d ((x1_id - x2_jd) / ℓ_d)²``.
+
+    Args:
+      x1: (N, D) inputs. x2: (M, D) inputs. lengthscales: (D,) ℓ (input units).
+    Returns:
+      (N, M) non-negative distances (difference form: exact, never negative).
+    """
+    diff = (x1[:, None, :] - x2[None, :, :]) / lengthscales
+    return jnp.sum(diff * diff, axis=-1)
+
+
+def se_kernel(x1, x2, lengthscales, signal_var) -> jnp.ndarray:
+    """ARD squared-exponential kernel ``s² exp(-½ (x-x')ᵀ Λ⁻¹ (x-x'))``, Λ = diag(ℓ²).
+
+    Args:
+      x1: (N, D). x2: (M, D). lengthscales: (D,). signal_var: () s².
+    Returns:
+      (N, M) kernel matrix.
+    """
+    return signal_var * jnp.exp(-0.5 * scaled_sq_dist(x1, x2, lengthscales))
+
+
+def masked_gram(X, mask, lengthscales, signal_var, noise_var, jitter=None) -> jnp.ndarray:
+    """Masked training Gram matrix ``K + σ²I`` (+ jitter) for a fixed-size buffer.
+
+    Rows/columns of masked (invalid) entries are zeroed and their diagonal is
+    exactly 1, so the valid block equals the unmasked Gram matrix of the valid
+    rows and the masked block contributes ``log 1 = 0`` to log-determinants.
+    Masked inputs are replaced by 0 before use (they may hold garbage/NaN).
+
+    Args:
+      X: (N, D) inputs. mask: (N,) bool, True = valid row.
+      lengthscales: (D,). signal_var: () s². noise_var: () σ².
+      jitter: relative jitter (times s²); default ``default_jitter(dtype)``.
+    Returns:
+      (N, N) symmetric positive-definite matrix.
+    """
+    if jitter is None:
+        jitter = default_jitter(X.dtype)
+    Xs = jnp.where(mask[:, None], X, jnp.zeros_like(X))
+    K = se_kernel(Xs, Xs, lengthscales, signal_var)
+    mm = mask[:, None] & mask[None, :]
+    K = jnp.where(mm, K, jnp.zeros_like(K))
+    diag = jnp.where(mask, noise_var + jitter * signal_var, jnp.ones_like(mask, dtype=K.dtype))
+    return K + jnp.diag(diag)

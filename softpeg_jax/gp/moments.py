@@ -1,0 +1,171 @@
+"""Exact moment matching of (sums of) GPs with SE kernels under Gaussian inputs.
+
+One implementation serves both the dynamics GP and the RBF policy
+(Deisenroth & Rasmussen 2011 §2.2; GUIDE §2). For a test input
+x̃ ~ N(μ, Σ), ν_i = x̃_i − μ and per output a:
+
+* mean ``μ_a = β_aᵀ q_a``, ``q_ai = s_a² |ΣΛ_a⁻¹ + I|^(-½) exp(-½ ν_iᵀ(Σ+Λ_a)⁻¹ν_i)``;
+* ``Σ⁻¹cov[x̃, f_a] = Σ_i β_ai q_ai (Σ+Λ_a)⁻¹ ν_i``;
+* ``E[f_a f_b] = β_aᵀ Q β_b + δ_ab (s_a² − tr(iK_a Q))`` (the bracket only for
+  a *probabilistic* GP, ``iK`` given; a deterministic function — the RBF
+  policy — passes ``iK=None``).
+
+Everything is evaluated in symmetric, Cholesky-friendly forms:
+``|ΣΛ⁻¹+I| = |Λ^-½ Σ Λ^-½ + I|`` and, with ``D_ab = Λ_a⁻¹+Λ_b⁻¹``,
+``R⁻¹Σ = D^-½ (I − B_ab⁻¹) D^-½`` with ``B_ab = D^½ Σ D^½ + I`` (never inverts Σ,
+so singular input covariances are fine).
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Tuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.linalg import cho_solve
+
+from .kernels import symmetrise
+from .regression import GPModel, make_gp_model, validate_gp_data
+from .validation import check_gaussian
+
+__all__ = ["moment_match", "gp_moments", "predict_moments"]
+
+# Absolute jitter on the (≥ I) matrices B and B_ab.
+_B_JITTER = 1e-12
+
+
+def _chol_psd_plus_identity(B):
+    eye = jnp.eye(B.shape[-1], dtype=B.dtype)
+    return jnp.linalg.cholesky(symmetrise(B) + _B_JITTER * eye)
+
+
+def moment_match(
+    X: jnp.ndarray,
+    mask: jnp.ndarray,
+    beta: jnp.ndarray,
+    lengthscales: jnp.ndarray,
+    signal_var: jnp.ndarray,
+    m: jnp.ndarray,
+    s: jnp.ndarray,
+    iK: Optional[jnp.ndarray] = None,
+) -> Tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """Moments of ``f(x̃) = [β_aᵀ k_a(X, x̃)]_a`` for x̃ ~ N(m, s).
+
+    Args:
+      X: (N, D) training / basis inputs. mask: (N,) bool (False rows give
+        exactly zero q and Q entries; their X may be garbage).
+      beta: (E, N) weights (zero on masked rows). lengthscales: (E, D) ℓ_a.
+      signal_var: (E,) s_a². m: (D,) input mean. s: (D, D) input covariance.
+      iK: (E, N, N) ``(K_a+σ_a²I)⁻¹`` for a probabilistic GP (adds the
+        posterior-variance term ``δ_ab (s_a² − tr(iK_a Q))``) or ``None`` for a
+        deterministic function.
+    Returns:
+      mean (E,), cov (E, E) (symmetrised, no noise), io (D, E) = s⁻¹cov[x̃, f].
+    """
+    dtype = jnp.result_type(X, beta, m, s)
+    X = X.astype(dtype)
+    m = m.astype(dtype)
+    s = symmetrise(s.astype(dtype))
+    beta = beta.astype(dtype)
+    lengthscales = lengthscales.astype(dtype)
+    signal_var = signal_var.astype(dtype)
+    D = X.shape[1]
+    E = beta.shape[0]
+    eye = jnp.eye(D, dtype=dtype)
+    fmask = mask.astype(dtype)
+    nu = jnp.where(mask[:, None], X, m[None, :]) - m[None, :]  # (N, D)
+
+    # ---- first moments and input-output covariance -----------------------
+    def first(ell, sf2, b):
+        il = 1.0 / ell
+        inn = nu * il  # Λ^-½ ν
+        L = _chol_psd_plus_identity(il[:, None] * s * il[None, :] + eye)
+        t = cho_solve((L, True), inn.T).T  # B⁻¹ Λ^-½ ν
+        half_logdet = jnp.sum(jnp.log(jnp.diagonal(L)))
+        q = sf2 * jnp.exp(-0.5 * jnp.sum(inn * t, axis=1) - half_logdet) * fmask
+        bq = b * q
+        return jnp.sum(bq), (t * il).T @ bq  # (Σ+Λ)⁻¹ν = Λ^-½ B⁻¹ Λ^-½ ν
+
+    mean, io = jax.vmap(first)(lengthscales, signal_var, beta)  # (E,), (E, D)
+
+    # ---- second moments over the upper triangle of output pairs -----------
+    log_k = jnp.log(signal_var)[:, None] - 0.5 * jnp.sum(
+        (nu[None, :, :] / lengthscales[:, None, :]) ** 2, axis=-1
+    )  # (E, N): log k_a(x̃_i, μ)
+    ia_idx, ib_idx = np.triu_indices(E)
+    ia_idx = jnp.asarray(ia_idx)
+    ib_idx = jnp.asarray(ib_idx)
+    with_var = iK is not None
+    iK_arr = iK.astype(dtype) if with_var else jnp.zeros((E, 1, 1), dtype)
+
+    @jax.checkpoint
+    def pair(a, b):
+        ia = lengthscales[a] ** -2
+        ib = lengthscales[b] ** -2
+        dh = jnp.sqrt(ia + ib)
+        L = _chol_psd_plus_identity(dh[:, None] * s * dh[None, :] + eye)
+        u = nu * (ia / dh)
+        v = nu * (ib / dh)
+        Pu = u - cho_solve((L, True), u.T).T  # (I − B⁻¹) u
+        Pv = v - cho_solve((L, True), v.T).T
+        qa = jnp.sum(u * Pu, axis=1)
+        qb = jnp.sum(v * Pv, axis=1)
+        half_logdet = jnp.sum(jnp.log(jnp.diagonal(L)))
+        expo = (
+            log_k[a][:, None]
+            + log_k[b][None, :]
+            + 0.5 * (qa[:, None] + qb[None, :] + 2.0 * (u @ Pv.T))
+            - half_logdet
+        )
+        Q = jnp.exp(expo) * (fmask[:, None] * fmask[None, :])
+        val = beta[a] @ Q @ beta[b]
+        if with_var:
+            tr = jnp.sum(iK_arr[a] * Q)  # tr(iK_a Q), iK symmetric
+        else:
+            tr = jnp.zeros((), dtype)
+        return val, tr
+
+    vals, trs = jax.vmap(pair)(ia_idx, ib_idx)
+    M2 = jnp.zeros((E, E), dtype).at[ia_idx, ib_idx].set(vals).at[ib_idx, ia_idx].set(vals)
+    if with_var:
+        var_term = jnp.where(ia_idx == ib_idx, signal_var[ia_idx] - trs, 0.0)
+        M2 = M2 + jnp.zeros((E, E), dtype).at[ia_idx, ib_idx].add(var_term)
+    cov = symmetrise(M2 - jnp.outer(mean, mean))
+    return mean, cov, io.T
+
+
+def gp_moments(model: GPModel, m: jnp.ndarray, s: jnp.ndarray):
+    """Exact moments of the GP prediction at x̃ ~ N(m, s).
+
+    Args:
+      model: a :class:`GPModel` (raw units). m: (D,). s: (D, D).
+    Returns:
+      mean (E,) (includes ``model.y_mean``), cov (E, E) (latent f: no noise
+      added), io (D, E) = s⁻¹cov[x̃, f].
+    For an all-masked model this is the prior: mean = y_mean,
+    cov = diag(signal_var), io = 0.
+    """
+    mean, cov, io = moment_match(
+        model.X, model.mask, model.beta, model.lengthscales, model.signal_var, m, s, iK=model.iK
+    )
+    return mean + model.y_mean.astype(mean.dtype), cov, io
+
+
+def predict_moments(X, Y, mask, lengthscales, signal_var, noise_var, m, s):
+    """Reference entry point: validate, factorise (prior mean 0) and moment-match.
+
+    Args:
+      X: (N, D) inputs. Y: (N, E) targets. mask: (N,) bool.
+      lengthscales: (E, D) > 0. signal_var: (E,) > 0. noise_var: (E,) > 0.
+      m: (D,) input mean. s: (D, D) PSD input covariance.
+    Returns:
+      mean (E,), cov (E, E), io (D, E) as :func:`gp_moments`.
+    Raises:
+      ValueError on mismatched shapes, non-positive hyperparameters, non-finite
+      inputs or a non-PSD ``s`` (value checks only for concrete inputs).
+    """
+    validate_gp_data(X, Y, mask, lengthscales, signal_var, noise_var)
+    check_gaussian("m", m, "s", s, np.shape(X)[1])
+    model = make_gp_model(X, Y, mask, lengthscales, signal_var, noise_var)
+    return gp_moments(model, jnp.asarray(m), jnp.asarray(s))

@@ -1,0 +1,434 @@
+"""GP regression on fixed-capacity masked buffers: factorisation, prediction, fit.
+
+Conventions: one independent GP per output a = 1..E with an ARD SE kernel;
+training inputs X (N, D) (for the dynamics model: state and action
+concatenated, ``[x, u]``), targets Y (N, E) (state deltas); ``mask`` (N,) marks
+the valid rows of a static-size buffer. Masked rows contribute nothing.
+
+All-masked buffers (defined behaviour): :func:`make_gp_model` gives the prior
+GP (beta = 0, iK = 0, so predictions/moments are mean = y_mean, variance =
+signal_var); :func:`fit_gp` on an all-masked buffer returns the prior GP with
+the default hyperparameters in unit scale (lengthscales 1, signal_var 1,
+noise_var = init_noise_std² + noise_floor, y_mean 0), no error.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple, Optional, Tuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.scipy.linalg import cho_solve
+
+from .kernels import default_jitter, masked_gram, se_kernel
+from .validation import check_finite, check_positive, check_shape, concrete
+
+__all__ = [
+    "GPModel",
+    "GPHyperparams",
+    "GPFitConfig",
+    "GPFitInfo",
+    "make_gp_model",
+    "predict",
+    "nlml",
+    "fit_gp",
+    "validate_gp_data",
+    "masked_mean_std",
+]
+
+
+class GPModel(NamedTuple):
+    """Everything moment matching needs, in raw (un-normalised) units.
+
+    X: (N, D) inputs; mask: (N,) bool; beta: (E, N) = (K+σ²I)⁻¹(y − y_mean),
+    0 on masked rows; iK: (E, N, N) = (K+σ²I)⁻¹, masked rows/cols 0;
+    lengthscales: (E, D); signal_var: (E,) s²; noise_var: (E,) σ²;
+    y_mean: (E,) constant prior mean per output.
+    """
+
+    X: jnp.ndarray
+    mask: jnp.ndarray
+    beta: jnp.ndarray
+    iK: jnp.ndarray
+    lengthscales: jnp.ndarray
+    signal_var: jnp.ndarray
+    noise_var: jnp.ndarray
+    y_mean: jnp.ndarray
+
+
+class GPHyperparams(NamedTuple):
+    """Log-space hyperparameters (normalised units during fitting).
+
+    log_lengthscales: (E, D); log_signal_std: (E,); log_noise_std: (E,). The
+    fitted noise variance is ``exp(2·log_noise_std) + noise_floor``.
+    (Inside the per-output vmap the leading E axis is absent.)
+    """
+
+    log_lengthscales: jnp.ndarray
+    log_signal_std: jnp.ndarray
+    log_noise_std: jnp.ndarray
+
+
+@dataclass(frozen=True)
+class GPFitConfig:
+    """Static configuration of :func:`fit_gp`.
+
+    n_restarts: total restarts per output (>= 1); restart 0 starts from the
+      default (ℓ = input std, s = target std, σ = init_noise_std·target std),
+      the others from the default perturbed by ``init_spread·N(0, 1)`` in log space.
+    n_steps: fixed optimiser iteration budget. learning_rate: Adam step size
+      (ignored by L-BFGS, which uses a zoom line search).
+    optimiser: 'adam' | 'lbfgs'.
+    noise_floor: additive noise-variance floor (normalised target units).
+    ls_ratio, snr_max, penalty_power: the MATLAB PILCO "curb" penalty
+      ``Σ_d ((log ℓ_d − log std_d)/log ls_ratio)^p + ((log s − log σ)/log snr_max)^p``.
+    normalise_inputs / normalise_targets: z-score with masked statistics.
+    """
+
+    n_restarts: int = 3
+    n_steps: int = 200
+    learning_rate: float = 0.05
+    optimiser: str = "adam"
+    noise_floor: float = 1e-6
+    init_noise_std: float = 0.1
+    init_spread: float = 0.5
+    ls_ratio: float = 100.0
+    snr_max: float = 1000.0
+    penalty_power: int = 30
+    normalise_inputs: bool = True
+    normalise_targets: bool = True
+
+    def __post_init__(self):
+        if self.n_restarts < 1 or self.n_steps < 0:
+            raise ValueError("GPFitConfig: n_restarts >= 1 and n_steps >= 0 required")
+        if self.optimiser not in ("adam", "lbfgs"):
+            raise ValueError(f"GPFitConfig.optimiser must be 'adam' or 'lbfgs', got {self.optimiser!r}")
+        if not (self.learning_rate > 0 and self.noise_floor >= 0 and self.init_noise_std > 0):
+            raise ValueError("GPFitConfig: learning_rate, init_noise_std > 0, noise_floor >= 0 required")
+        if not (self.ls_ratio > 1 and self.snr_max > 1 and self.penalty_power % 2 == 0):
+            raise ValueError("GPFitConfig: ls_ratio, snr_max > 1 and an even penalty_power required")
+
+
+class GPFitInfo(NamedTuple):
+    """Diagnostics of :func:`fit_gp`.
+
+    nlml: (E,) negative log marginal likelihood (normalised units, no penalty)
+      of the chosen restart; loss: (E,) penalised objective of the chosen
+      restart; restart_losses: (R, E) final penalised objective of every
+      restart (+inf where non-finite); best_restart: (E,) int index;
+      hyperparams: GPHyperparams of the chosen restart (normalised units);
+      lengthscales (E, D), signal_var (E,), noise_var (E,): raw units;
+      x_mean, x_std (D,), y_mean, y_std (E,): normalisation statistics.
+    """
+
+    nlml: jnp.ndarray
+    loss: jnp.ndarray
+    restart_losses: jnp.ndarray
+    best_restart: jnp.ndarray
+    hyperparams: GPHyperparams
+    lengthscales: jnp.ndarray
+    signal_var: jnp.ndarray
+    noise_var: jnp.ndarray
+    x_mean: jnp.ndarray
+    x_std: jnp.ndarray
+    y_mean: jnp.ndarray
+    y_std: jnp.ndarray
+
+
+# --------------------------------------------------------------------------
+# validation (Python boundary only)
+# --------------------------------------------------------------------------
+def validate_gp_data(X, Y, mask, lengthscales=None, signal_var=None, noise_var=None) -> None:
+    """Shape / value checks for GP data and (optionally) raw hyperparameters."""
+    if np.ndim(X) != 2:
+        raise ValueError(f"X must be (N, D), got shape {np.shape(X)}")
+    N, D = np.shape(X)
+    if np.ndim(Y) != 2 or np.shape(Y)[0] != N:
+        raise ValueError(f"Y must be (N={N}, E), got shape {np.shape(Y)}")
+    E = np.shape(Y)[1]
+    check_shape("mask", mask, (N,))
+    if jnp.asarray(mask).dtype != jnp.bool_:
+        raise ValueError(f"mask must be boolean, got dtype {jnp.asarray(mask).dtype}")
+    mk = concrete(mask)
+    for name, arr in (("X", X), ("Y", Y)):
+        a = concrete(arr)
+        if a is not None and mk is not None and not np.all(np.isfinite(a[mk])):
+            raise ValueError(f"{name} contains NaN or inf in valid (unmasked) rows")
+    if lengthscales is not None:
+        check_shape("lengthscales", lengthscales, (E, D))
+        check_positive("lengthscales", lengthscales)
+    if signal_var is not None:
+        check_shape("signal_var", signal_var, (E,))
+        check_positive("signal_var", signal_var)
+    if noise_var is not None:
+        check_shape("noise_var", noise_var, (E,))
+        check_positive("noise_var", noise_var)
+
+
+# --------------------------------------------------------------------------
+# factorisation and prediction
+# --------------------------------------------------------------------------
+def _factorise_one(X, y, mask, ell, sf2, sn2, y_mean):
+    K = masked_gram(X, mask, ell, sf2, sn2)
+    L = jnp.linalg.cholesky(K)
+    mm = mask[:, None] & mask[None, :]
+    iK = cho_solve((L, True), jnp.eye(K.shape[0], dtype=K.dtype))
+    iK = jnp.where(mm, 0.5 * (iK + iK.T), 0.0)
+    r = jnp.where(mask, y - y_mean, 0.0)
+    beta = jnp.where(mask, cho_solve((L, True), r), 0.0)
+    return beta, iK
+
+
+def make_gp_model(X, Y, mask, lengthscales, signal_var, noise_var, y_mean=None) -> GPModel:
+    """Build the masked factorisation of E independent GPs (pure, jittable).
+
+    Args:
+      X: (N, D). Y: (N, E). mask: (N,) bool. lengthscales: (E, D).
+      signal_var: (E,). noise_var: (E,). y_mean: (E,) prior mean, default 0.
+    Returns:
+      :class:`GPModel`. Masked rows of X are replaced by 0 (they may hold garbage).
+    """
+    X = jnp.asarray(X)
+    dtype = jnp.result_type(X, Y, lengthscales, signal_var, noise_var)
+    X = X.astype(dtype)
+    Y = jnp.asarray(Y, dtype)
+    mask = jnp.asarray(mask, bool)
+    E = Y.shape[1]
+    y_mean = jnp.zeros((E,), dtype) if y_mean is None else jnp.asarray(y_mean, dtype)
+    Xs = jnp.where(mask[:, None], X, 0.0)
+    Ys = jnp.where(mask[:, None], Y, 0.0)
+    ell = jnp.asarray(lengthscales, dtype)
+    sf2 = jnp.asarray(signal_var, dtype)
+    sn2 = jnp.asarray(noise_var, dtype)
+    beta, iK = jax.vmap(_factorise_one, in_axes=(None, 1, None, 0, 0, 0, 0))(
+        Xs, Ys, mask, ell, sf2, sn2, y_mean
+    )
+    return GPModel(Xs, mask, beta, iK, ell, sf2, sn2, y_mean)
+
+
+def predict(model: GPModel, x: jnp.ndarray) -> Tuple[jnp.ndarray, jnp.ndarray]:
+    """Posterior of the latent f at a deterministic input.
+
+    Args: model: GPModel. x: (D,).
+    Returns: mean (E,) (incl. y_mean), var (E,) latent variance (no noise), >= 0.
+    """
+
+    def one(ell, sf2, b, iK):
+        k = se_kernel(model.X, x[None, :].astype(model.X.dtype), ell, sf2)[:, 0]
+        k = jnp.where(model.mask, k, 0.0)
+        return b @ k, jnp.maximum(sf2 - k @ iK @ k, 0.0)
+
+    mean, var = jax.vmap(one)(model.lengthscales, model.signal_var, model.beta, model.iK)
+    return mean + model.y_mean, var
+
+
+# --------------------------------------------------------------------------
+# marginal likelihood and fitting
+# --------------------------------------------------------------------------
+def nlml(X, y, mask, lengthscales, signal_var, noise_var) -> jnp.ndarray:
+    """Negative log marginal likelihood of one output on the valid rows.
+
+    Args: X (N, D), y (N,), mask (N,), lengthscales (D,), signal_var (),
+      noise_var (). Masked rows contribute exactly nothing (log 1 = 0).
+    Returns: scalar ``½ yᵀ(K+σ²I)⁻¹y + ½ log|K+σ²I| + ½ n log 2π``.
+    """
+    K = masked_gram(X, mask, lengthscales, signal_var, noise_var)
+    L = jnp.linalg.cholesky(K)
+    r = jnp.where(mask, y, 0.0)
+    alpha = cho_solve((L, True), r)
+    n = jnp.sum(mask.astype(K.dtype))
+    return 0.5 * r @ alpha + jnp.sum(jnp.log(jnp.diagonal(L))) + 0.5 * n * jnp.log(2 * jnp.pi)
+
+
+def masked_mean_std(A, mask):
+    """Column mean and sample std (ddof=1) over valid rows.
+
+    Returns mean (·,), std (·,); with < 2 valid rows or a (near-)constant
+    column the std is 1 (no scaling), with 0 valid rows the mean is 0.
+    """
+    w = mask.astype(A.dtype)[:, None]
+    n = jnp.sum(w)
+    mean = jnp.sum(w * A, axis=0) / jnp.maximum(n, 1.0)
+    var = jnp.sum(w * (A - mean) ** 2, axis=0) / jnp.maximum(n - 1.0, 1.0)
+    tiny = 1e-12 if A.dtype == jnp.float64 else 1e-6
+    std = jnp.sqrt(var)
+    ok = (n > 1.5) & (std > tiny * jnp.maximum(1.0, jnp.abs(mean)))
+    return mean, jnp.where(ok, std, 1.0)
+
+
+def _run_optimiser(loss_fn, params0, n_steps, optimiser, learning_rate):
+    """Minimise ``loss_fn`` from ``params0`` for a fixed budget (lax.scan).
+
+    Non-finite gradients/values skip the update (params and state unchanged).
+    Returns (best params seen, best value seen, value trace (n_steps,)).
+    Best is by value: the final params are evaluated as well.
+    """
+    if optimiser == "adam":
+        opt = optax.adam(learning_rate)
+        vg = jax.value_and_grad(loss_fn)
+
+        def vg_state(p, state):
+            return vg(p)
+
+        def update(g, state, p, value):
+            return opt.update(g, state, p)
+    else:
+        opt = optax.lbfgs()
+        vgs = optax.value_and_grad_from_state(loss_fn)
+
+        def vg_state(p, state):
+            return vgs(p, state=state)
+
+        def update(g, state, p, value):
+            return opt.update(g, state, p, value=value, grad=g, value_fn=loss_fn)
+
+    def finite_tree(t):
+        leaves = jax.tree_util.tree_leaves(t)
+        return jnp.all(jnp.stack([jnp.all(jnp.isfinite(l)) for l in leaves]))
+
+    def select(c, a, b):
+        return jax.tree_util.tree_map(lambda x, y: jnp.where(c, x, y), a, b)
+
+    state0 = opt.init(params0)
+    inf = jnp.asarray(jnp.inf, jnp.result_type(*jax.tree_util.tree_leaves(params0)))
+
+    def step(carry, _):
+        p, state, best_p, best_v = carry
+        v, g = vg_state(p, state)
+        ok = jnp.isfinite(v) & finite_tree(g)
+        better = jnp.isfinite(v) & (v < best_v)
+        best_p = select(better, p, best_p)
+        best_v = jnp.where(better, v, best_v)
+        g_safe = jax.tree_util.tree_map(lambda x: jnp.where(ok, x, 0.0), g)
+        upd, new_state = update(g_safe, state, p, jnp.where(ok, v, 0.0))
+        new_p = optax.apply_updates(p, upd)
+        ok = ok & finite_tree(new_p)
+        p = select(ok, new_p, p)
+        state = select(ok, new_state, state)
+        return (p, state, best_p, best_v), v
+
+    (p, _, best_p, best_v), trace = jax.lax.scan(
+        step, (params0, state0, params0, inf), None, length=n_steps
+    )
+    v_last = loss_fn(p)
+    better = jnp.isfinite(v_last) & (v_last < best_v)
+    best_p = select(better, p, best_p)
+    best_v = jnp.where(better, v_last, best_v)
+    return best_p, best_v, trace
+
+
+def _fit_gp_core(key, X, Y, mask, config: GPFitConfig):
+    dtype = jnp.result_type(X, Y)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.float32
+    X = jnp.asarray(X, dtype)
+    Y = jnp.asarray(Y, dtype)
+    mask = jnp.asarray(mask, bool)
+    N, D = X.shape
+    E = Y.shape[1]
+    Xs = jnp.where(mask[:, None], X, 0.0)
+    Ys = jnp.where(mask[:, None], Y, 0.0)
+    x_mean, x_std = masked_mean_std(Xs, mask)
+    y_mean, y_std = masked_mean_std(Ys, mask)
+    if not config.normalise_inputs:
+        x_mean_used, x_scale = jnp.zeros_like(x_mean), jnp.ones_like(x_std)
+    else:
+        x_mean_used, x_scale = x_mean, x_std
+    if not config.normalise_targets:
+        y_mean_used, y_scale = jnp.zeros_like(y_mean), jnp.ones_like(y_std)
+    else:
+        y_mean_used, y_scale = y_mean, y_std
+    Xn = jnp.where(mask[:, None], (Xs - x_mean_used) / x_scale, 0.0)
+    Yn = jnp.where(mask[:, None], (Ys - y_mean_used) / y_scale, 0.0)
+    # std of the (normalised) data the fit sees: reference scale for init + curb
+    log_ref_x = jnp.log(x_std / x_scale)  # (D,): 0 when normalised
+    log_ref_y = jnp.log(y_std / y_scale)  # (E,)
+    floor = jnp.asarray(config.noise_floor, dtype)
+    p = config.penalty_power
+
+    def loss_parts(h: GPHyperparams, y):
+        ell = jnp.exp(h.log_lengthscales)
+        sf2 = jnp.exp(2 * h.log_signal_std)
+        sn2 = jnp.exp(2 * h.log_noise_std) + floor
+        val = nlml(Xn, y, mask, ell, sf2, sn2)
+        pen = jnp.sum(((h.log_lengthscales - log_ref_x) / np.log(config.ls_ratio)) ** p)
+        pen = pen + ((h.log_signal_std - 0.5 * jnp.log(sn2)) / np.log(config.snr_max)) ** p
+        return val, pen
+
+    def fit_one(h0, y):
+        loss = lambda h: sum(loss_parts(h, y))  # noqa: E731
+        best, best_v, _ = _run_optimiser(loss, h0, config.n_steps, config.optimiser, config.learning_rate)
+        return best, best_v
+
+    # initial hyperparameters: (R, E, ...)
+    R = config.n_restarts
+    default = GPHyperparams(
+        jnp.broadcast_to(log_ref_x, (E, D)),
+        log_ref_y,
+        log_ref_y + jnp.log(jnp.asarray(config.init_noise_std, dtype)),
+    )
+    k1, k2, k3 = jax.random.split(key, 3)
+    spread = jnp.asarray(config.init_spread, dtype)
+    pert = GPHyperparams(
+        spread * jax.random.normal(k1, (R, E, D), dtype),
+        spread * jax.random.normal(k2, (R, E), dtype),
+        spread * jax.random.normal(k3, (R, E), dtype),
+    )
+    pert = jax.tree_util.tree_map(lambda a: a.at[0].set(0.0), pert)
+    h0 = jax.tree_util.tree_map(lambda d, e: d[None] + e, default, pert)
+
+    best_h, best_v = jax.vmap(jax.vmap(fit_one, in_axes=(0, 1)), in_axes=(0, None))(h0, Yn)
+    best_v = jnp.where(jnp.isfinite(best_v), best_v, jnp.inf)  # (R, E)
+    r_best = jnp.argmin(best_v, axis=0)  # (E,)
+    h = jax.tree_util.tree_map(lambda a: jnp.take_along_axis(
+        a, r_best.reshape((1, E) + (1,) * (a.ndim - 2)), axis=0)[0], best_h)
+    # all restarts non-finite (pathological): fall back to the default init
+    all_bad = ~jnp.isfinite(jnp.min(best_v, axis=0))
+    h = jax.tree_util.tree_map(
+        lambda a, d: jnp.where(all_bad.reshape((E,) + (1,) * (a.ndim - 1)), d, a), h, default
+    )
+
+    ell_n = jnp.exp(h.log_lengthscales)
+    sf2_n = jnp.exp(2 * h.log_signal_std)
+    sn2_n = jnp.exp(2 * h.log_noise_std) + floor
+    final_nlml = jax.vmap(lambda e, s_, n_, y: nlml(Xn, y, mask, e, s_, n_), in_axes=(0, 0, 0, 1))(
+        ell_n, sf2_n, sn2_n, Yn
+    )
+    final_loss = jnp.min(best_v, axis=0)
+    ell = ell_n * x_scale[None, :]
+    sf2 = sf2_n * y_scale**2
+    sn2 = sn2_n * y_scale**2
+    model = make_gp_model(Xs, Ys, mask, ell, sf2, sn2, y_mean_used)
+    info = GPFitInfo(
+        final_nlml, final_loss, best_v, r_best, h, ell, sf2, sn2, x_mean, x_std, y_mean, y_std
+    )
+    return model, info
+
+
+_fit_gp_jit = jax.jit(_fit_gp_core, static_argnames=("config",))
+
+
+def fit_gp(key, X, Y, mask, config: GPFitConfig = GPFitConfig()) -> Tuple[GPModel, GPFitInfo]:
+    """Fit E independent SE-ARD GPs by penalised marginal likelihood (jittable, vmappable).
+
+    Inputs/targets are z-scored with masked statistics, the penalised NLML is
+    minimised with optax for a fixed budget, vmapped over outputs and restarts;
+    per output the restart with the lowest final (best-seen) loss *by value*
+    is kept (non-finite restarts are never chosen).
+
+    Args:
+      key: PRNG key (random restarts). X: (N, D) inputs. Y: (N, E) targets.
+      mask: (N,) bool valid rows. config: static :class:`GPFitConfig`.
+    Returns:
+      (GPModel in raw units: lengthscales × x_std, signal/noise var × y_std²,
+      y_mean = masked target mean; GPFitInfo).
+    A single valid row is fine (std falls back to 1); an all-masked buffer
+    gives the prior GP described in the module docstring.
+    Raises ValueError (Python boundary) on bad shapes, non-bool mask, or
+    non-finite valid rows.
+    """
+    validate_gp_data(X, Y, mask)
+    return _fit_gp_jit(key, X, Y, mask, config)

@@ -1,0 +1,97 @@
+"""Python-boundary input checks shared by the public entry points.
+
+Every check here runs in plain Python on *concrete* arrays only: when an
+argument is a JAX tracer (inside ``jit``/``vmap``/``grad``) the value checks
+are skipped, while shape checks (shapes are static) always run. The jitted
+cores never call these helpers.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import jax
+import numpy as np
+
+__all__ = [
+    "concrete",
+    "check_shape",
+    "check_positive",
+    "check_finite",
+    "check_psd",
+    "check_gaussian",
+]
+
+_TRACER_ERRORS = (
+    jax.errors.TracerArrayConversionError,
+    jax.errors.ConcretizationTypeError,
+)
+
+
+def concrete(x) -> Optional[np.ndarray]:
+    """Return ``x`` as a NumPy array, or ``None`` when ``x`` is a tracer."""
+    try:
+        return np.asarray(x)
+    except _TRACER_ERRORS:
+        return None
+
+
+def check_shape(name: str, x, shape: Sequence[Optional[int]]) -> None:
+    """Raise ``ValueError`` unless ``x.shape`` matches ``shape`` (None = any)."""
+    xs = tuple(np.shape(x))
+    if len(xs) != len(shape) or any(
+        s is not None and s != d for s, d in zip(shape, xs)
+    ):
+        want = tuple("*" if s is None else s for s in shape)
+        raise ValueError(f"{name} must have shape {want}, got {xs}")
+
+
+def check_finite(name: str, x) -> None:
+    """Raise ``ValueError`` if a concrete ``x`` has NaN/inf entries."""
+    a = concrete(x)
+    if a is not None and a.dtype != bool and not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contains NaN or inf")
+
+
+def check_positive(name: str, x) -> None:
+    """Raise ``ValueError`` unless a concrete ``x`` is finite and > 0."""
+    a = concrete(x)
+    if a is None:
+        return
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contains NaN or inf")
+    if not np.all(a > 0):
+        raise ValueError(f"{name} must be strictly positive, got min {a.min()!r}")
+
+
+def check_psd(name: str, s, rtol: float = 1e-8) -> None:
+    """Raise ``ValueError`` unless a concrete square ``s`` is symmetric PSD.
+
+    Tolerances: asymmetry up to ``1e-6 * max|s|`` and eigenvalues down to
+    ``-rtol * max|eig|`` (float rounding) are accepted.
+    """
+    if np.ndim(s) != 2 or np.shape(s)[0] != np.shape(s)[1]:
+        raise ValueError(f"{name} must be a square matrix, got shape {np.shape(s)}")
+    a = concrete(s)
+    if a is None:
+        return
+    a = a.astype(np.float64)
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contains NaN or inf")
+    scale = max(np.abs(a).max(), 1e-300)
+    if np.abs(a - a.T).max() > 1e-6 * scale:
+        raise ValueError(f"{name} is not symmetric")
+    eig = np.linalg.eigvalsh(0.5 * (a + a.T))
+    tol = rtol * max(np.abs(eig).max(), 1e-300) + 1e-12 * scale
+    if eig.min() < -tol:
+        raise ValueError(
+            f"{name} is not positive semi-definite (min eigenvalue {eig.min():.3e})"
+        )
+
+
+def check_gaussian(mean_name: str, m, cov_name: str, s, dim: int) -> None:
+    """Check a Gaussian ``N(m, s)`` on ``dim`` dimensions: shapes, finiteness, PSD."""
+    check_shape(mean_name, m, (dim,))
+    check_shape(cov_name, s, (dim, dim))
+    check_finite(mean_name, m)
+    check_psd(cov_name, s)

@@ -1,0 +1,120 @@
+"""Moment-matching propagation of a Gaussian state through policy + GP dynamics.
+
+One step (GUIDE §2): policy moments (m_u, S_u, C_u = S⁻¹cov[x, u]) → joint
+Gaussian over x̃ = [x, u] with Σ̃ = [[S, S C_u], [(S C_u)ᵀ, S_u]] → GP moments
+of the delta Δ → ``m' = m + μ_Δ``, ``S' = S + Σ_Δ + A + Aᵀ`` with
+``A = cov[x, Δ] = [S, S C_u] · (Σ̃⁻¹cov[x̃, Δ])``, symmetrised.
+
+The dynamics GP takes inputs ``[x (D), u (F)]`` (state first) and outputs the
+D state deltas. Return convention: ``J = Σ_{t=1..T} E[r(x_t)]`` (PILCO's;
+the initial state t = 0 is *not* counted; ``Trajectory.reward_means[0]`` is
+still reported).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..gp.kernels import symmetrise
+from ..gp.moments import gp_moments
+from ..gp.regression import GPModel
+from ..gp.validation import check_gaussian, check_psd, check_shape
+from ..policy import PolicySpec, policy_moments_core, validate_policy_params
+from ..reward import expected_reward_core
+
+__all__ = ["Trajectory", "propagate", "rollout", "expected_return", "validate_rollout_inputs"]
+
+
+class Trajectory(NamedTuple):
+    """means (T+1, D), covs (T+1, D, D), reward_means (T+1,), reward_vars (T+1,); index 0 = initial state."""
+
+    means: jnp.ndarray
+    covs: jnp.ndarray
+    reward_means: jnp.ndarray
+    reward_vars: jnp.ndarray
+
+
+def propagate_core(gp_model: GPModel, spec: PolicySpec, policy_params, m, s):
+    D = m.shape[0]
+    s = symmetrise(s)
+    mu, su, cu = policy_moments_core(spec, policy_params, m, s)
+    scu = s @ cu  # (D, F) = cov[x, u]
+    mt = jnp.concatenate([m, mu.astype(m.dtype)])
+    st = jnp.block([[s, scu], [scu.T, su]])
+    md, sd, iod = gp_moments(gp_model, mt, st)
+    A = jnp.concatenate([s, scu], axis=1) @ iod  # (D, D) = cov[x, Δ]
+    m_next = m + md
+    s_next = symmetrise(s + sd + A + A.T)
+    return m_next, s_next
+
+
+def validate_rollout_inputs(gp_model: GPModel, spec: PolicySpec, policy_params, m, s, target=None, weights=None):
+    """Shape checks (always) and value checks (concrete inputs) for propagate/rollout."""
+    D, F = spec.state_dim, spec.action_dim
+    validate_policy_params(spec, policy_params)
+    check_shape("gp_model.X", gp_model.X, (None, D + F))
+    check_shape("gp_model.beta", gp_model.beta, (D, np.shape(gp_model.X)[0]))
+    check_shape("gp_model.lengthscales", gp_model.lengthscales, (D, D + F))
+    check_gaussian("m", m, "s", s, D)
+    if target is not None:
+        check_shape("target", target, (D,))
+    if weights is not None:
+        if np.ndim(weights) == 1:
+            check_shape("weights", weights, (D,))
+        else:
+            check_shape("weights", weights, (D, D))
+            check_psd("weights", weights)
+
+
+def propagate(gp_model: GPModel, spec: PolicySpec, policy_params, m, s):
+    """One moment-matched step. m (D,), s (D, D) -> (m_next (D,), s_next (D, D))."""
+    validate_rollout_inputs(gp_model, spec, policy_params, m, s)
+    return propagate_core(gp_model, spec, policy_params, jnp.asarray(m), jnp.asarray(s))
+
+
+def rollout_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights) -> Trajectory:
+    r0, v0 = expected_reward_core(m0, s0, target, weights)
+
+    def step(carry, _):
+        m, s = carry
+        m, s = propagate_core(gp_model, spec, policy_params, m, s)
+        r, v = expected_reward_core(m, s, target, weights)
+        return (m, s), (m, s, r, v)
+
+    _, (ms, ss, rs, vs) = jax.lax.scan(step, (m0, symmetrise(s0)), None, length=horizon)
+    return Trajectory(
+        jnp.concatenate([m0[None], ms]),
+        jnp.concatenate([symmetrise(s0)[None], ss]),
+        jnp.concatenate([r0[None], rs]),
+        jnp.concatenate([v0[None], vs]),
+    )
+
+
+def rollout(gp_model: GPModel, spec: PolicySpec, policy_params, m0, s0, horizon: int, target, weights) -> Trajectory:
+    """Predicted state distributions and expected rewards over ``horizon`` steps (lax.scan).
+
+    Args: m0 (D,), s0 (D, D) initial state; horizon T (static int);
+      target (D,), weights (D, D) or (D,) of the reward.
+    Returns: :class:`Trajectory` with T+1 entries (index 0 = initial state).
+    """
+    if not isinstance(horizon, (int, np.integer)) or horizon < 1:
+        raise ValueError(f"horizon must be a positive int, got {horizon!r}")
+    validate_rollout_inputs(gp_model, spec, policy_params, m0, s0, target, weights)
+    m0 = jnp.asarray(m0)
+    return rollout_core(gp_model, spec, policy_params, m0, jnp.asarray(s0, m0.dtype), int(horizon),
+                        jnp.asarray(target, m0.dtype), jnp.asarray(weights, m0.dtype))
+
+
+def expected_return_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights):
+    traj = rollout_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights)
+    return jnp.sum(traj.reward_means[1:])
+
+
+def expected_return(gp_model: GPModel, spec: PolicySpec, policy_params, m0, s0, horizon: int, target, weights):
+    """J = Σ_{t=1..T} E[r(x_t)] (scalar; t = 0 not counted). Differentiable wrt policy_params."""
+    traj = rollout(gp_model, spec, policy_params, m0, s0, horizon, target, weights)
+    return jnp.sum(traj.reward_means[1:])

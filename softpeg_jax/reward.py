@@ -1,0 +1,80 @@
+"""Expected saturating reward (paper Eq. 3): ``r(x) = exp(-½ (x_d − x)ᵀ W (x_d − x))``.
+
+Under x ~ N(μ, Σ), with the symmetric form B = I + W^½ Σ W^½ (Cholesky L):
+``E[r] = |B|^(-½) exp(-½ ‖L⁻¹ W^½ (μ − x_d)‖²)``; ``E[r²]`` is the same with
+W → 2W; ``var[r] = E[r²] − E[r]²`` (clipped at 0). W is PSD and may be
+singular (weights only on the important dimensions); W^½ is its symmetric
+square root (eigh, negative rounding eigenvalues clipped).
+"""
+
+from __future__ import annotations
+
+from typing import Tuple
+
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.linalg import solve_triangular
+
+from .gp.kernels import symmetrise
+from .gp.validation import check_gaussian, check_psd, check_shape, concrete
+
+__all__ = ["reward", "expected_reward", "weight_sqrt"]
+
+_JITTER = 1e-12
+
+
+def weight_sqrt(weights) -> jnp.ndarray:
+    """Symmetric square root W^½ (D, D) of a PSD weight matrix (D, D) or diagonal (D,)."""
+    weights = jnp.asarray(weights)
+    if weights.ndim == 1:
+        return jnp.diag(jnp.sqrt(jnp.maximum(weights, 0.0)))
+    lam, V = jnp.linalg.eigh(symmetrise(weights))
+    return (V * jnp.sqrt(jnp.maximum(lam, 0.0))) @ V.T
+
+
+def reward(x, target, weights) -> jnp.ndarray:
+    """Deterministic reward r(x) in (0, 1]. x: (..., D); weights (D, D) or (D,)."""
+    d = jnp.asarray(x) - jnp.asarray(target)
+    weights = jnp.asarray(weights)
+    quad = jnp.sum(d * d * weights, -1) if weights.ndim == 1 else jnp.einsum("...i,ij,...j->...", d, weights, d)
+    return jnp.exp(-0.5 * quad)
+
+
+def _moment(Wh, d, s):
+    D = d.shape[0]
+    B = jnp.eye(D, dtype=d.dtype) + Wh @ s @ Wh
+    L = jnp.linalg.cholesky(symmetrise(B) + _JITTER * jnp.eye(D, dtype=d.dtype))
+    y = solve_triangular(L, Wh @ d, lower=True)
+    return jnp.exp(-0.5 * y @ y - jnp.sum(jnp.log(jnp.diagonal(L))))
+
+
+def expected_reward_core(m, s, target, weights):
+    dtype = jnp.result_type(m, s, jnp.float32)
+    m = m.astype(dtype)
+    s = symmetrise(s.astype(dtype))
+    Wh = weight_sqrt(jnp.asarray(weights, dtype))
+    d = m - jnp.asarray(target, dtype)
+    e1 = _moment(Wh, d, s)
+    e2 = _moment(jnp.sqrt(2.0) * Wh, d, s)
+    return e1, jnp.maximum(e2 - e1 * e1, 0.0)
+
+
+def expected_reward(m, s, target, weights) -> Tuple[jnp.ndarray, jnp.ndarray]:
+    """Mean and variance of r(x) for x ~ N(m, s).
+
+    Args: m (D,), s (D, D) PSD, target x_d (D,), weights W (D, D) PSD or (D,) ≥ 0.
+    Returns: (mean (), var ()), both dimensionless.
+    """
+    m = jnp.asarray(m)
+    D = m.shape[0] if m.ndim == 1 else -1
+    check_gaussian("m", m, "s", s, D)
+    check_shape("target", target, (D,))
+    if np.ndim(weights) == 1:
+        check_shape("weights", weights, (D,))
+        w = concrete(weights)
+        if w is not None and not np.all(w >= 0):
+            raise ValueError("weights (diagonal) must be >= 0")
+    else:
+        check_shape("weights", weights, (D, D))
+        check_psd("weights", weights)
+    return expected_reward_core(m, jnp.asarray(s), jnp.asarray(target), jnp.asarray(weights))
