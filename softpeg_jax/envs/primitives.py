@@ -1,0 +1,241 @@
+"""Manipulation primitives (skill-graph nodes) as data, and their conditions.
+
+Full coordinates: obs = [y, z, alpha, ydot, zdot, alphadot] (peg tip centre,
+hole frame, SI units, see :mod:`softpeg_jax.envs.peg_env`), action =
+[ydot_d, zdot_d] (m/s). A :class:`PrimitiveSpec` holds tuples only: the
+conditions below are pure jnp functions of (spec, obs), so they trace.
+
+Conditions (Hamaya et al. Sec. III-B):
+  * pre-condition  ||(x - x_init)[pre_idx]|| < delta_init
+  * success        ||(x - x_d)[success_idx]|| < success_tol
+  * error          x outside the operating box [op_low, op_high]
+  * transition     ||(x - x_d)[transition_idx]|| < delta and not error
+                   (-> next primitive, else back to the pre-condition)
+
+Targets assume the default hole depth (15 mm, PegParams.hole_depth); the
+``init_mean``/``init_std`` of the learned primitives were MEASURED from
+``env.reset_to`` at default params (tests/test_primitives.py re-measures them),
+and ``place_mean``/``place_std`` (tip_y, tip_z, wrist_dy, wrist_dz, alpha) are
+the start configurations measured at the end of the previous primitive in
+sequential scripted runs (sweeps/render_fig3.py --measure prints them).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+
+FULL_STATE_IDX = (0, 1, 2, 3, 4, 5)
+FULL_ACTION_IDX = (0, 1)
+LEARNED = ("fit", "align", "insertion")
+ORDER = ("approach", "contact", "fit", "align", "insertion")
+STATE_NAMES = ("y", "z", "alpha", "ydot", "zdot", "alphadot")
+_BIG = 1.0e3
+
+
+@dataclasses.dataclass(frozen=True)
+class PrimitiveSpec:
+    """One manipulation primitive (data only). Tuples of floats/ints; SI units.
+
+    Attributes:
+      name: primitive name.
+      horizon: control steps T of one execution.
+      mode: wrist mode during the primitive (0 rigid, 1 soft).
+      learned: whether PILCO learns this primitive (fit/align/insertion).
+      low_state_idx / low_action_idx: indices of the lower dimensional system.
+      full_state_idx / full_action_idx: all indices (the comparison variant).
+      target: x_d (6,), also x_suc.
+      reward_weights: diagonal of W (6,) of r = exp(-1/2 (x - x_d)^T W (x - x_d));
+        weight only on the important state, same for both variants.
+      important_idx: state plotted in Fig. 4 (fit y, align alpha, insertion z).
+      success_idx / success_tol: success condition dims and delta_suc.
+      transition_idx / transition_tol: transition dims and delta.
+      precondition_idx / precondition_mean / precondition_tol: x_init, delta_init.
+      op_low / op_high: (6,) operating range; outside it the error condition fires.
+      init_mean / init_std: (6,) distribution of the start observation produced by
+        ``env.reset_to`` (PILCO's initial state Gaussian, diagonal).
+      place_mean / place_std: (5,) (tip_y, tip_z, wrist_dy, wrist_dz, alpha)
+        placement distribution used by ``env.reset_to``.
+      action_low / action_high: (2,) bounds of the learned commands (u_max).
+      default_action: (2,) command of the unlearned action dims in the low-dim variant.
+    """
+
+    name: str
+    horizon: int
+    mode: int
+    learned: bool
+    low_state_idx: tuple[int, ...]
+    low_action_idx: tuple[int, ...]
+    target: tuple[float, ...]
+    reward_weights: tuple[float, ...]
+    important_idx: int
+    success_idx: tuple[int, ...]
+    success_tol: float
+    transition_idx: tuple[int, ...]
+    transition_tol: float
+    precondition_idx: tuple[int, ...]
+    precondition_mean: tuple[float, ...]
+    precondition_tol: float
+    op_low: tuple[float, ...]
+    op_high: tuple[float, ...]
+    init_mean: tuple[float, ...]
+    init_std: tuple[float, ...]
+    place_mean: tuple[float, ...]
+    place_std: tuple[float, ...]
+    action_low: tuple[float, ...]
+    action_high: tuple[float, ...]
+    default_action: tuple[float, ...]
+    full_state_idx: tuple[int, ...] = FULL_STATE_IDX
+    full_action_idx: tuple[int, ...] = FULL_ACTION_IDX
+
+    def state_idx(self, variant: str) -> tuple[int, ...]:
+        """State indices of variant 'low' or 'full'."""
+        return {"low": self.low_state_idx, "full": self.full_state_idx}[_check_variant(variant)]
+
+    def action_idx(self, variant: str) -> tuple[int, ...]:
+        """Action indices of variant 'low' or 'full'."""
+        return {"low": self.low_action_idx, "full": self.full_action_idx}[_check_variant(variant)]
+
+
+def _check_variant(variant: str) -> str:
+    if variant not in ("low", "full"):
+        raise ValueError(f"unknown variant {variant!r}; expected 'low' or 'full'")
+    return variant
+
+
+_VEL = (0.5, 0.5, 20.0)  # |ydot| m/s, |zdot| m/s, |alphadot| rad/s operating bounds
+
+APPROACH = PrimitiveSpec(
+    name="approach", horizon=20, mode=0, learned=False,
+    low_state_idx=(0, 1), low_action_idx=(0, 1),
+    target=(-0.010, 0.004, 0.0, 0.0, 0.0, 0.0),
+    reward_weights=(0.0,) * 6, important_idx=1,
+    success_idx=(0, 1), success_tol=0.0005,
+    transition_idx=(0, 1), transition_tol=0.0005,
+    precondition_idx=(1,), precondition_mean=(0.0, 0.010, 0.0, 0.0, 0.0, 0.0), precondition_tol=0.004,
+    op_low=(-0.03, 0.0005, -0.05) + tuple(-v for v in _VEL), op_high=(0.03, 0.03, 0.05) + _VEL,
+    init_mean=(-0.010, 0.010, 0.0, 0.0, 0.0, 0.0), init_std=(0.0006, 0.0006, 0.0, 0.0, 0.0, 0.0),
+    place_mean=(-0.010, 0.010, 0.0, 0.0, 0.0), place_std=(0.0, 0.0, 0.0, 0.0, 0.0),
+    action_low=(-0.03, -0.03), action_high=(0.03, 0.03), default_action=(0.0, 0.0),
+)
+
+CONTACT = PrimitiveSpec(
+    name="contact", horizon=6, mode=1, learned=False,
+    low_state_idx=(1,), low_action_idx=(1,),
+    target=(-0.010, 0.0, 0.0, 0.0, 0.0, 0.0),
+    reward_weights=(0.0,) * 6, important_idx=1,
+    success_idx=(1,), success_tol=0.0005,
+    transition_idx=(1,), transition_tol=0.0005,
+    precondition_idx=(0, 1), precondition_mean=APPROACH.target, precondition_tol=0.001,
+    op_low=(-0.03, -0.002, -0.1) + tuple(-v for v in _VEL), op_high=(0.03, 0.03, 0.1) + _VEL,
+    init_mean=APPROACH.target, init_std=(0.0,) * 6,
+    place_mean=(-0.010, 0.004, 0.0, 0.0, 0.0), place_std=(0.0,) * 5,
+    action_low=(-0.03, -0.03), action_high=(0.03, 0.03), default_action=(0.0, 0.0),
+)
+
+FIT = PrimitiveSpec(
+    name="fit", horizon=15, mode=1, learned=True,
+    low_state_idx=(0, 3), low_action_idx=(0,),
+    target=(0.0, -0.0015, 0.0, 0.0, 0.0, 0.0),
+    reward_weights=(1.0 / 0.003**2, 0.0, 0.0, 0.0, 0.0, 0.0), important_idx=0,
+    success_idx=(0,), success_tol=0.001,
+    transition_idx=(0,), transition_tol=0.0015,
+    precondition_idx=(0, 1), precondition_mean=(-0.010, 0.0, 0.0, 0.0, 0.0, 0.0), precondition_tol=0.003,
+    op_low=(-0.02, -0.005, -0.3) + tuple(-v for v in _VEL), op_high=(0.008, 0.005, 0.3) + _VEL,
+    init_mean=(-0.010, 0.0, 0.0, 0.0, 0.0, 0.0), init_std=(0.0005, 0.0, 0.0, 0.0, 0.0, 0.0),
+    place_mean=(-0.010, 0.0, 0.0, 0.0017, 0.0), place_std=(0.0005, 0.0, 0.0, 0.0002, 0.0),
+    action_low=(-0.04, -0.02), action_high=(0.04, 0.02), default_action=(0.0, 0.0),
+)
+
+ALIGN = PrimitiveSpec(
+    name="align", horizon=10, mode=1, learned=True,
+    low_state_idx=(2, 5), low_action_idx=(0,),
+    target=(0.0, -0.002, 0.0, 0.0, 0.0, 0.0),
+    reward_weights=(0.0, 0.0, 1.0 / 0.03**2, 0.0, 0.0, 0.0), important_idx=2,
+    success_idx=(2,), success_tol=0.02,
+    transition_idx=(2,), transition_tol=0.025,
+    precondition_idx=(0, 1), precondition_mean=(0.0004, -0.0016, 0.0, 0.0, 0.0, 0.0), precondition_tol=0.0015,
+    op_low=(-0.003, -0.008, -0.3) + tuple(-v for v in _VEL), op_high=(0.003, 0.0005, 0.1) + _VEL,
+    init_mean=(0.0004, -0.0016, -0.073, 0.0, 0.0, 0.0), init_std=(0.0002, 0.0001, 0.005, 0.0, 0.0, 0.0),
+    place_mean=(0.0004, -0.0016, -0.0006, 0.0002, -0.073), place_std=(0.0002, 0.0001, 0.0001, 0.0001, 0.005),
+    action_low=(-0.03, -0.02), action_high=(0.03, 0.02), default_action=(0.0, 0.0),
+)
+
+INSERTION = PrimitiveSpec(
+    name="insertion", horizon=10, mode=1, learned=True,
+    low_state_idx=(1, 4), low_action_idx=(0, 1),
+    target=(0.0, -0.015, 0.0, 0.0, 0.0, 0.0),
+    reward_weights=(0.0, 1.0 / 0.005**2, 0.0, 0.0, 0.0, 0.0), important_idx=1,
+    success_idx=(1,), success_tol=0.001,
+    transition_idx=(1,), transition_tol=0.001,
+    precondition_idx=(0, 2), precondition_mean=(0.0005, -0.002, -0.012, 0.0, 0.0, 0.0), precondition_tol=0.03,
+    op_low=(-0.003, -0.0165, -0.12) + tuple(-v for v in _VEL), op_high=(0.003, 0.0005, 0.12) + _VEL,
+    init_mean=(0.0005, -0.0019, -0.012, 0.0, 0.0, 0.0), init_std=(0.0002, 0.0001, 0.003, 0.0, 0.0, 0.0),
+    place_mean=(0.0005, -0.0019, -0.0001, 0.0001, -0.012), place_std=(0.0002, 0.0001, 0.0001, 0.0001, 0.003),
+    action_low=(-0.02, -0.04), action_high=(0.02, 0.02), default_action=(0.0, 0.0),
+)
+
+PRIMITIVES: dict[str, PrimitiveSpec] = {
+    s.name: s for s in (APPROACH, CONTACT, FIT, ALIGN, INSERTION)
+}
+
+
+def get_spec(name: str) -> PrimitiveSpec:
+    """Spec by name; ValueError for an unknown name."""
+    if name not in PRIMITIVES:
+        raise ValueError(f"unknown primitive {name!r}; expected one of {tuple(PRIMITIVES)}")
+    return PRIMITIVES[name]
+
+
+def _dist(obs, ref, idx):
+    obs = jnp.asarray(obs)
+    i = jnp.asarray(idx)
+    return jnp.linalg.norm(obs[..., i] - jnp.asarray(ref, obs.dtype)[i], axis=-1)
+
+
+def precondition(spec: PrimitiveSpec, obs) -> jnp.ndarray:
+    """||(obs - x_init)[pre_idx]|| < delta_init. obs (..., 6) -> bool (...)."""
+    return _dist(obs, spec.precondition_mean, spec.precondition_idx) < spec.precondition_tol
+
+
+def success(spec: PrimitiveSpec, obs) -> jnp.ndarray:
+    """||(obs - x_d)[success_idx]|| < delta_suc. obs (..., 6) -> bool (...)."""
+    return _dist(obs, spec.target, spec.success_idx) < spec.success_tol
+
+
+def error(spec: PrimitiveSpec, obs) -> jnp.ndarray:
+    """True where obs leaves the operating box [op_low, op_high] (or is not finite)."""
+    obs = jnp.asarray(obs)
+    lo = jnp.asarray(spec.op_low, obs.dtype)
+    hi = jnp.asarray(spec.op_high, obs.dtype)
+    inside = jnp.all((obs >= lo) & (obs <= hi), axis=-1)
+    return ~inside | ~jnp.all(jnp.isfinite(obs), axis=-1)
+
+
+def transition(spec: PrimitiveSpec, obs) -> jnp.ndarray:
+    """True -> go to the next primitive; False -> back to the pre-condition."""
+    return (_dist(obs, spec.target, spec.transition_idx) < spec.transition_tol) & ~error(spec, obs)
+
+
+def reward(spec: PrimitiveSpec, obs) -> jnp.ndarray:
+    """Saturating reward exp(-1/2 (x - x_d)^T W (x - x_d)); obs (..., 6) -> (...)."""
+    obs = jnp.asarray(obs)
+    e = obs - jnp.asarray(spec.target, obs.dtype)
+    return jnp.exp(-0.5 * jnp.sum(jnp.asarray(spec.reward_weights, obs.dtype) * e * e, axis=-1))
+
+
+def embed_action(spec: PrimitiveSpec, u_low, variant: str = "low") -> jnp.ndarray:
+    """Full action (2,) from the learned dims ``u_low`` (len(action_idx(variant)),);
+    unlearned dims get ``spec.default_action``."""
+    idx = spec.action_idx(variant)
+    u_low = jnp.asarray(u_low)
+    if u_low.shape[-1:] != (len(idx),):
+        raise ValueError(f"{spec.name}/{variant}: expected action shape ({len(idx)},), got {u_low.shape}")
+    full = jnp.broadcast_to(jnp.asarray(spec.default_action, u_low.dtype), u_low.shape[:-1] + (2,))
+    return full.at[..., jnp.asarray(idx)].set(u_low)
+
+
+def project_obs(spec: PrimitiveSpec, obs, variant: str = "low") -> jnp.ndarray:
+    """State of the variant's system: obs (..., 6) -> (..., len(state_idx))."""
+    return jnp.asarray(obs)[..., jnp.asarray(spec.state_idx(variant))]
