@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from typing import Tuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.scipy.linalg import solve_triangular
@@ -48,6 +49,7 @@ def _moment(Wh, d, s):
     return jnp.exp(-0.5 * y @ y - jnp.sum(jnp.log(jnp.diagonal(L))))
 
 
+@jax.jit
 def expected_reward_core(m, s, target, weights):
     dtype = jnp.result_type(m, s, jnp.float32)
     m = m.astype(dtype)

@@ -40,6 +40,7 @@ def _chol_psd_plus_identity(B):
     return jnp.linalg.cholesky(symmetrise(B) + _B_JITTER * eye)
 
 
+@jax.jit
 def moment_match(
     X: jnp.ndarray,
     mask: jnp.ndarray,
@@ -135,6 +136,7 @@ def moment_match(
     return mean, cov, io.T
 
 
+@jax.jit
 def gp_moments(model: GPModel, m: jnp.ndarray, s: jnp.ndarray):
     """Exact moments of the GP prediction at x̃ ~ N(m, s).
 

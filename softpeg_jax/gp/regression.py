@@ -386,7 +386,8 @@ def _fit_gp_core(key, X, Y, mask, config: GPFitConfig):
     h = jax.tree_util.tree_map(lambda a: jnp.take_along_axis(
         a, r_best.reshape((1, E) + (1,) * (a.ndim - 2)), axis=0)[0], best_h)
     # all restarts non-finite (pathological): fall back to the default init
-    all_bad = ~jnp.isfinite(jnp.min(best_v, axis=0))
+    # (and no data at all: the defined prior GP with the default hyperparameters)
+    all_bad = ~jnp.isfinite(jnp.min(best_v, axis=0)) | ~jnp.any(mask)
     h = jax.tree_util.tree_map(
         lambda a, d: jnp.where(all_bad.reshape((E,) + (1,) * (a.ndim - 1)), d, a), h, default
     )

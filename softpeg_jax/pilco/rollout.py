@@ -70,10 +70,13 @@ def validate_rollout_inputs(gp_model: GPModel, spec: PolicySpec, policy_params, 
             check_psd("weights", weights)
 
 
+_propagate_jit = jax.jit(propagate_core, static_argnames=("spec",))
+
+
 def propagate(gp_model: GPModel, spec: PolicySpec, policy_params, m, s):
     """One moment-matched step. m (D,), s (D, D) -> (m_next (D,), s_next (D, D))."""
     validate_rollout_inputs(gp_model, spec, policy_params, m, s)
-    return propagate_core(gp_model, spec, policy_params, jnp.asarray(m), jnp.asarray(s))
+    return _propagate_jit(gp_model, spec, policy_params, jnp.asarray(m), jnp.asarray(s))
 
 
 def rollout_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights) -> Trajectory:
@@ -94,6 +97,9 @@ def rollout_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights
     )
 
 
+_rollout_jit = jax.jit(rollout_core, static_argnames=("spec", "horizon"))
+
+
 def rollout(gp_model: GPModel, spec: PolicySpec, policy_params, m0, s0, horizon: int, target, weights) -> Trajectory:
     """Predicted state distributions and expected rewards over ``horizon`` steps (lax.scan).
 
@@ -105,7 +111,7 @@ def rollout(gp_model: GPModel, spec: PolicySpec, policy_params, m0, s0, horizon:
         raise ValueError(f"horizon must be a positive int, got {horizon!r}")
     validate_rollout_inputs(gp_model, spec, policy_params, m0, s0, target, weights)
     m0 = jnp.asarray(m0)
-    return rollout_core(gp_model, spec, policy_params, m0, jnp.asarray(s0, m0.dtype), int(horizon),
+    return _rollout_jit(gp_model, spec, policy_params, m0, jnp.asarray(s0, m0.dtype), int(horizon),
                         jnp.asarray(target, m0.dtype), jnp.asarray(weights, m0.dtype))
 
 

@@ -7,8 +7,10 @@ what PILCO propagates. Both apply the spec's saturation.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from typing import Tuple, Union
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -98,14 +100,18 @@ def init_policy(key, spec: PolicySpec, init_mean, init_cov) -> PolicyParams:
     check_gaussian("init_mean", init_mean, "init_cov", init_cov, spec.state_dim)
     init_cov = jnp.asarray(init_cov, init_mean.dtype)
     if spec.kind == "rbf":
-        return init_rbf(key, spec.n_basis, spec.action_dim, init_mean, init_cov)
+        return _init_rbf_jit(key, spec.n_basis, spec.action_dim, init_mean, init_cov)
     return init_linear(key, spec.action_dim, init_mean, init_cov)
+
+
+_init_rbf_jit = jax.jit(init_rbf, static_argnums=(1, 2))
 
 
 def _u_max(spec, dtype):
     return jnp.asarray(spec.u_max, dtype)
 
 
+@partial(jax.jit, static_argnames=("spec",))
 def policy_action_core(spec: PolicySpec, params, x):
     if spec.kind == "rbf":
         u = rbf_action(params, spec.noise_var, x)
@@ -114,6 +120,7 @@ def policy_action_core(spec: PolicySpec, params, x):
     return saturate(spec.saturation, u, _u_max(spec, u.dtype))
 
 
+@partial(jax.jit, static_argnames=("spec",))
 def policy_moments_core(spec: PolicySpec, params, m, s):
     if spec.kind == "rbf":
         mu, su, cu = rbf_moments(params, spec.noise_var, m, s)

@@ -1,0 +1,150 @@
+"""GP regression: dense references, masked fitting, edge cases, batching."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from softpeg_jax.gp import GPFitConfig, fit_gp, make_gp_model, nlml, predict
+
+CFG = GPFitConfig(n_restarts=3, n_steps=60, learning_rate=0.05)
+N, D, E, NV = 20, 3, 2, 12
+
+
+def _data(seed=0):
+    rng = np.random.default_rng(seed)
+    X = rng.normal(size=(N, D)) * np.array([1.0, 3.0, 0.2]) + np.array([0.0, 5.0, -1.0])
+    Y = np.stack([np.sin(X[:, 0]) + 0.1 * X[:, 1], 10.0 * np.cos(5 * X[:, 2])], 1)
+    Y = Y + 0.05 * rng.normal(size=(N, E)) * np.array([1.0, 10.0])
+    mask = np.zeros(N, bool)
+    mask[rng.permutation(N)[:NV]] = True
+    return X, Y, mask
+
+
+def _dense_predict(X, Y, ell, sf2, sn2, x, y_mean):
+    out_m, out_v = [], []
+    for a in range(Y.shape[1]):
+        k = lambda A, B: sf2[a] * np.exp(-0.5 * (((A[:, None] - B[None]) / ell[a]) ** 2).sum(-1))  # noqa: E731
+        K = k(X, X) + sn2[a] * np.eye(len(X))
+        ks = k(X, x[None])[:, 0]
+        out_m.append(y_mean[a] + ks @ np.linalg.solve(K, Y[:, a] - y_mean[a]))
+        out_v.append(sf2[a] - ks @ np.linalg.solve(K, ks))
+    return np.array(out_m), np.array(out_v)
+
+
+def test_predict_and_nlml_match_dense_reference():
+    X, Y, mask = _data()
+    ell = np.array([[1.0, 2.0, 0.5], [0.7, 3.0, 0.3]])
+    sf2, sn2, ym = np.array([1.0, 50.0]), np.array([0.01, 0.5]), np.array([0.2, -1.0])
+    model = make_gp_model(X, Y, mask, ell, sf2, sn2, ym)
+    x = np.array([0.1, 4.0, -0.9])
+    mu, var = predict(model, jnp.asarray(x))
+    rm, rv = _dense_predict(X[mask], Y[mask], ell, sf2, sn2, x, ym)
+    np.testing.assert_allclose(mu, rm, rtol=1e-6)
+    np.testing.assert_allclose(var, rv, rtol=1e-5, atol=1e-8)
+    Xv, yv = X[mask], Y[mask, 0]
+    K = np.exp(-0.5 * (((Xv[:, None] - Xv[None]) / ell[0]) ** 2).sum(-1)) + sn2[0] * np.eye(NV)
+    ref = 0.5 * yv @ np.linalg.solve(K, yv) + 0.5 * np.linalg.slogdet(K)[1] + 0.5 * NV * np.log(2 * np.pi)
+    np.testing.assert_allclose(nlml(jnp.asarray(X), jnp.asarray(Y[:, 0]), mask, ell[0], sf2[0], sn2[0]), ref, rtol=1e-7)
+
+
+@pytest.fixture(scope="module")
+def fits():
+    X, Y, mask = _data()
+    Xg = X.copy()
+    Xg[~mask] = np.nan  # garbage in masked rows
+    Yg = Y.copy()
+    Yg[~mask] = 1e9
+    key = jax.random.PRNGKey(7)
+    masked = fit_gp(key, Xg, Yg, mask, CFG)
+    unmasked = fit_gp(key, X[mask], Y[mask], np.ones(NV, bool), CFG)
+    return X, Y, mask, masked, unmasked
+
+
+def test_fit_improves_on_default_and_is_finite(fits):
+    X, Y, mask, (model, info), _ = fits
+    assert np.all(np.isfinite(info.nlml)) and np.all(np.isfinite(model.beta))
+    # best restart is the argmin by value
+    np.testing.assert_array_equal(info.best_restart, np.argmin(info.restart_losses, 0))
+    np.testing.assert_allclose(info.loss, info.restart_losses.min(0))
+    # raw units: lengthscales = normalised × x_std (x_std computed from valid rows)
+    np.testing.assert_allclose(info.x_std, X[mask].std(0, ddof=1), rtol=1e-12)
+    np.testing.assert_allclose(info.y_mean, Y[mask].mean(0), rtol=1e-12)
+    np.testing.assert_allclose(model.y_mean, Y[mask].mean(0), rtol=1e-12)
+    np.testing.assert_allclose(model.lengthscales, np.exp(info.hyperparams.log_lengthscales) * info.x_std)
+    # the fit beats the default initial hyperparameters on the data
+    xn = (X[mask] - info.x_mean) / info.x_std
+    yn = (Y[mask] - info.y_mean) / info.y_std
+    for a in range(E):
+        default = nlml(jnp.asarray(xn), jnp.asarray(yn[:, a]), np.ones(NV, bool), np.ones(D), 1.0, 0.01 + CFG.noise_floor)
+        assert info.nlml[a] < default
+    # predictions in raw units interpolate the training targets reasonably
+    mu = jax.vmap(lambda x: predict(model, x)[0])(jnp.asarray(X[mask]))
+    assert np.sqrt(np.mean((mu - Y[mask]) ** 2, 0)).max() < 0.5 * Y[mask].std(0).max()
+
+
+def test_masked_fit_equals_unmasked_fit(fits):
+    X, Y, mask, (m1, i1), (m2, i2) = fits
+    for a, b in [(i1.lengthscales, i2.lengthscales), (i1.signal_var, i2.signal_var), (i1.noise_var, i2.noise_var),
+                 (i1.nlml, i2.nlml), (m1.y_mean, m2.y_mean)]:
+        np.testing.assert_allclose(a, b, rtol=1e-7)
+    np.testing.assert_allclose(m1.beta[:, mask], m2.beta, rtol=1e-6, atol=1e-9)
+    assert np.all(m1.beta[:, ~mask] == 0) and np.all(m1.iK[:, ~mask] == 0) and np.all(m1.iK[:, :, ~mask] == 0)
+    from softpeg_jax.gp import gp_moments
+    mm = jnp.array([0.0, 5.0, -1.0])
+    ss = jnp.diag(jnp.array([0.5, 2.0, 0.01]))
+    for a, b in zip(gp_moments(m1, mm, ss), gp_moments(m2, mm, ss)):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9)
+
+
+def test_single_valid_row_and_all_masked_fit():
+    X, Y, _ = _data()
+    one = np.zeros(N, bool)
+    one[3] = True
+    model, info = fit_gp(jax.random.PRNGKey(0), X, Y, one, CFG)
+    for leaf in jax.tree_util.tree_leaves((model, info)):
+        assert np.all(np.isfinite(leaf))
+    assert np.all(np.isfinite(model.beta)) and np.all(np.isfinite(model.lengthscales))
+    np.testing.assert_allclose(predict(model, jnp.asarray(X[3]))[0], Y[3], rtol=1e-6)
+    # all masked: defined prior GP with unit-scale default hyperparameters
+    model, info = fit_gp(jax.random.PRNGKey(0), X, Y, np.zeros(N, bool), CFG)
+    assert np.all(model.beta == 0) and np.all(model.iK == 0) and np.all(model.y_mean == 0)
+    np.testing.assert_allclose(model.signal_var, 1.0, rtol=1e-6)
+    np.testing.assert_allclose(model.lengthscales, 1.0, rtol=1e-6)
+    mu, var = predict(model, jnp.zeros(D))
+    np.testing.assert_allclose(mu, 0.0)
+    np.testing.assert_allclose(var, model.signal_var)
+
+
+def test_vmap_over_sessions_matches_unbatched():
+    data = [_data(s) for s in (1, 2)]
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    Xb, Yb, Mb = (jnp.stack([d[i] for d in data]) for i in range(3))
+    mb, ib = jax.jit(jax.vmap(lambda k, x, y, m: fit_gp(k, x, y, m, CFG)))(keys, Xb, Yb, Mb)
+    for s in range(2):
+        m1, i1 = fit_gp(keys[s], *data[s], CFG)
+        for a, b in zip(jax.tree_util.tree_leaves((m1, i1)), jax.tree_util.tree_leaves((mb, ib))):
+            np.testing.assert_allclose(b[s], a, rtol=1e-8, atol=1e-10)
+
+
+def test_lbfgs_fit_runs_and_fits():
+    X, Y, mask = _data()
+    cfg = GPFitConfig(n_restarts=2, n_steps=15, optimiser="lbfgs")
+    model, info = fit_gp(jax.random.PRNGKey(0), X[mask], Y[mask], np.ones(NV, bool), cfg)
+    _, adam = fit_gp(jax.random.PRNGKey(7), X[mask], Y[mask], np.ones(NV, bool), CFG)
+    assert np.all(np.isfinite(info.nlml))
+    assert np.all(info.loss < adam.loss + 1.0)
+
+
+def test_fit_gp_validation():
+    X, Y, mask = _data()
+    with pytest.raises(ValueError, match="Y must be"):
+        fit_gp(jax.random.PRNGKey(0), X, Y[:-1], mask, CFG)
+    with pytest.raises(ValueError, match="mask must be boolean"):
+        fit_gp(jax.random.PRNGKey(0), X, Y, mask.astype(float), CFG)
+    Xb = X.copy()
+    Xb[mask.argmax()] = np.nan
+    with pytest.raises(ValueError, match="valid"):
+        fit_gp(jax.random.PRNGKey(0), Xb, Y, mask, CFG)
+    with pytest.raises(ValueError, match="optimiser"):
+        GPFitConfig(optimiser="sgd")
