@@ -55,12 +55,18 @@ class PegEnv:
         """mjx.Model in the current default float dtype (cached per dtype)."""
         dt = np.dtype(_dtype())
         if dt not in self._mjx_models:
+            with jax.ensure_compile_time_eval():  # concrete even if first used under a trace
+                m = self._put(dt)
+            self._mjx_models[dt] = m
+        return self._mjx_models[dt]
+
+    def _put(self, dt):
+        if True:
             m = mjx.put_model(self.mj_model)
             if dt != np.float32:
                 m = jax.tree_util.tree_map(
                     lambda x: x.astype(dt) if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.floating) else x, m)
-            self._mjx_models[dt] = m
-        return self._mjx_models[dt]
+            return m
 
     def model(self, params: PegParams, mode) -> mjx.Model:
         """mjx.Model for ``params`` and wrist ``mode`` (pure)."""

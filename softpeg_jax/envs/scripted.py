@@ -123,3 +123,28 @@ def scripted_cli(args) -> int:
     print(f"  final z (mm): mean {1e3 * np.asarray(res.final_obs)[:, 1].mean():.2f}; wall {dt:.1f} s")
     print(f"success_rate={ok.mean():.4f}", flush=True)
     return 0
+
+
+def run_sequential(env, params, key, controllers=None):
+    """Run approach -> contact -> fit -> align -> insertion back to back with
+    ``env.run_primitive`` (the paper's sequential protocol: each learned
+    primitive starts where the previous one ended). No conditions, no retries.
+
+    Returns dict name -> (start_state, obs (T+1, 6), actions (T, 2)) and the
+    final state. Traceable; vmap over (params, key).
+    """
+    controllers = SCRIPTED if controllers is None else controllers
+    state = env.reset(key, params)
+    out = {}
+    for name in P.ORDER:
+        start = state
+        state, obs, act = env.run_primitive(state, params, name, controllers[name])
+        out[name] = (start, obs, act)
+    return out, state
+
+
+def placement(env, state, params):
+    """(tip_y, tip_z, wrist_dy, wrist_dz, alpha) (5,) of a state, the
+    coordinates of ``PrimitiveSpec.place_mean``."""
+    o = env.tip_state(state, params)
+    return jnp.concatenate([o[:2], state.data.qpos[2:5]])
