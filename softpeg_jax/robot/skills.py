@@ -309,7 +309,7 @@ class LoadedPolicy:
     source: str
 
 
-def restore_run_policies(run_dir: str, variant: str, session: int = 0) -> dict:
+def restore_run_policies(run_dir: str, variant: str, session: int = 0, primitives=LEARNED) -> dict:
     """``{primitive: LoadedPolicy}`` from a training run folder (softpeg_jax.checkpoint)."""
     import os
 
@@ -318,7 +318,7 @@ def restore_run_policies(run_dir: str, variant: str, session: int = 0) -> dict:
     if not os.path.isdir(run_dir):
         raise FileNotFoundError(f"run folder {run_dir} does not exist")
     out = {}
-    for p in LEARNED:
+    for p in primitives:
         rp = restore_policy(run_dir, p, variant=variant, session=session)
         fn = rp.policy
         out[p] = LoadedPolicy(controller=lambda obs, fn=fn: np.asarray(fn(np.asarray(obs))),

@@ -1,0 +1,336 @@
+"""PILCO on the robot, one trial at a time, resumable.
+
+Per primitive (the paper's real-robot protocol, Sec. V-B: 1 random trial, then
+5 learning trials, T = 10/10/15 at 5 Hz, positions only):
+
+1. reach the primitive's start on the arm: approach, contact and the already
+   learned earlier primitives (policies from ``--out``/<earlier primitive>/ or
+   from a training ``--run`` folder),
+2. random trial(s): uniform random commands in the primitive's action bounds
+   on its learned action dims (the others at the default command),
+3. then per learning trial: fit the GP dynamics on all transitions so far
+   (:func:`softpeg_jax.gp.fit_gp`) -> optimise the RBF policy from the initial
+   state Gaussian (:func:`softpeg_jax.pilco.optimise.optimise_policy`, warm
+   started from the previous policy) -> run it for T steps -> save.
+
+The training data are the transitions actually executed: state from the
+measured poses (finite-difference velocities for the non-``_pos`` variants),
+action = the command *after* the safety clamps. The initial-state Gaussian is
+the mean of the measured start states of the saved trials with a standard
+deviation of at least the simulator's ``init_std`` (and 0.1 mm / 1 mrad), since
+the real start distribution differs from the simulated one.
+
+Files, in ``<out>/<primitive>/`` (all written atomically: temp file + rename):
+
+- ``learn.json``: the session config and one summary per trial so far,
+- ``trial_NNN.npz``: obs (n+1, 6), actions (n, 2) as sent, actions_raw (n, 2),
+  kind ('random' | 'policy'), status, error of the important state,
+- ``policy_NNN.npz``: the policy parameters trial NNN ran (learning trials).
+
+A restart with the same ``--out`` picks up after the last saved trial (a trial
+interrupted half-way is simply run again); ``--trials`` may be raised to go on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .interface import RobotError
+from .runlog import atomic_save_npz, atomic_write_json
+from .skills import LEARNED, REAL_ROBOT_HORIZONS, Observer, SkillConfig, lift, reach_start, run_primitive
+
+LEARN_FILE = "learn.json"
+_TRIAL_RE = re.compile(r"^trial_(\d{3})\.npz$")
+_POLICY_RE = re.compile(r"^policy_(\d{3})\.npz$")
+
+
+@dataclass(frozen=True)
+class LearnConfig:
+    primitive: str = "fit"
+    variant: str = "low_pos"  # the paper's real-robot setting; 'low' uses FD velocities
+    random_trials: int = 1
+    trials: int = 5
+    horizon: int | None = None  # default REAL_ROBOT_HORIZONS[primitive]
+    seed: int = 0
+    n_basis: int = 10
+    gp_restarts: int = 2
+    gp_steps: int = 100
+    opt_restarts: int = 2
+    opt_steps: int = 50
+    opt_learning_rate: float = 0.05
+
+    def __post_init__(self):
+        if self.primitive not in LEARNED:
+            raise ValueError(f"unknown primitive {self.primitive!r}; learned primitives are {LEARNED}")
+        if self.variant not in ("low", "full", "low_pos", "full_pos"):
+            raise ValueError(f"unknown variant {self.variant!r}")
+        if self.random_trials < 1 or self.trials < 0:
+            raise ValueError("need random_trials >= 1 and trials >= 0")
+        for f in ("n_basis", "gp_restarts", "gp_steps", "opt_restarts", "opt_steps"):
+            if getattr(self, f) < 1:
+                raise ValueError(f"{f} must be >= 1")
+
+    @property
+    def T(self) -> int:
+        return int(self.horizon if self.horizon is not None else REAL_ROBOT_HORIZONS[self.primitive])
+
+    @property
+    def n_total(self) -> int:
+        return self.random_trials + self.trials
+
+    def identity(self) -> dict:
+        """Fields a resumed session must share with the saved one (``trials`` may grow)."""
+        d = dataclasses.asdict(self)
+        d.pop("trials")
+        d["horizon"] = self.T
+        return d
+
+    def train_config(self):
+        from softpeg_jax.gp import GPFitConfig
+        from softpeg_jax.pilco.optimise import PolicyOptConfig
+        from softpeg_jax.pilco.train import TrainConfig
+
+        return TrainConfig(
+            primitive=self.primitive, variant=self.variant, n_random_trials=self.random_trials,
+            n_learning_trials=self.trials, horizon=self.T, n_basis=self.n_basis,
+            gp=GPFitConfig(n_restarts=self.gp_restarts, n_steps=self.gp_steps),
+            opt=PolicyOptConfig(n_steps=self.opt_steps, n_restarts=self.opt_restarts,
+                                learning_rate=self.opt_learning_rate, horizon=self.T))
+
+
+# --------------------------------------------------------------------------- files
+
+
+def _trial_files(d: Path) -> list[Path]:
+    found = sorted((int(m.group(1)), p) for p in d.iterdir() if (m := _TRIAL_RE.match(p.name))) if d.is_dir() else []
+    idx = [i for i, _ in found]
+    if idx != list(range(len(idx))):
+        raise RobotError(f"{d}: trial files are not numbered 000..{len(idx) - 1} without gaps: {idx}")
+    return [p for _, p in found]
+
+
+def load_trials(d: Path) -> list[dict]:
+    out = []
+    for p in _trial_files(d):
+        with np.load(p, allow_pickle=False) as z:
+            out.append({k: z[k] for k in z.files})
+    return out
+
+
+def save_policy(path: Path, params) -> None:
+    import jax
+
+    leaves = jax.tree_util.tree_leaves(params)
+    atomic_save_npz(path, **{f"leaf_{i:02d}": np.asarray(x) for i, x in enumerate(leaves)})
+
+
+def load_policy(path: Path, template):
+    import jax
+    import jax.numpy as jnp
+
+    leaves_t, treedef = jax.tree_util.tree_flatten(template)
+    with np.load(path, allow_pickle=False) as z:
+        leaves = [z[f"leaf_{i:02d}"] for i in range(len(z.files))]
+    if len(leaves) != len(leaves_t) or any(a.shape != b.shape for a, b in zip(leaves, leaves_t)):
+        raise RobotError(f"{path}: policy parameters do not match the policy spec of this session")
+    return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in leaves])
+
+
+def latest_policy_file(d: Path) -> Path | None:
+    found = sorted((int(m.group(1)), p) for p in d.iterdir() if (m := _POLICY_RE.match(p.name))) if d.is_dir() else []
+    return found[-1][1] if found else None
+
+
+# --------------------------------------------------------------------------- session
+
+
+class RobotLearner:
+    """One primitive's PILCO session against a (safe) robot interface."""
+
+    def __init__(self, out_dir: str | os.PathLike, config: LearnConfig):
+        import jax
+        import jax.numpy as jnp
+
+        from softpeg_jax.gp import fit_gp
+        from softpeg_jax.pilco.optimise import optimise_policy
+        from softpeg_jax.pilco.train import policy_controller
+        from softpeg_jax.policy import init_policy
+
+        self.cfg = config
+        self.dir = Path(out_dir) / config.primitive
+        self.tcfg = config.train_config()
+        self.dims, self.pspec, self.spec = self.tcfg.dims, self.tcfg.policy_spec, self.tcfg.spec
+        self._jnp, self._jax = jnp, jax
+        self._policy_controller = policy_controller
+        D = len(self.dims.state_idx)
+        self._template = init_policy(jax.random.PRNGKey(0), self.pspec, jnp.zeros(D), jnp.eye(D))
+        self._init_policy = init_policy
+        target = self.dims.select_state(jnp.asarray(self.spec.target))
+        weights = self.dims.select_state(jnp.asarray(self.spec.reward_weights))
+        gp_cfg, opt_cfg, pspec = self.tcfg.gp, self.tcfg.opt, self.pspec
+
+        @jax.jit
+        def learn_step(key, inputs, targets, mask, m0, s0, init_params):
+            k_gp, k_opt = jax.random.split(key)
+            gp_model, _ = fit_gp(k_gp, inputs, targets, mask, gp_cfg)
+            params, info = optimise_policy(k_opt, gp_model, pspec, m0, s0, target, weights, opt_cfg,
+                                           init_params=init_params)
+            return params, info.best_return
+
+        self._learn_step = learn_step
+        self._check_or_write_meta()
+
+    # --- persistence ---------------------------------------------------------------
+    def _meta_path(self) -> Path:
+        return self.dir / LEARN_FILE
+
+    def _check_or_write_meta(self) -> None:
+        p = self._meta_path()
+        if p.is_file():
+            meta = json.loads(p.read_text())
+            saved = meta.get("config", {})
+            mine = self.cfg.identity()
+            diff = {k: (saved.get(k), v) for k, v in mine.items() if saved.get(k) != v}
+            if diff:
+                raise RobotError(f"{self.dir} holds a session with a different config "
+                                 f"(saved vs requested: {diff}); use another --out")
+        else:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            atomic_write_json(p, {"config": self.cfg.identity(), "trials": []})
+
+    def trials(self) -> list[dict]:
+        return load_trials(self.dir)
+
+    def _write_summary(self) -> None:
+        summ = []
+        for i, t in enumerate(self.trials()):
+            summ.append({"trial": i, "kind": str(t["kind"]), "status": str(t["status"]),
+                         "n_steps": int(t["actions"].shape[0]), "error": float(t["error"]),
+                         "success": bool(t["success"]), "predicted_return": float(t["predicted_return"])})
+        atomic_write_json(self._meta_path(), {"config": self.cfg.identity(), "n_total": self.cfg.n_total,
+                                              "trials": summ})
+
+    # --- data ------------------------------------------------------------------------
+    def dataset(self, trials: list[dict]):
+        """Buffer (capacity = n_total * T rows) of (x, u) -> dx and its mask, plus m0, S0."""
+        T, D, F = self.cfg.T, len(self.dims.state_idx), len(self.dims.action_idx)
+        cap = self.cfg.n_total * T
+        X, Y, M = np.zeros((cap, D + F)), np.zeros((cap, D)), np.zeros(cap, bool)
+        r = 0
+        starts = []
+        for t in trials:
+            x = np.asarray(self.dims.select_state(t["obs"]))
+            u = np.asarray(self.dims.select_action(t["actions"]))
+            n = u.shape[0]
+            starts.append(x[0])
+            if n == 0:
+                continue
+            rows_in, rows_out = np.concatenate([x[:n], u], 1), x[1:n + 1] - x[:n]
+            ok = np.all(np.isfinite(rows_in), 1) & np.all(np.isfinite(rows_out), 1)
+            X[r:r + n][ok], Y[r:r + n][ok], M[r:r + n] = rows_in[ok], rows_out[ok], ok
+            r += T
+        starts = np.asarray(starts)
+        floor = np.where(np.asarray(self.dims.state_idx) == 2, 1e-3, 1e-4)
+        spec_std = np.asarray(self.dims.select_state(np.asarray(self.spec.init_std)))
+        std = np.maximum(np.maximum(starts.std(0) if len(starts) > 1 else 0.0, spec_std), floor)
+        return X, Y, M, starts.mean(0), np.diag(std ** 2)
+
+    # --- one trial ---------------------------------------------------------------------
+    def run_next_trial(self, robot, policies: dict, horizons: dict, skill_cfg: SkillConfig) -> dict | None:
+        """Run and save the next trial; None when the session is complete."""
+        jnp, jax = self._jnp, self._jax
+        trials = self.trials()
+        i = len(trials)
+        if i >= self.cfg.n_total:
+            return None
+        key = jax.random.fold_in(jax.random.PRNGKey(self.cfg.seed), i)
+        predicted = float("nan")
+        default = jnp.asarray(self.spec.default_action)
+        if i < self.cfg.random_trials:
+            kind = "random"
+            rng = np.random.default_rng([self.cfg.seed, i])
+            lo = np.asarray(self.dims.select_action(np.asarray(self.spec.action_low)))
+            hi = np.asarray(self.dims.select_action(np.asarray(self.spec.action_high)))
+
+            def controller(obs):
+                return np.asarray(self.dims.embed_action(jnp.asarray(rng.uniform(lo, hi)), default))
+            params = None
+        else:
+            kind = "policy"
+            X, Y, M, m0, S0 = self.dataset(trials)
+            prev = latest_policy_file(self.dir)
+            init = load_policy(prev, self._template) if prev is not None else self._init_policy(
+                jax.random.fold_in(key, 1), self.pspec, jnp.asarray(m0), jnp.asarray(S0))
+            robot.log.event(robot.now(), "learn_optimise", primitive=self.cfg.primitive, trial=i, n_data=int(M.sum()))
+            params, ret = self._learn_step(key, jnp.asarray(X), jnp.asarray(Y), jnp.asarray(M), jnp.asarray(m0),
+                                           jnp.asarray(S0), init)
+            predicted = float(ret)
+            if not (np.isfinite(predicted) and all(np.all(np.isfinite(np.asarray(a)))
+                                                   for a in jax.tree_util.tree_leaves(params))):
+                robot.log.event(robot.now(), "learn_nonfinite", trial=i)
+                params = init  # keep the previous policy, as the simulated sessions do
+            save_policy(self.dir / f"policy_{i:03d}.npz", params)
+            ctrl = jax.jit(self._policy_controller(self.pspec, self.dims, default, params))
+
+            def controller(obs):
+                return np.asarray(ctrl(jnp.asarray(obs))[0])
+
+        observer = Observer()
+        lift(robot, skill_cfg)
+        reached = reach_start(robot, self.cfg.primitive, policies, horizons, skill_cfg, observer)
+        if not reached:
+            raise RobotError(f"could not reach the start of {self.cfg.primitive} (an earlier primitive "
+                             "failed its transition); trial not recorded, run again to retry")
+        robot.log.event(robot.now(), "learn_trial_start", primitive=self.cfg.primitive, trial=i, kind=kind)
+        res = run_primitive(robot, self.cfg.primitive, controller, self.cfg.T, skill_cfg, observer)
+        robot.stop(reason="trial end")
+        err = float(abs(res.obs[-1][self.spec.important_idx] - self.spec.target[self.spec.important_idx]))
+        record = dict(obs=res.obs, actions=res.actions, kind=np.str_(kind), status=np.str_(res.status),
+                      error=np.float64(err), success=np.bool_(err < self.spec.success_tol),
+                      predicted_return=np.float64(predicted), trial=np.int64(i))
+        atomic_save_npz(self.dir / f"trial_{i:03d}.npz", **record)
+        self._write_summary()
+        robot.log.event(robot.now(), "learn_trial_end", primitive=self.cfg.primitive, trial=i, kind=kind,
+                        status=res.status, error=err, predicted_return=predicted)
+        return {"trial": i, "kind": kind, "status": res.status, "error": err, "predicted_return": predicted}
+
+    def final_controller(self):
+        """The latest saved policy as obs (6,) -> action (2,), or None before any learning trial."""
+        jnp, jax = self._jnp, self._jax
+        p = latest_policy_file(self.dir)
+        if p is None:
+            return None
+        params = load_policy(p, self._template)
+        ctrl = jax.jit(self._policy_controller(self.pspec, self.dims, jnp.asarray(self.spec.default_action), params))
+        return lambda obs: np.asarray(ctrl(jnp.asarray(obs))[0])
+
+
+def earlier_policies(primitive: str, out_dir: str | os.PathLike, run_dir: str | None, variant: str,
+                     horizons: dict) -> dict:
+    """Controllers of the learned primitives before ``primitive``: from ``out_dir``'s own
+    robot sessions if present, else from the training run folder ``run_dir``."""
+    out = {}
+    for p in LEARNED[: LEARNED.index(primitive)]:
+        d = Path(out_dir) / p
+        if (d / LEARN_FILE).is_file() and latest_policy_file(d) is not None:
+            meta = json.loads((d / LEARN_FILE).read_text())["config"]
+            cfg = LearnConfig(**{k: v for k, v in meta.items() if k in LearnConfig.__dataclass_fields__})
+            out[p] = RobotLearner(out_dir, cfg).final_controller()
+            horizons[p] = cfg.T
+        elif run_dir is not None:
+            from .skills import restore_run_policies
+
+            lp = restore_run_policies(run_dir, variant, primitives=(p,))[p]
+            out[p] = lp.controller
+            horizons.setdefault(p, lp.horizon)
+        else:
+            raise RobotError(f"learning {primitive} starts after {p}, but there is no learned {p} policy: "
+                             f"learn {p} first into the same --out ({d} has none) or pass --run DIR")
+    return out
