@@ -160,7 +160,7 @@ class RobotLearner:
 
         from softpeg_jax.gp import fit_gp
         from softpeg_jax.pilco.optimise import optimise_policy
-        from softpeg_jax.pilco.train import policy_controller
+        from softpeg_jax.pilco.train import TrainedPolicy, policy_controller
         from softpeg_jax.policy import init_policy
 
         self.cfg = config
@@ -169,15 +169,17 @@ class RobotLearner:
         self.dims, self.pspec, self.spec = self.tcfg.dims, self.tcfg.policy_spec, self.tcfg.spec
         self._jnp, self._jax = jnp, jax
         self._policy_controller = policy_controller
+        self._Trained = TrainedPolicy
         D = len(self.dims.state_idx)
-        self._template = init_policy(jax.random.PRNGKey(0), self.pspec, jnp.zeros(D), jnp.eye(D))
+        self._template = TrainedPolicy(init_policy(jax.random.PRNGKey(0), self.pspec, jnp.zeros(D), jnp.eye(D)),
+                                       jnp.zeros(D), jnp.ones(D))
         self._init_policy = init_policy
-        target = self.dims.select_state(jnp.asarray(self.spec.target))
-        weights = self.dims.select_state(jnp.asarray(self.spec.reward_weights))
+        self.target = np.asarray(self.dims.select_state(np.asarray(self.spec.target)))
+        self.weights = np.asarray(self.dims.select_state(np.asarray(self.spec.reward_weights)))
         gp_cfg, opt_cfg, pspec = self.tcfg.gp, self.tcfg.opt, self.pspec
 
         @jax.jit
-        def learn_step(key, inputs, targets, mask, m0, s0, init_params):
+        def learn_step(key, inputs, targets, mask, m0, s0, target, weights, init_params):
             k_gp, k_opt = jax.random.split(key)
             gp_model, _ = fit_gp(k_gp, inputs, targets, mask, gp_cfg)
             params, info = optimise_policy(k_opt, gp_model, pspec, m0, s0, target, weights, opt_cfg,
@@ -219,28 +221,39 @@ class RobotLearner:
 
     # --- data ------------------------------------------------------------------------
     def dataset(self, trials: list[dict]):
-        """Buffer (capacity = n_total * T rows) of (x, u) -> dx and its mask, plus m0, S0."""
+        """Buffer (capacity = n_total * T rows) of (x, u) -> dx in raw units and its mask,
+        plus the initial-state Gaussian m0, S0 of the measured starts."""
         T, D, F = self.cfg.T, len(self.dims.state_idx), len(self.dims.action_idx)
         cap = self.cfg.n_total * T
         X, Y, M = np.zeros((cap, D + F)), np.zeros((cap, D)), np.zeros(cap, bool)
-        r = 0
         starts = []
-        for t in trials:
+        for j, t in enumerate(trials):
             x = np.asarray(self.dims.select_state(t["obs"]))
             u = np.asarray(self.dims.select_action(t["actions"]))
-            n = u.shape[0]
+            n, r = u.shape[0], j * T
             starts.append(x[0])
             if n == 0:
                 continue
             rows_in, rows_out = np.concatenate([x[:n], u], 1), x[1:n + 1] - x[:n]
             ok = np.all(np.isfinite(rows_in), 1) & np.all(np.isfinite(rows_out), 1)
             X[r:r + n][ok], Y[r:r + n][ok], M[r:r + n] = rows_in[ok], rows_out[ok], ok
-            r += T
         starts = np.asarray(starts)
         floor = np.where(np.asarray(self.dims.state_idx) == 2, 1e-3, 1e-4)
         spec_std = np.asarray(self.dims.select_state(np.asarray(self.spec.init_std)))
         std = np.maximum(np.maximum(starts.std(0) if len(starts) > 1 else 0.0, spec_std), floor)
         return X, Y, M, starts.mean(0), np.diag(std ** 2)
+
+    def normalisation(self, trials: list[dict]):
+        """(shift, scale) of the policy's coordinates x~ = (x - shift) / scale, fixed by the
+        random trials (as the simulated sessions do): shift = mean measured start state,
+        scale = std of the states they visited (1 where that is 0)."""
+        rnd = trials[: self.cfg.random_trials]
+        X, _, M, m0, _ = self.dataset(rnd)
+        D = len(self.dims.state_idx)
+        x = X[M, :D]
+        std = x.std(0) if len(x) > 1 else np.ones(D)
+        scale = np.where(np.isfinite(std) & (std > 0), std, 1.0)
+        return m0, scale
 
     # --- one trial ---------------------------------------------------------------------
     def run_next_trial(self, robot, policies: dict, horizons: dict, skill_cfg: SkillConfig) -> dict | None:
@@ -261,17 +274,27 @@ class RobotLearner:
 
             def controller(obs):
                 return np.asarray(self.dims.embed_action(jnp.asarray(rng.uniform(lo, hi)), default))
-            params = None
         else:
             kind = "policy"
             X, Y, M, m0, S0 = self.dataset(trials)
+            shift, scale = self.normalisation(trials)
+            D = len(shift)
+            Xn = np.where(M[:, None], np.concatenate([(X[:, :D] - shift) / scale, X[:, D:]], 1), 0.0)
+            Yn = Y / scale
+            nm0, ns0 = (m0 - shift) / scale, S0 / np.outer(scale, scale)
+            ntarget, nweights = (self.target - shift) / scale, self.weights * scale ** 2
             prev = latest_policy_file(self.dir)
-            init = load_policy(prev, self._template) if prev is not None else self._init_policy(
-                jax.random.fold_in(key, 1), self.pspec, jnp.asarray(m0), jnp.asarray(S0))
+            if prev is not None:
+                init = load_policy(prev, self._template)
+            else:
+                init = self._Trained(self._init_policy(jax.random.fold_in(key, 1), self.pspec, jnp.asarray(nm0),
+                                                       jnp.asarray(ns0 + np.eye(D))),
+                                     jnp.asarray(shift), jnp.asarray(scale))
             robot.log.event(robot.now(), "learn_optimise", primitive=self.cfg.primitive, trial=i, n_data=int(M.sum()))
-            params, ret = self._learn_step(key, jnp.asarray(X), jnp.asarray(Y), jnp.asarray(M), jnp.asarray(m0),
-                                           jnp.asarray(S0), init)
+            rbf, ret = self._learn_step(key, *(jnp.asarray(a) for a in (Xn, Yn, M, nm0, ns0, ntarget, nweights)),
+                                        init.params)
             predicted = float(ret)
+            params = init._replace(params=rbf)
             if not (np.isfinite(predicted) and all(np.all(np.isfinite(np.asarray(a)))
                                                    for a in jax.tree_util.tree_leaves(params))):
                 robot.log.event(robot.now(), "learn_nonfinite", trial=i)

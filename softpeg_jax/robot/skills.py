@@ -334,16 +334,20 @@ def fresh_policies(variant: str, seed: int = 0, n_basis: int = 10) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from softpeg_jax.pilco.train import TrainConfig, policy_controller
+    from softpeg_jax.pilco.train import TrainConfig, TrainedPolicy, policy_controller
     from softpeg_jax.policy import init_policy
 
     out = {}
     for i, p in enumerate(LEARNED):
         tcfg = TrainConfig(primitive=p, variant=variant, n_basis=n_basis)
         dims, pspec, spec = tcfg.dims, tcfg.policy_spec, tcfg.spec
+        D = len(dims.state_idx)
         m0 = dims.select_state(jnp.asarray(spec.init_mean))
-        s0 = jnp.diag(dims.select_state(jnp.asarray(spec.init_std)) ** 2 + 1e-8)
-        params = init_policy(jax.random.PRNGKey(seed * 7 + i), pspec, m0, s0)
+        std = dims.select_state(jnp.asarray(spec.init_std))
+        scale = jnp.where(std > 0, std, jnp.where(jnp.asarray(dims.state_idx) == 2, 1e-2, 1e-3))
+        # normalised coordinates x~ = (x - m0) / scale, centres ~ N(0, I), as train.init does
+        params = TrainedPolicy(init_policy(jax.random.PRNGKey(seed * 7 + i), pspec, jnp.zeros(D), jnp.eye(D)),
+                               m0, scale)
         ctrl = policy_controller(pspec, dims, jnp.asarray(spec.default_action), params)
         fn = jax.jit(lambda obs, ctrl=ctrl: ctrl(obs)[0])
         out[p] = LoadedPolicy(controller=lambda obs, fn=fn: np.asarray(fn(jnp.asarray(obs))),
