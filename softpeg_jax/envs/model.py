@@ -61,6 +61,8 @@ class PegConfig:
       action_limit: |ydot_d|, |zdot_d| clip bound of env.step, m/s.
       contact_solref: (timeconst s, dampratio) of the peg-hole contact pairs.
       limit_solref: (timeconst s, dampratio) of the wrist frames (joint ranges).
+      limit_solimp: solimp of the wrist frames (stiffer than MuJoCo's default
+        0.9 0.95 0.001 so the frames hold under the largest commands).
       solver_iterations / ls_iterations: MJX Newton solver iterations.
       start_offset_y: skill-graph start, peg tip lateral offset from the hole
         centre, m (paper: 10 mm away from the hole centre).
@@ -90,6 +92,7 @@ class PegConfig:
     action_limit: float = 0.05
     contact_solref: tuple[float, float] = (0.004, 1.0)
     limit_solref: tuple[float, float] = (0.004, 1.0)
+    limit_solimp: tuple[float, float, float] = (0.95, 0.99, 0.001)
     solver_iterations: int = 6
     ls_iterations: int = 8
     start_offset_y: float = -0.010
@@ -222,6 +225,7 @@ def mjcf_xml(config: PegConfig) -> str:
     gh, gw, pl = c.gripper_height, c.gripper_width, c.peg_length
     ry, rz, ra = c.wrist_range_y, c.wrist_range_z, c.wrist_range_a
     ls = " ".join(map(str, c.limit_solref))
+    li = " ".join(map(str, c.limit_solimp))
     cs = " ".join(map(str, c.contact_solref))
     f = float(p.friction)
     return f"""
@@ -247,9 +251,9 @@ def mjcf_xml(config: PegConfig) -> str:
       <inertial pos="0 0 0" mass="{c.arm_mass}" diaginertia="1e-3 1e-3 1e-3"/>
       <geom name="arm_vis" type="box" size="0.006 0.02 0.008" pos="0 0 0.012" rgba="0.3 0.3 0.8 0.6" mass="0"/>
       <body name="wrist" pos="0 0 0">
-        <joint name="wrist_y" type="slide" axis="0 1 0" range="{-ry} {ry}" solreflimit="{ls}" stiffness="1000" damping="8"/>
-        <joint name="wrist_z" type="slide" axis="0 0 1" range="{-rz} {rz}" solreflimit="{ls}" stiffness="1000" damping="8"/>
-        <joint name="wrist_a" type="hinge" axis="1 0 0" range="{-ra} {ra}" solreflimit="{ls}" stiffness="0.4" damping="0.004"/>
+        <joint name="wrist_y" type="slide" axis="0 1 0" range="{-ry} {ry}" solreflimit="{ls}" solimplimit="{li}" stiffness="1000" damping="8"/>
+        <joint name="wrist_z" type="slide" axis="0 0 1" range="{-rz} {rz}" solreflimit="{ls}" solimplimit="{li}" stiffness="1000" damping="8"/>
+        <joint name="wrist_a" type="hinge" axis="1 0 0" range="{-ra} {ra}" solreflimit="{ls}" solimplimit="{li}" stiffness="0.4" damping="0.004"/>
         <geom name="gripper" type="box" size="0.006 {gw/2} {gh/2}" pos="0 0 {-gh/2}" mass="{c.gripper_mass}" rgba="0.3 0.3 0.3 1"/>
         <geom name="peg" type="box" size="0.005 {w/2} {pl/2}" pos="0 0 {-gh - pl/2}" mass="{c.peg_mass}" rgba="0.85 0.6 0.2 1"/>
         <site name="tip" pos="0 0 {-gh - pl}" size="0.001"/>

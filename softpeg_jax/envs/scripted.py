@@ -7,6 +7,7 @@ All controllers are traceable ``obs (6,) -> action (2,) [ydot_d, zdot_d]`` (m/s)
 
 from __future__ import annotations
 
+import functools
 import time
 
 import jax
@@ -14,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from softpeg_jax.envs import primitives as P
-from softpeg_jax.envs.model import PegConfig, default_params
+from softpeg_jax.envs.model import PegConfig, default_params, validate_params
 from softpeg_jax.envs.peg_env import make_peg_env
 from softpeg_jax.envs.skill_graph import run_skill_graph
 
@@ -80,8 +81,11 @@ def jittered_params(key, n: int, jitter_m: float, config: PegConfig | None = Non
     return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), p).replace(hole_y=hy)
 
 
+@functools.lru_cache(maxsize=8)
 def make_run_scripted(config: PegConfig | None = None, max_attempts: int = 3):
-    """Jitted ``(params_batch, keys (n, 2)) -> GraphResult`` (batched)."""
+    """Jitted ``(params_batch, keys (n, 2)) -> GraphResult`` (batched; cached per
+    (config, max_attempts), so repeated calls with the same batch size reuse
+    the compiled program)."""
     env = make_peg_env(config)
 
     def one(params, key):
@@ -91,7 +95,7 @@ def make_run_scripted(config: PegConfig | None = None, max_attempts: int = 3):
 
 
 def run_scripted(key, n_episodes: int, jitter_m: float = 0.003, config: PegConfig | None = None,
-                 max_attempts: int = 3, return_result: bool = False):
+                 max_attempts: int = 3, return_result: bool = False, params=None):
     """Scripted skill graph on ``n_episodes`` randomised resets in one vmapped jit call.
 
     Returns a bool array (n_episodes,): peg inserted to the bottom (insertion
@@ -100,7 +104,10 @@ def run_scripted(key, n_episodes: int, jitter_m: float = 0.003, config: PegConfi
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
     k_p, k_e = jax.random.split(key)
-    params = jittered_params(k_p, n_episodes, jitter_m, config)
+    if params is None:
+        params = jittered_params(k_p, n_episodes, jitter_m, config)
+    else:
+        validate_params(params)
     res = make_run_scripted(config, max_attempts)(params, jax.random.split(k_e, n_episodes))
     return (res.inserted, res) if return_result else res.inserted
 
