@@ -346,12 +346,14 @@ def restore_policy(run_dir: str, primitive: str, variant: str = "low", session: 
 
 
 def policy_template(tcfg, n_seeds: int) -> Any:
-    """Abstract (shape/dtype) policy parameters of ``n_seeds`` sessions of ``tcfg``."""
+    """Abstract (shape/dtype) :class:`TrainedPolicy` of ``n_seeds`` sessions of ``tcfg``."""
+    from softpeg_jax.pilco.train import TrainedPolicy
     from softpeg_jax.policy import init_policy
 
     d = len(tcfg.dims.state_idx)
     tpl = jax.eval_shape(
-        lambda k: init_policy(k, tcfg.policy_spec, jnp.zeros(d), jnp.eye(d)), jax.random.PRNGKey(0))
+        lambda k: TrainedPolicy(init_policy(k, tcfg.policy_spec, jnp.zeros(d), jnp.eye(d)),
+                                jnp.zeros(d), jnp.ones(d)), jax.random.PRNGKey(0))
     return jax.tree_util.tree_map(lambda t: jax.ShapeDtypeStruct((n_seeds,) + t.shape, t.dtype), tpl)
 
 

@@ -126,14 +126,17 @@ def test_restore_gives_the_same_actions(uninterrupted):
         cfg = TINY.train_config("fit", v)
         raw = state["policies"]["fit"][v]
         obs = jnp.asarray([-0.004, 0.001, 0.1, 0.01, 0.0, -0.2])
-        u_sel = policy_action(cfg.policy_spec, restored.params, cfg.dims.select_state(obs))
+        pol = restored.params
+        x = (cfg.dims.select_state(obs) - pol.state_shift) / pol.state_scale
+        u_sel = policy_action(cfg.policy_spec, pol.params, x)
         action = restored.policy(obs)
         assert action.shape == (2,)
         np.testing.assert_allclose(np.asarray(action)[list(cfg.dims.action_idx)], np.asarray(u_sel))
-        # the restored parameters are session 1's stored ones, field by field
-        for field in restored.params._fields:
-            np.testing.assert_array_equal(np.asarray(getattr(restored.params, field)),
-                                          np.asarray(raw[field])[1])
+        # the restored parameters are session 1's stored ones, leaf by leaf
+        for field in pol.params._fields:
+            np.testing.assert_array_equal(np.asarray(getattr(pol.params, field)),
+                                          np.asarray(raw["params"][field])[1])
+        np.testing.assert_array_equal(np.asarray(pol.state_scale), np.asarray(raw["state_scale"])[1])
     with pytest.raises(CheckpointError, match="session"):
         restore_policy(out, "fit", "low", session=5)
     with pytest.raises(CheckpointError, match="align"):

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 
 from softpeg_jax.dims import DimSelection
 from softpeg_jax.envs import PRIMITIVES, PegConfig, make_peg_env
-from softpeg_jax.gp import GPFitConfig, fit_gp
+from softpeg_jax.gp import GPFitConfig, fit_gp, masked_mean_std
 from softpeg_jax.pilco.optimise import PolicyOptConfig, optimise_policy
 from softpeg_jax.policy import PolicySpec, init_policy, policy_action
 from softpeg_jax.reward import expected_reward
@@ -165,6 +165,21 @@ def make_policy_spec(config: TrainConfig) -> PolicySpec:
 # --------------------------------------------------------------------------- pytrees
 
 
+class TrainedPolicy(NamedTuple):
+    """A learned controller: RBF parameters plus the state normalisation it was trained in.
+
+    The policy sees x̃ = (x - state_shift) / state_scale, with x the variant's
+    selected state (D,); shift = the primitive's initial mean, scale = the std
+    of the states visited in the random trials. PILCO (GP, rollout, reward,
+    policy) runs in these O(1) coordinates so that one optimiser step size
+    suits metres, radians and m/s alike.
+    """
+
+    params: Any  # RBFPolicyParams over x̃
+    state_shift: jax.Array  # (D,)
+    state_scale: jax.Array  # (D,)
+
+
 class Session(NamedTuple):
     """The carry of one learning session (all leaves arrays; vmappable).
 
@@ -175,7 +190,7 @@ class Session(NamedTuple):
     inputs: jax.Array  # (C, D + F) GP training inputs [x_t, u_t]
     targets: jax.Array  # (C, D) GP targets x_{t+1} - x_t
     mask: jax.Array  # (C,) bool, valid rows
-    policy: Any  # policy parameter pytree (RBFPolicyParams)
+    policy: TrainedPolicy
     trial: jax.Array  # () int32, trials recorded so far
 
 
@@ -221,12 +236,13 @@ def _all_finite(tree: Any) -> jax.Array:
 
 
 def policy_controller(
-    policy_spec: PolicySpec, dims: DimSelection, default_action: jax.Array, params: Any
+    policy_spec: PolicySpec, dims: DimSelection, default_action: jax.Array, policy: TrainedPolicy
 ) -> Callable[[jax.Array], tuple[jax.Array, jax.Array]]:
-    """A controller obs (6,) -> (full action (2,), selected action (F,)) for ``params``."""
+    """A controller obs (6,) -> (full action (2,), selected action (F,)) for ``policy``."""
 
     def controller(obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        u = policy_action(policy_spec, params, dims.select_state(obs))
+        x = (dims.select_state(obs) - policy.state_shift) / policy.state_scale
+        u = policy_action(policy_spec, policy.params, x)
         return dims.embed_action(u, default_action), u
 
     return controller
@@ -265,6 +281,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
     m0 = dims.select_state(jnp.asarray(spec.init_mean, dtype))
     s0 = jnp.diag(dims.select_state(jnp.asarray(spec.init_std, dtype)) ** 2)
     important = int(spec.important_idx)
+    opt_config = dataclasses.replace(config.opt, horizon=T)
     tol = float(spec.success_tol)
 
     prev_names = config.previous_primitives()
@@ -319,11 +336,12 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         rows_out = x[1:] - x[:-1]  # (T, D)
         finite = jnp.all(jnp.isfinite(rows_in), -1) & jnp.all(jnp.isfinite(rows_out), -1)
         start = session.trial * T
+        zero = jnp.zeros((), start.dtype)
         inputs = jax.lax.dynamic_update_slice(
-            session.inputs, jnp.where(finite[:, None], rows_in, 0.0), (start, 0)
+            session.inputs, jnp.where(finite[:, None], rows_in, 0.0), (start, zero)
         )
         targets = jax.lax.dynamic_update_slice(
-            session.targets, jnp.where(finite[:, None], rows_out, 0.0), (start, 0)
+            session.targets, jnp.where(finite[:, None], rows_out, 0.0), (start, zero)
         )
         mask = jax.lax.dynamic_update_slice(session.mask, finite, (start,))
         error = jnp.abs(obs[-1, important] - target_full[important])
@@ -363,32 +381,60 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
                       jnp.asarray(False))
 
     def init(key, env_params, prev=()):
-        """New session: empty buffer, initial policy, then the random trials."""
+        """New session: the random trials, then the state normalisation and initial policy.
+
+        The policy's centres are drawn from the initial-state Gaussian (in
+        normalised coordinates) and its lengthscales start at 1, i.e. at the
+        spread of the states the random trials visited.
+        """
         key, k_pol = jax.random.split(key)
+        placeholder = TrainedPolicy(
+            init_policy(k_pol, pspec, jnp.zeros(D, dtype), jnp.eye(D, dtype=dtype)),
+            jnp.zeros(D, dtype), jnp.ones(D, dtype))
         session = Session(
             key=key,
             inputs=jnp.zeros((config.capacity, D + F), dtype),
             targets=jnp.zeros((config.capacity, D), dtype),
             mask=jnp.zeros((config.capacity,), bool),
-            policy=init_policy(k_pol, pspec, m0, s0),
+            policy=placeholder,
             trial=jnp.zeros((), jnp.int32),
         )
-        return jax.lax.scan(
+        session, metrics = jax.lax.scan(
             lambda s, _: random_trial(s, env_params, prev), session, None,
             length=config.n_random_trials,
         )
+        _, std = masked_mean_std(session.inputs[:, :D], session.mask)
+        scale = jnp.where(jnp.isfinite(std) & (std > 0), std, 1.0)
+        nm0, ns0, _, _ = normalised_problem(m0, scale)
+        policy = TrainedPolicy(init_policy(k_pol, pspec, nm0, ns0 + jnp.eye(D, dtype=dtype)),
+                               m0, scale)
+        return session._replace(policy=policy), metrics
+
+    def normalised_problem(shift, scale):
+        """m0, S0, target, W in x̃ = (x - shift)/scale coordinates."""
+        return ((m0 - shift) / scale, s0 / jnp.outer(scale, scale), (target - shift) / scale,
+                weights * scale**2)
+
+    def normalised_data(session):
+        pol = session.policy
+        x = (session.inputs[:, :D] - pol.state_shift) / pol.state_scale
+        X = jnp.concatenate([x, session.inputs[:, D:]], axis=-1)
+        return jnp.where(session.mask[:, None], X, 0.0), session.targets / pol.state_scale
 
     def learn_trial(session, env_params, prev=()):
         """Fit GP → optimise policy → run it → append data → metrics."""
         key, k_gp, k_opt, k_start, k_ep = jax.random.split(session.key, 5)
-        gp_model, _ = fit_gp(k_gp, session.inputs, session.targets, session.mask, config.gp)
+        X, Y = normalised_data(session)
+        gp_model, _ = fit_gp(k_gp, X, Y, session.mask, config.gp)
+        nm0, ns0, ntarget, nweights = normalised_problem(session.policy.state_shift,
+                                                         session.policy.state_scale)
         params, info = optimise_policy(
-            k_opt, gp_model, pspec, m0, s0, target, weights, config.opt,
-            init_params=session.policy,
+            k_opt, gp_model, pspec, nm0, ns0, ntarget, nweights, opt_config,
+            init_params=session.policy.params,
         )
         predicted = jnp.asarray(info.best_return, dtype)
         ok = jnp.isfinite(predicted) & _all_finite(params) & _all_finite(gp_model.beta)
-        params = _tree_where(ok, params, session.policy)
+        params = session.policy._replace(params=_tree_where(ok, params, session.policy.params))
         state = start_state(k_start, env_params, prev)
         ctrl = policy_controller(pspec, dims, default_action, params)
         _, obs, actions = run_episode(state, env_params, lambda o, k: ctrl(o), k_ep)
