@@ -18,6 +18,7 @@ from .interface import Pose, VelocityServoMixin
 from .runlog import read_log
 
 LOG_NAME = "robot_log.jsonl"
+_EPS = 1e-9  # s: logged stamps are sums of float periods
 
 
 def find_log(path: str | Path) -> Path:
@@ -55,11 +56,11 @@ class ReplayBackend(VelocityServoMixin):
         return self.t
 
     def latest_pose(self) -> Pose | None:
-        i = bisect.bisect_right(self._pose_t, self.t) - 1
+        i = bisect.bisect_right(self._pose_t, self.t + _EPS) - 1
         return self._poses[i] if i >= 0 else None
 
     def logged_command_at(self, t: float) -> tuple[float, float] | None:
-        i = bisect.bisect_right(self._cmd_t, t) - 1
+        i = bisect.bisect_right(self._cmd_t, t + _EPS) - 1
         return self._cmds[i][1] if i >= 0 else None
 
     def send_velocity(self, ydot: float, zdot: float) -> None:

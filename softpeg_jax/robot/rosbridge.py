@@ -141,7 +141,10 @@ class RosbridgeBackend(VelocityServoMixin):
                 f"could not connect to rosbridge at {config.host}:{config.port} "
                 f"({config.url}) within {config.connect_timeout:g} s: {type(e).__name__}: {e}. "
                 "Is rosbridge_server running there and reachable?") from None
-        self.ros.on("close", lambda *_: self._lost.set())
+        self._gen = 0  # connections made so far after the first
+        self._gen_at_loss = 0
+        self.ros.on("close", self._on_close)
+        self.ros.on("ready", self._on_ready)
         self._pose_topic = roslibpy.Topic(self.ros, config.pose_topic, config.pose_type)
         self._pose_topic.subscribe(self._on_pose)
         self._cmd_topic = roslibpy.Topic(self.ros, config.cmd_topic, config.cmd_type)
@@ -158,6 +161,22 @@ class RosbridgeBackend(VelocityServoMixin):
             reactor.callFromThread(factory.stopTrying)
         if hasattr(factory, "maxRetries"):
             factory.maxRetries = 0
+
+    def _on_close(self, *_):
+        if not self._lost.is_set():
+            self._gen_at_loss = self._gen
+        self._lost.set()
+
+    def _on_ready(self, proto) -> None:
+        """Reconnected (reactor thread): the run is over, but make sure the arm gets a
+        zero twist (and the stop service) right away on the new connection."""
+        self._gen += 1
+        if self._lost.is_set():
+            proto.send_ros_message(self._roslibpy.Message(
+                {"op": "publish", "topic": self.cfg.cmd_topic, "msg": twist_msg(self.cfg, 0.0, 0.0)}))
+            if self._stop_srv is not None:
+                self._stop_srv.call(self._roslibpy.ServiceRequest({}), callback=lambda _r: None,
+                                    errback=lambda _e: None)
 
     def _on_pose(self, msg: dict) -> None:
         pose = pose_from_msg(self.cfg, msg, time.monotonic())
@@ -200,11 +219,12 @@ class RosbridgeBackend(VelocityServoMixin):
         reconnects by itself; wait up to ``reconnect_grace`` for it so the zero
         twist reaches the controller, else raise (the controller's own command
         timeout must then stop the arm; docs/robot.md)."""
-        if not self.ros.is_connected:
+        if self._lost.is_set() or not self.ros.is_connected:
+            # wait for roslibpy's reconnection (a new connection, not the dead one)
             deadline = time.monotonic() + self.cfg.reconnect_grace
-            while not self.ros.is_connected and time.monotonic() < deadline:
+            while not self._reconnected() and time.monotonic() < deadline:
                 time.sleep(0.02)
-            if not self.ros.is_connected:
+            if not self._reconnected():
                 raise ConnectionLost(
                     f"rosbridge at {self.cfg.host}:{self.cfg.port} unreachable: zero twist NOT delivered "
                     "(the controller's command timeout must stop the arm)")
@@ -214,6 +234,9 @@ class RosbridgeBackend(VelocityServoMixin):
                 self._stop_srv.call(self._roslibpy.ServiceRequest({}), timeout=self.cfg.service_timeout)
             except Exception as e:
                 raise RobotError(f"stop service {self.cfg.stop_service} failed: {type(e).__name__}: {e}") from None
+
+    def _reconnected(self) -> bool:
+        return bool(self.ros.is_connected) and (not self._lost.is_set() or self._gen > self._gen_at_loss)
 
     def sleep_until(self, t: float) -> None:
         dt = t - time.monotonic()

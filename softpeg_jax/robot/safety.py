@@ -141,7 +141,8 @@ class SafeRobot:
         """The latest pose, checked: fresh, connected, inside the workspace box."""
         with self._lock:
             if self._s.tripped is not None:
-                raise SafetyTripped(f"watchdog stopped the arm: {self._s.tripped}")
+                cls = {"connection lost": ConnectionLost, "stale pose": StalePose}.get(self._s.tripped, SafetyTripped)
+                raise cls(f"watchdog stopped the arm: {self._s.tripped}")
             if not self.backend.connected:
                 self._trip("connection lost")
                 raise ConnectionLost("connection to the arm dropped; arm stopped")

@@ -1,0 +1,255 @@
+"""Safety layer, run log, replay and observer on the kinematic test arm (no MJX, no jax jit)."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from softpeg_jax.robot.interface import (
+    ConnectionLost,
+    Pose,
+    RobotError,
+    RobotInterface,
+    StalePose,
+    WorkspaceExit,
+)
+from softpeg_jax.robot.kinematic import KinematicArm, KinematicBackend
+from softpeg_jax.robot.replay import ReplayBackend
+from softpeg_jax.robot.runlog import RunLog, atomic_save_npz, atomic_write_json, read_log
+from softpeg_jax.robot.safety import SafeRobot, SafetyConfig
+from softpeg_jax.robot.skills import Observer
+
+CFG = SafetyConfig(period=0.2, v_max=(0.02, 0.02), a_max=(0.1, 0.1))
+
+
+def events(path, name=None):
+    return [r for r in read_log(path) if r["kind"] == "event" and (name is None or r["event"] == name)]
+
+
+def test_backends_implement_the_interface(tmp_path):
+    assert isinstance(KinematicBackend(), RobotInterface)
+    with RunLog(tmp_path / "l.jsonl") as log:
+        assert isinstance(SafeRobot(KinematicBackend(), CFG, log), RobotInterface)
+
+
+def test_velocity_and_acceleration_clamps(tmp_path):
+    b = KinematicBackend()
+    log = RunLog(tmp_path / "robot_log.jsonl")
+    with SafeRobot(b, CFG, log) as r:
+        r.sleep_until(0.2)
+        sent = r.send_velocity(1.0, -1.0)  # 1 m/s: far over v_max, and a jump from rest
+        # from rest, one period allows a_max * period = 0.02 m/s
+        np.testing.assert_allclose(sent, [0.02, -0.02])
+        r.sleep_until(0.3)
+        sent = r.send_velocity(-1.0, 0.0)  # reversal: limited by a_max * 0.1 s per axis
+        np.testing.assert_allclose(sent, [0.01, -0.01])
+        assert b.sent[-1][1:] == pytest.approx((0.01, -0.01))
+        for k in range(4, 12):
+            r.sleep_until(0.1 * k)
+            sent = r.send_velocity(5.0, 5.0)
+        np.testing.assert_allclose(sent, [0.02, 0.02])  # settles at v_max, never above
+        assert max(abs(v) for _, vy, vz in b.sent for v in (vy, vz)) <= 0.02 + 1e-12
+    log.close()
+    clamps = events(tmp_path / "robot_log.jsonl", "clamp")
+    assert clamps and clamps[0]["cmd_raw"] == [1.0, -1.0] and clamps[0]["cmd"] == [0.02, -0.02]
+    assert b.sent[-1][1:] == (0.0, 0.0)  # stopped on exit
+
+
+def test_non_finite_command_stops(tmp_path):
+    b = KinematicBackend()
+    with RunLog(tmp_path / "l.jsonl") as log, SafeRobot(b, CFG, log) as r:
+        r.send_velocity(0.01, 0.0)
+        with pytest.raises(RobotError, match="non-finite"):
+            r.send_velocity(float("nan"), 0.0)
+        assert b.sent[-1][1:] == (0.0, 0.0)
+
+
+def test_workspace_exit_stops_and_raises(tmp_path):
+    b = KinematicBackend(KinematicArm(y=0.0, z=0.05))
+    cfg = SafetyConfig(period=0.1, box_low=(-0.01, 0.0, -1.0), box_high=(0.01, 0.1, 1.0))
+    log = RunLog(tmp_path / "l.jsonl")
+    with pytest.raises(WorkspaceExit, match="left the workspace box"):
+        with SafeRobot(b, cfg, log) as r:
+            t = 0.0
+            for _ in range(200):
+                r.send_velocity(0.03, 0.0)
+                t += 0.1
+                r.sleep_until(t)
+    log.close()
+    assert b.arm.pose().y > 0.01  # it did leave the box
+    assert b.sent[-1][1:] == (0.0, 0.0)
+    stops = [e["reason"] for e in events(tmp_path / "l.jsonl", "stop")]
+    assert "workspace exit" in stops
+
+
+class FrozenPose(KinematicBackend):
+    """Mocap that stops updating after ``freeze_at`` seconds."""
+
+    def __init__(self, freeze_at):
+        super().__init__()
+        self.freeze_at, self._last = freeze_at, None
+
+    def latest_pose(self):
+        if self.arm.t <= self.freeze_at or self._last is None:
+            self._last = self.arm.pose()
+        return self._last
+
+
+def test_watchdog_stops_on_stale_pose(tmp_path):
+    b = FrozenPose(freeze_at=0.5)
+    log = RunLog(tmp_path / "l.jsonl")
+    with pytest.raises(StalePose, match="old"):
+        with SafeRobot(b, CFG, log) as r:
+            t = 0.0
+            for _ in range(20):
+                r.send_velocity(0.01, 0.0)
+                t += 0.2
+                r.sleep_until(t)
+    log.close()
+    # stopped once the pose was older than 2 periods (0.4 s): at t = 1.0 at the latest
+    assert b.sent[-1][1:] == (0.0, 0.0)
+    assert max(t for t, vy, _ in b.sent if vy != 0.0) <= 0.9 + 1e-9
+    assert events(tmp_path / "l.jsonl", "watchdog")[0]["reason"] == "stale pose"
+
+
+class Dropping(KinematicBackend):
+    def __init__(self):
+        super().__init__()
+        self.up = True
+
+    @property
+    def connected(self):
+        return self.up
+
+
+def test_connection_drop_stops(tmp_path):
+    b = Dropping()
+    with RunLog(tmp_path / "l.jsonl") as log:
+        with pytest.raises(ConnectionLost):
+            with SafeRobot(b, CFG, log) as r:
+                r.send_velocity(0.01, 0.0)
+                b.up = False
+                r.send_velocity(0.01, 0.0)
+    assert b.sent[-1][1:] == (0.0, 0.0)
+    assert [s[1] for s in b.sent].count(0.01) == 1  # the second command never went out
+
+
+@pytest.mark.parametrize("exc", [KeyboardInterrupt, ValueError])
+def test_any_exception_or_ctrl_c_stops(tmp_path, exc):
+    b = KinematicBackend()
+    log = RunLog(tmp_path / "l.jsonl")
+    with pytest.raises(exc):
+        with SafeRobot(b, CFG, log) as r:
+            r.send_velocity(0.01, 0.01)
+            raise exc("boom")
+    log.close()
+    assert b.sent[-1][1:] == (0.0, 0.0)
+    ev = events(tmp_path / "l.jsonl", "exception")
+    assert ev and ev[0]["type"] == exc.__name__
+
+
+class WallClockArm(KinematicBackend):
+    """Kinematic arm advanced in real time, pose frozen on request (for the watchdog thread)."""
+
+    simulated = False
+
+    def __init__(self):
+        import time
+
+        super().__init__()
+        self._t0 = time.monotonic()
+        self.frozen = None
+
+    def now(self):
+        import time
+
+        return time.monotonic() - self._t0
+
+    def latest_pose(self):
+        p = self.arm.pose()
+        return self.frozen or Pose(self.now(), p.y, p.z, p.alpha)
+
+
+def test_background_watchdog_stops_a_hung_loop(tmp_path):
+    """The main loop commands motion and then hangs (no more calls): the thread stops the arm."""
+    import time
+
+    b = WallClockArm()
+    cfg = SafetyConfig(period=0.05)
+    with RunLog(tmp_path / "l.jsonl") as log:
+        with SafeRobot(b, cfg, log) as r:
+            r.send_velocity(0.005, 0.0)
+            b.frozen = b.latest_pose()
+            time.sleep(0.4)  # > 2 periods + watchdog tick
+            assert b.sent[-1][1:] == (0.0, 0.0)
+            with pytest.raises(RobotError, match="watchdog"):
+                r.send_velocity(0.005, 0.0)
+    assert events(tmp_path / "l.jsonl", "watchdog")
+
+
+def test_observer_finite_differences():
+    o = Observer()
+    x0 = o(Pose(0.0, 0.0, 0.0, 0.0))
+    np.testing.assert_allclose(x0, 0.0)
+    x1 = o(Pose(0.2, 0.002, -0.001, 0.01))
+    np.testing.assert_allclose(x1[3:], [0.01, -0.005, 0.05])
+    x2 = o(Pose(0.2, 0.002, -0.001, 0.01))  # same mocap frame again: estimate kept
+    np.testing.assert_allclose(x2[3:], x1[3:])
+
+
+def test_log_is_whole_lines_and_atomic_files(tmp_path):
+    p = tmp_path / "robot_log.jsonl"
+    with RunLog(p) as log:
+        log.tick(0.0, Pose(0.0, 1.0, 2.0, 3.0), [0.1, 0.2])
+        log.event(0.1, "x", arr=np.arange(3))
+    recs = read_log(p)
+    assert recs[0]["pose"] == [0.0, 1.0, 2.0, 3.0] and recs[1]["arr"] == [0, 1, 2]
+    with open(p, "ab") as f:
+        f.write(b'{"t": 1')  # a killed writer
+    with pytest.raises(ValueError, match="truncated"):
+        read_log(p)
+    atomic_write_json(tmp_path / "a.json", {"k": 1})
+    atomic_save_npz(tmp_path / "b.npz", x=np.ones(2))
+    assert json.loads((tmp_path / "a.json").read_text()) == {"k": 1}
+    assert sorted(os.listdir(tmp_path)) == ["a.json", "b.npz", "robot_log.jsonl"]  # no temp files left
+
+
+def test_replay_plays_back_a_logged_run(tmp_path):
+    b = KinematicBackend(KinematicArm(y=0.0, z=0.05))
+    with RunLog(tmp_path / "robot_log.jsonl") as log, SafeRobot(b, CFG, log) as r:
+        t = 0.0
+        for k in range(10):
+            r.send_velocity(0.01, -0.005)
+            t += 0.2
+            r.sleep_until(t)
+    logged = [(rec["pose"], rec["cmd"]) for rec in read_log(tmp_path / "robot_log.jsonl") if rec["kind"] == "tick"]
+    rb = ReplayBackend(tmp_path)  # the folder holding robot_log.jsonl
+    out = RunLog(tmp_path / "replay" / "robot_log.jsonl")
+    seen = []
+    with pytest.raises(StalePose):  # the log runs out -> the watchdog stops the replay
+        with SafeRobot(rb, CFG, out) as r:
+            t = r.now()
+            for k in range(20):
+                seen.append(r.latest_pose().to_json())
+                r.send_velocity(*rb.logged_command_at(r.now()))
+                t += 0.2
+                r.sleep_until(t)
+    out.close()
+    assert seen[:10] == [p for p, _ in logged]
+    assert [list(c[1:]) for c in rb.sent[:10]] == [c for _, c in logged]
+    assert rb.sent[-1][1:] == (0.0, 0.0)
+
+
+def test_replay_missing_log_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no robot log"):
+        ReplayBackend(tmp_path / "nope")
+
+
+def test_bad_safety_config_is_rejected():
+    with pytest.raises(ValueError, match="box"):
+        SafetyConfig(box_low=(0, 0, 0), box_high=(1, -1, 1))
+    with pytest.raises(ValueError, match="period"):
+        SafetyConfig(period=0)
