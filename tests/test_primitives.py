@@ -1,0 +1,114 @@
+"""Primitive specs (data), conditions on hand-made states, action/state
+projection, and the direct reset_to distributions (must match init_mean/std)."""
+
+import numpy as np
+import pytest
+import jax
+import jax.numpy as jnp
+
+from softpeg_jax.envs import (LEARNED, ORDER, PRIMITIVES, default_params, embed_action, error,
+                              get_spec, make_peg_env, precondition, project_obs, reward, success,
+                              transition)
+
+N = 32
+
+
+def test_spec_values():
+    f, a, i = PRIMITIVES["fit"], PRIMITIVES["align"], PRIMITIVES["insertion"]
+    assert (f.horizon, a.horizon, i.horizon) == (15, 10, 10)
+    assert (f.low_state_idx, a.low_state_idx, i.low_state_idx) == ((0, 3), (2, 5), (1, 4))
+    assert (f.low_action_idx, a.low_action_idx, i.low_action_idx) == ((0,), (0,), (0, 1))
+    assert (f.important_idx, a.important_idx, i.important_idx) == (0, 2, 1)
+    for name in ORDER:
+        s = PRIMITIVES[name]
+        assert s.full_state_idx == (0, 1, 2, 3, 4, 5) and s.full_action_idx == (0, 1)
+        for fld in ("target", "reward_weights", "init_mean", "init_std", "op_low", "op_high",
+                    "precondition_mean"):
+            assert len(getattr(s, fld)) == 6, (name, fld)
+        for fld in ("action_low", "action_high", "default_action"):
+            assert len(getattr(s, fld)) == 2, (name, fld)
+        assert len(s.place_mean) == 5 and len(s.place_std) == 5
+        assert all(lo < hi for lo, hi in zip(s.action_low, s.action_high))
+        assert all(lo < hi for lo, hi in zip(s.op_low, s.op_high))
+    for name in LEARNED:  # weight only on the important state
+        s = PRIMITIVES[name]
+        w = np.asarray(s.reward_weights)
+        assert w[s.important_idx] > 0 and np.count_nonzero(w) == 1
+    assert PRIMITIVES["approach"].mode == 0 and all(PRIMITIVES[n].mode == 1 for n in ORDER[1:])
+    with pytest.raises(ValueError, match="unknown primitive"):
+        get_spec("wiggle")
+    with pytest.raises(ValueError, match="variant"):
+        f.state_idx("medium")
+
+
+def test_conditions_on_hand_made_states():
+    fit, align, ins = (PRIMITIVES[n] for n in LEARNED)
+    on_surface = jnp.array([-0.010, 0.0, 0.0, 0.0, 0.0, 0.0])
+    fitted = jnp.array([0.0004, -0.0016, -0.075, 0.0, 0.0, 0.0])
+    far = jnp.array([-0.025, 0.0, 0.0, 0.0, 0.0, 0.0])
+    assert bool(precondition(fit, on_surface)) and not bool(success(fit, on_surface))
+    assert bool(success(fit, fitted)) and bool(transition(fit, fitted))
+    assert bool(error(fit, far)) and not bool(error(fit, on_surface))
+    assert not bool(transition(fit, far))
+    # align: pre-condition is the fitted state; success when upright
+    upright = fitted.at[2].set(0.005)
+    assert bool(precondition(align, fitted)) and not bool(success(align, fitted))
+    assert bool(success(align, upright)) and bool(transition(align, upright))
+    assert bool(error(align, fitted.at[0].set(0.006)))  # peg left the slot
+    # insertion: bottom reached
+    bottom = upright.at[1].set(-0.0149)
+    assert bool(precondition(ins, upright)) and not bool(success(ins, upright))
+    assert bool(success(ins, bottom)) and not bool(error(ins, bottom))
+    assert bool(error(ins, bottom.at[1].set(-0.02)))
+    assert bool(error(ins, bottom.at[1].set(jnp.nan)))
+    # batched
+    batch = jnp.stack([on_surface, fitted, far])
+    np.testing.assert_array_equal(np.asarray(success(fit, batch)), [False, True, False])
+    np.testing.assert_array_equal(np.asarray(error(fit, batch)), [False, False, True])
+
+
+def test_reward_and_projection():
+    fit = PRIMITIVES["fit"]
+    x_d = jnp.asarray(fit.target)
+    assert float(reward(fit, x_d)) == pytest.approx(1.0)
+    r1 = float(reward(fit, x_d.at[0].add(0.003)))
+    assert r1 == pytest.approx(np.exp(-0.5), rel=1e-6)
+    assert float(reward(fit, x_d.at[1].add(0.01))) == pytest.approx(1.0)  # z not weighted
+    u = embed_action(fit, jnp.array([0.02]))
+    np.testing.assert_allclose(np.asarray(u), [0.02, fit.default_action[1]])
+    np.testing.assert_allclose(np.asarray(embed_action(fit, jnp.array([0.01, -0.01]), "full")), [0.01, -0.01])
+    with pytest.raises(ValueError, match="action shape"):
+        embed_action(fit, jnp.array([0.01, 0.02]))
+    obs = jnp.arange(6.0)
+    np.testing.assert_array_equal(np.asarray(project_obs(PRIMITIVES["align"], obs)), [2.0, 5.0])
+    np.testing.assert_array_equal(np.asarray(project_obs(PRIMITIVES["insertion"], obs, "full")), np.arange(6.0))
+
+
+@pytest.fixture(scope="module")
+def starts():
+    env = make_peg_env()
+    p = default_params()
+
+    def f(key):
+        ks = jax.random.split(key, 3)
+        return {n: env.observe(env.reset_to(k, p, n), p) for n, k in zip(LEARNED, ks)}
+
+    return jax.jit(jax.vmap(f))(jax.random.split(jax.random.PRNGKey(7), N))
+
+
+@pytest.mark.parametrize("name", LEARNED)
+def test_reset_to_matches_init_distribution(starts, name):
+    spec = PRIMITIVES[name]
+    o = np.asarray(starts[name])
+    assert o.shape == (N, 6) and np.all(np.isfinite(o))
+    mean, std = np.asarray(spec.init_mean), np.asarray(spec.init_std)
+    m, s = o.mean(0), o.std(0)
+    # sample mean within 4 standard errors (+ 20 um / 2 mrad slack)
+    slack = np.array([2e-5, 2e-5, 2e-3, 1e-3, 1e-3, 0.05])
+    assert np.all(np.abs(m - mean) <= 4 * std / np.sqrt(N) + slack), (name, m, mean)
+    # spread within a factor ~2 (where it is not negligible)
+    big = std > 5e-5
+    assert np.all((s[big] > 0.4 * std[big]) & (s[big] < 2.0 * std[big])), (name, s, std)
+    # direct resets satisfy the primitive's pre-condition and are inside its range
+    assert np.all(np.asarray(precondition(spec, o)))
+    assert not np.any(np.asarray(error(spec, o)))

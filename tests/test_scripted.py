@@ -1,0 +1,94 @@
+"""Scripted reference controller: the mechanics the paper describes (tilt while
+sliding, edge drops in, align rights the peg, insertion reaches the bottom),
+the sequential protocol, the CLI and (slow) the 200-episode success rate."""
+
+import argparse
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import jax
+import jax.numpy as jnp
+
+from softpeg_jax.envs import LEARNED, PRIMITIVES, default_params, make_peg_env, precondition
+from softpeg_jax.envs.scripted import SCRIPTED, jittered_params, run_scripted, run_sequential, scripted_cli
+
+N = 3
+
+
+@pytest.fixture(scope="module")
+def seq():
+    env = make_peg_env()
+    params = jittered_params(jax.random.PRNGKey(3), N, 0.003)
+
+    def f(p, k):
+        out, final = run_sequential(env, p, k)
+        return {n: out[n][1] for n in out}, {n: out[n][2] for n in out}, env.observe(final, p)
+
+    obs, acts, final = jax.jit(jax.vmap(f))(params, jax.random.split(jax.random.PRNGKey(4), N))
+    return jax.tree_util.tree_map(np.asarray, (obs, acts, final))
+
+
+def test_fit_tilts_while_sliding_and_edge_drops_in(seq):
+    obs, acts, _ = seq
+    o = obs["fit"]  # (N, 16, 6)
+    start = o[:, 0]
+    assert np.all(np.abs(start[:, 2]) < 0.005) and np.all(np.abs(start[:, 1]) < 5e-4)
+    sliding = (o[:, :, 1] > -3e-4) & (o[:, :, 0] < -0.003)  # on the surface, left of the slot
+    tilt_sliding = np.where(sliding, o[:, :, 2], 0.0).min(axis=1)
+    assert np.all(tilt_sliding < np.deg2rad(-3.0)), np.rad2deg(tilt_sliding)  # edge leads
+    end = o[:, -1]
+    assert np.all(np.abs(end[:, 0]) < 1e-3)  # over the hole centre
+    assert np.all(end[:, 1] < -1e-3)  # dropped into the slot
+    assert np.all(end[:, 2] < np.deg2rad(-2.0))  # still tilted: only the edge is in
+    assert np.all(acts["fit"][:, :, 1] == 0.0)  # z was never commanded
+
+
+def test_align_rights_the_peg_and_insertion_reaches_bottom(seq):
+    obs, _, final = seq
+    a = obs["align"]
+    assert np.all(np.abs(a[:, -1, 2]) < 0.25 * np.abs(a[:, 0, 2]))
+    assert np.all(np.abs(a[:, -1, 2]) < PRIMITIVES["align"].success_tol)
+    ins = obs["insertion"]
+    depth = float(default_params().hole_depth)
+    assert np.all(ins[:, -1, 1] < -depth + 5e-4)
+    assert np.all(final[:, 1] > -depth - 5e-4)  # stopped by the bottom, not through it
+
+
+def test_sequential_starts_satisfy_preconditions(seq):
+    obs, _, _ = seq
+    for name in LEARNED:
+        spec = PRIMITIVES[name]
+        assert np.all(np.asarray(precondition(spec, obs[name][:, 0]))), name
+        # the sequential start is close to the direct-reset distribution
+        diff = np.abs(obs[name][:, 0, :3] - np.asarray(spec.init_mean[:3]))
+        assert np.all(diff <= 3 * np.asarray(spec.init_std[:3]) + np.array([3e-4, 8e-4, 0.01])), (name, diff)
+
+
+def test_scripted_cli_prints_success_rate(capsys):
+    args = argparse.Namespace(episodes=6, seed=0, jitter_mm=3.0)
+    assert scripted_cli(args) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[-1].startswith("success_rate=")
+    assert float(lines[-1].split("=")[1]) >= 5 / 6
+
+
+@pytest.mark.slow
+def test_scripted_200_episodes():
+    ok = np.asarray(run_scripted(jax.random.PRNGKey(0), 200, 0.003))
+    assert ok.mean() >= 0.95, ok.mean()
+
+
+@pytest.mark.slow
+def test_float32_scripted_run():
+    code = ("import jax, numpy as np;"
+            "from softpeg_jax.envs.scripted import run_scripted;"
+            "ok = np.asarray(run_scripted(jax.random.PRNGKey(0), 4, 0.003));"
+            "assert jax.numpy.zeros(1).dtype == np.float32;"
+            "print('OK32', ok.mean())")
+    env = dict(os.environ, JAX_ENABLE_X64="0")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "OK32 1.0" in r.stdout
