@@ -172,11 +172,11 @@ def _free_port():
         return s.getsockname()[1]
 
 
-def test_unreachable_bridge_names_host_and_port(capsys):
+def test_unreachable_bridge_names_host_and_port(capsys, tmp_path):
     port = _free_port()
     with pytest.raises(ConnectionFailed, match=f"127.0.0.1:{port}"):
         RosbridgeBackend(dataclasses.replace(BASE, port=port, connect_timeout=1.0))
     rc = cli.main(["robot", "learn", "--primitive", "fit", "--backend", "rosbridge", "--host", "127.0.0.1",
-                   "--port", str(port), "--connect-timeout", "1", "--out", "/tmp/never_written_softpeg"])
+                   "--port", str(port), "--connect-timeout", "1", "--out", str(tmp_path / "s")])
     assert rc == 2
     assert f"127.0.0.1:{port}" in capsys.readouterr().err

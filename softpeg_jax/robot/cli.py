@@ -168,8 +168,6 @@ def make_backend(args):
 
 
 def run(args: argparse.Namespace) -> int:
-    import os
-
     if args.robot_command == "run":
         pre = _check_run_args(args)
     else:
@@ -180,17 +178,20 @@ def run(args: argparse.Namespace) -> int:
         import jax
 
         jax.config.update("jax_enable_x64", True)  # the policies and GPs are float64
-        from softpeg_jax.robot.interface import ConnectionFailed
+        from softpeg_jax.robot.interface import ConnectionFailed, RobotError
 
         safety = _safety(args)
+        # everything that can be checked without the arm is checked before connecting
+        try:
+            job = (_prepare_graph if args.robot_command == "run" else _prepare_learn)(args)
+        except (RobotError, ValueError, FileNotFoundError) as e:
+            return _err(str(e))
         try:
             backend = make_backend(args)
-        except ConnectionFailed as e:
-            return _err(str(e))
-        except (FileNotFoundError, ValueError) as e:
+        except (ConnectionFailed, FileNotFoundError, ValueError) as e:
             return _err(str(e))
         try:
-            return (_run_graph if args.robot_command == "run" else _learn)(args, backend, safety)
+            return job(backend, safety)
         finally:
             try:
                 backend.close()
@@ -239,14 +240,8 @@ def _check_learn_args(args) -> str | None:
     return None
 
 
-def _run_graph(args, backend, safety) -> int:
-    import time
-    from pathlib import Path
-
+def _prepare_graph(args):
     from softpeg_jax.robot import skills
-    from softpeg_jax.robot.interface import RobotError
-    from softpeg_jax.robot.runlog import RunLog, atomic_write_json
-    from softpeg_jax.robot.safety import SafeRobot
 
     horizons = {h.partition("=")[0]: int(h.partition("=")[2]) for h in args.horizon}
     cfg = skills.SkillConfig(rate=args.rate, position_only=args.position_only, max_retries=args.retries,
@@ -259,12 +254,25 @@ def _run_graph(args, backend, safety) -> int:
         try:
             pols = skills.restore_run_policies(args.run_dir, cfg.variant, session=args.session)
         except (CheckpointError, ValueError, FileNotFoundError) as e:
-            hint = " (train it, or drop --position-only)" if args.position_only else ""
-            return _err(f"cannot restore the {cfg.variant} policies from {args.run_dir}: {e}{hint}")
+            hint = " (train that variant, or drop --position-only)" if args.position_only else \
+                " (train that variant, or pass --position-only for the *_pos policies)"
+            raise ValueError(f"cannot restore the {cfg.variant} policies from {args.run_dir}: {e}{hint}") from None
     for p, lp in pols.items():
         if abs(lp.control_hz - args.rate) > 1e-9:
             print(f"softpeg robot: note: {p} policy was trained at {lp.control_hz:g} Hz, running at {args.rate:g} Hz",
                   file=sys.stderr)
+    return lambda backend, safety: _run_graph(args, backend, safety, cfg, pols)
+
+
+def _run_graph(args, backend, safety, cfg, pols) -> int:
+    import time
+    from pathlib import Path
+
+    from softpeg_jax.robot import skills
+    from softpeg_jax.robot.interface import RobotError
+    from softpeg_jax.robot.runlog import RunLog, atomic_write_json
+    from softpeg_jax.robot.safety import SafeRobot
+
     out = Path(args.out or Path("robot_runs") / time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()))
     log = RunLog(out / "robot_log.jsonl")
     try:
@@ -288,25 +296,27 @@ def _run_graph(args, backend, safety) -> int:
     return 0 if res.success else 1
 
 
-def _learn(args, backend, safety) -> int:
+def _prepare_learn(args):
+    from softpeg_jax.robot import skills
+    from softpeg_jax.robot.learn import LearnConfig, RobotLearner, earlier_policies
+
+    lcfg = LearnConfig(primitive=args.primitive, variant=args.variant, random_trials=args.random_trials,
+                       trials=args.trials, horizon=args.horizon, seed=args.seed, n_basis=args.n_basis,
+                       gp_steps=args.gp_steps, opt_steps=args.opt_steps, opt_restarts=args.opt_restarts)
+    cfg = skills.SkillConfig(rate=args.rate, position_only=args.variant.endswith("_pos"))
+    horizons: dict = {}
+    prev = earlier_policies(args.primitive, args.out, args.run_dir, args.variant, horizons)
+    learner = RobotLearner(args.out, lcfg)
+    return lambda backend, safety: _learn(args, backend, safety, learner, prev, horizons, cfg)
+
+
+def _learn(args, backend, safety, learner, prev, horizons, cfg) -> int:
     from pathlib import Path
 
-    from softpeg_jax.robot import skills
     from softpeg_jax.robot.interface import RobotError
-    from softpeg_jax.robot.learn import LearnConfig, RobotLearner, earlier_policies
     from softpeg_jax.robot.runlog import RunLog
     from softpeg_jax.robot.safety import SafeRobot
 
-    try:
-        lcfg = LearnConfig(primitive=args.primitive, variant=args.variant, random_trials=args.random_trials,
-                           trials=args.trials, horizon=args.horizon, seed=args.seed, n_basis=args.n_basis,
-                           gp_steps=args.gp_steps, opt_steps=args.opt_steps, opt_restarts=args.opt_restarts)
-        cfg = skills.SkillConfig(rate=args.rate, position_only=args.variant.endswith("_pos"))
-        horizons: dict = {}
-        prev = earlier_policies(args.primitive, args.out, args.run_dir, args.variant, horizons)
-        learner = RobotLearner(args.out, lcfg)
-    except (RobotError, ValueError, FileNotFoundError) as e:
-        return _err(str(e))
     log = RunLog(Path(args.out) / "robot_log.jsonl")
     try:
         with SafeRobot(backend, safety, log) as robot:
@@ -322,5 +332,5 @@ def _learn(args, backend, safety) -> int:
         return 3
     finally:
         log.close()
-    print(f"{args.primitive}: {lcfg.n_total} trials in {learner.dir}")
+    print(f"{args.primitive}: {learner.cfg.n_total} trials in {learner.dir}")
     return 0

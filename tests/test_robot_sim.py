@@ -1,0 +1,144 @@
+"""The sim backend (MJX model) behind the robot interface: skill graph, CLI, learning on the "robot".
+
+All tests run at the default 5 Hz so the one PegEnv (and its jitted step) is shared.
+"""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from softpeg_jax import cli
+from softpeg_jax.robot import skills
+from softpeg_jax.robot.runlog import RunLog, read_log
+from softpeg_jax.robot.safety import SafeRobot, SafetyConfig
+from softpeg_jax.robot.sim import SimBackend
+
+RATE = 5.0
+
+
+def test_sim_runs_the_whole_skill_graph(tmp_path):
+    """approach -> contact -> fit -> align -> insertion in the MJX model, all transitions taken,
+    with the envs' scripted reference controllers standing in for good policies."""
+    from softpeg_jax.envs.scripted import SCRIPTED
+
+    b = SimBackend(control_hz=RATE)
+    fns = {p: jax.jit(SCRIPTED[p]) for p in skills.LEARNED}
+    pols = {p: (lambda o, f=f: np.asarray(f(jnp.asarray(o)))) for p, f in fns.items()}
+    cfg = skills.SkillConfig(rate=RATE, max_retries=1)
+    log = RunLog(tmp_path / "robot_log.jsonl")
+    with SafeRobot(b, SafetyConfig(period=1 / RATE), log) as r:
+        res = skills.run_skill_graph(r, pols, {"fit": 4, "align": 3, "insertion": 3}, cfg)
+    log.close()
+    assert res.success, [(x.name, x.status, x.reason) for x in res.results]
+    assert [x.name for x in res.results] == list(skills.ORDER)
+    assert all(x.status == "transition" for x in res.results)
+    final = res.results[-1].obs[-1]
+    assert final[1] < -0.014  # the peg is at the bottom of the hole (insertion target z = -15 mm)
+    assert b.wrist_calls[:2] == [False, True]  # rigid for approach, soft from contact on
+    recs = read_log(tmp_path / "robot_log.jsonl")
+    ticks = [x for x in recs if x["kind"] == "tick" and x.get("primitive") == "fit"]
+    assert len(ticks) == 4 and all(len(x["obs"]) == 6 for x in ticks)
+    assert recs[-1]["event"] == "end"
+
+
+def test_cli_run_with_untrained_policies_retries_and_logs(tmp_path, capsys):
+    """The restore path's controller (policy_controller over freshly initialised RBF
+    policies): fit cannot transition, so the runner goes back to the pre-condition and retries."""
+    out = tmp_path / "run"
+    rc = cli.main(["robot", "run", "--backend", "sim", "--untrained", "--position-only", "--retries", "1",
+                   "--horizon", "fit=5", "--out", str(out)])
+    assert rc == 1, capsys.readouterr()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["success"] is False and summary["failed_at"] == "fit"
+    assert summary["attempts"]["fit"] == 2
+    names = [p["name"] for p in summary["primitives"]]
+    assert names == ["approach", "contact", "fit", "approach", "contact", "fit"]
+    ev = [x["event"] for x in read_log(out / "robot_log.jsonl") if x["kind"] == "event"]
+    assert "back_to_precondition" in ev and ev[-1] == "end"
+    pol = [x for x in read_log(out / "robot_log.jsonl") if x.get("event") == "policies"][0]
+    assert pol["position_only"] and pol["sources"]["fit"] == "fresh:fit/low_pos"
+
+
+def test_cli_run_errors(tmp_path, capsys):
+    assert cli.main(["robot", "run", "--backend", "sim", "--run", str(tmp_path / "missing")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert cli.main(["robot", "run", "--backend", "sim"]) == 2
+    assert "--run DIR is required" in capsys.readouterr().err
+    assert cli.main(["robot", "run", "--backend", "rosbridge", "--untrained"]) == 2
+    assert "refused on a real arm" in capsys.readouterr().err
+    assert cli.main(["robot", "run", "--backend", "replay", "--untrained"]) == 2
+    assert "--replay" in capsys.readouterr().err
+    assert cli.main(["robot", "learn", "--primitive", "fit", "--backend", "replay", "--out", str(tmp_path)]) == 2
+    assert "not replay" in capsys.readouterr().err
+    assert cli.main(["robot", "run", "--backend", "sim", "--untrained", "--horizon", "screw=3"]) == 2
+    assert "PRIMITIVE=T" in capsys.readouterr().err
+    for argv in (["robot", "run", "--backend", "sim", "--rate", "0"],
+                 ["robot", "run", "--backend", "ros"],
+                 ["robot", "learn", "--primitive", "screw", "--backend", "sim", "--out", "x"],
+                 ["robot", "learn", "--primitive", "fit", "--backend", "sim", "--out", "x", "--random-trials", "0"],
+                 ["robot", "run", "--backend", "sim", "--workspace", "1,2,3"]):
+        with pytest.raises(SystemExit):
+            cli.main(argv)
+
+
+def _trial_bytes(d):
+    return {p.name: p.read_bytes() for p in sorted(d.glob("trial_*.npz"))}
+
+
+def test_learning_on_the_robot_is_resumable(tmp_path, capsys):
+    out = tmp_path / "learn"
+    base = ["robot", "learn", "--primitive", "fit", "--backend", "sim", "--out", str(out), "--random-trials", "1",
+            "--n-basis", "3", "--gp-steps", "5", "--opt-steps", "3", "--opt-restarts", "1", "--horizon", "5"]
+    assert cli.main(base + ["--trials", "1"]) == 0, capsys.readouterr().err
+    d = out / "fit"
+    first = _trial_bytes(d)
+    assert sorted(first) == ["trial_000.npz", "trial_001.npz"] and (d / "policy_001.npz").is_file()
+    with np.load(d / "trial_001.npz") as z:
+        assert str(z["kind"]) == "policy" and z["obs"].shape[1] == 6 and z["actions"].shape[1] == 2
+        assert z["obs"].shape[0] == z["actions"].shape[0] + 1 and np.isfinite(z["predicted_return"])
+        assert np.abs(z["actions"]).max() <= 0.03 + 1e-12  # the data are the clamped commands
+    # resume: one more learning trial; the saved trials are not touched
+    assert cli.main(base + ["--trials", "2"]) == 0, capsys.readouterr().err
+    again = _trial_bytes(d)
+    assert sorted(again) == ["trial_000.npz", "trial_001.npz", "trial_002.npz"]
+    assert all(again[k] == v for k, v in first.items())
+    meta = json.loads((d / "learn.json").read_text())
+    assert [t["kind"] for t in meta["trials"]] == ["random", "policy", "policy"]
+    # nothing left to do
+    assert cli.main(base + ["--trials", "2"]) == 0
+    assert _trial_bytes(d) == again
+    # a different session config in the same folder is refused
+    capsys.readouterr()
+    assert cli.main([a if a != "3" else "4" for a in base] + ["--trials", "2"]) == 2
+    assert "different config" in capsys.readouterr().err
+    # align needs a fit policy first: present in this --out
+    assert cli.main(["robot", "learn", "--primitive", "align", "--backend", "sim",
+                     "--out", str(tmp_path / "empty")]) == 2
+    assert "learn fit first" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_sim_runs_the_graph_with_policies_restored_from_a_training_run(tmp_path):
+    """A tiny real training run (softpeg_jax.sweep) -> restore_policy -> the robot runner."""
+    from softpeg_jax.sweep import SweepConfig, run_sweep
+
+    cfg = SweepConfig(primitives=("fit", "align", "insertion"), variants=("low_pos",), n_seeds=1,
+                      n_random_trials=1, n_learning_trials=1, n_basis=3, gp_restarts=1, gp_steps=5,
+                      opt_restarts=1, opt_steps=3, eval_runs=1)
+    run_dir = tmp_path / "train"
+    run_sweep(cfg, str(run_dir), progress=lambda s: None)
+    out = tmp_path / "robot"
+    rc = cli.main(["robot", "run", "--backend", "sim", "--run", str(run_dir), "--position-only",
+                   "--continue-on-failure", "--retries", "0", "--out", str(out)])
+    assert rc in (0, 1)
+    summary = json.loads((out / "summary.json").read_text())
+    assert [p["name"] for p in summary["primitives"]][:3] == ["approach", "contact", "fit"]
+    pol = [x for x in read_log(out / "robot_log.jsonl") if x.get("event") == "policies"][0]
+    assert pol["sources"]["insertion"].endswith("insertion/low_pos/session0")
+    # a variant the run did not train is a clear error
+    assert cli.main(["robot", "run", "--backend", "sim", "--run", str(run_dir), "--out", str(tmp_path / "x")]) == 2
