@@ -46,6 +46,7 @@ class GraphResult:
       obs_trace: (S, 6) noise-free observation after every control step.
       node_trace: (S,) int32 node that ran at each control step (-1 = idle/done).
       action_trace: (S, 2) applied commands.
+      qpos_trace: (S, 5) qpos after every control step (for rendering).
     """
 
     inserted: jax.Array
@@ -57,6 +58,7 @@ class GraphResult:
     obs_trace: jax.Array
     node_trace: jax.Array
     action_trace: jax.Array
+    qpos_trace: jax.Array
 
 
 def _tree_where(c, a, b):
@@ -129,14 +131,15 @@ def run_skill_graph(env: PegEnv, params: PegParams, key: jax.Array,
         entered = entered.at[new_node].add(moved.astype(jnp.int32))
         trace_node = jnp.where(done, -1, node)
         carry = (st, new_node, new_t, attempts, done_new, inserted, ever, entered)
-        return carry, (obs_new, trace_node, jnp.where(done, 0.0, action))
+        return carry, (obs_new, trace_node, jnp.where(done, 0.0, action), st.data.qpos)
 
     carry0 = (state0, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), jnp.ones((), jnp.int32),
               jnp.zeros((), bool), jnp.zeros((), bool), jnp.zeros(n_nodes, bool),
               jnp.zeros(n_nodes, jnp.int32).at[0].set(1))
     keys = jax.random.split(k_noise, total)
-    (st, node, _, attempts, done, inserted, ever, entered), (obs_tr, node_tr, act_tr) = jax.lax.scan(
+    (st, node, _, attempts, done, inserted, ever, entered), (obs_tr, node_tr, act_tr, q_tr) = jax.lax.scan(
         body, carry0, keys)
     return GraphResult(inserted=inserted, stage_success=ever, stage_attempts=entered,
                        attempts=attempts, final_obs=env.observe(st, params), final_state=st,
-                       obs_trace=obs_tr, node_trace=node_tr, action_trace=act_tr)
+                       obs_trace=obs_tr, node_trace=node_tr, action_trace=act_tr,
+                       qpos_trace=q_tr)

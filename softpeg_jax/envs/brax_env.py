@@ -1,0 +1,100 @@
+"""brax.envs.Env for one learned primitive (fit | align | insertion), in the
+lower dimensional ('low') or full ('full') variant, so brax's trainers can run
+on the MJX peg-in-hole model.
+
+* reset(rng): ``PegEnv.reset_to(rng, params, primitive)`` (the primitive's
+  initial-state distribution).
+* obs: the variant's state ``project_obs(spec, obs6)`` (noisy if the params
+  carry obs_noise > 0).
+* action: in [-1, 1]^k (brax policies squash with tanh), mapped affinely to
+  [spec.action_low, spec.action_high] for the learned dims; unlearned dims get
+  ``spec.default_action``.
+* reward: the paper's saturating reward exp(-1/2 (x - x_d)^T W (x - x_d)) on the
+  noise-free full state (same W for both variants).
+* done: after ``spec.horizon`` steps or when the error condition fires.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env, State
+
+from softpeg_jax.envs import primitives as P
+from softpeg_jax.envs.model import PegConfig, PegParams, default_params, validate_params
+from softpeg_jax.envs.peg_env import make_peg_env
+
+
+class PegPrimitiveEnv(Env):
+    """brax Env of one learned primitive.
+
+    Args:
+      primitive: 'fit' | 'align' | 'insertion'.
+      variant: 'low' (lower dimensional system) or 'full' (all dims).
+      config: PegConfig (default PegConfig()).
+      params: PegParams (default default_params()); validated here.
+      horizon: episode length in control steps (default spec.horizon).
+    """
+
+    def __init__(self, primitive: str = "fit", variant: str = "low", config: PegConfig | None = None,
+                 params: PegParams | None = None, horizon: int | None = None):
+        if primitive not in P.LEARNED:
+            raise ValueError(f"unknown primitive {primitive!r}; expected one of {P.LEARNED}")
+        self.spec = P.PRIMITIVES[primitive]
+        self.state_idx = self.spec.state_idx(variant)
+        self.action_idx = self.spec.action_idx(variant)
+        self.variant = variant
+        self.primitive = primitive
+        self.peg = make_peg_env(config)
+        self.params = validate_params(params if params is not None else default_params(config))
+        self.horizon = int(self.spec.horizon if horizon is None else horizon)
+        if self.horizon < 1:
+            raise ValueError("horizon must be >= 1")
+
+    def _obs(self, es, key):
+        o = self.peg.observe(es, self.params, key)
+        return o[jnp.asarray(self.state_idx)]
+
+    def _scale(self, action):
+        lo = jnp.asarray(self.spec.action_low, action.dtype)[jnp.asarray(self.action_idx)]
+        hi = jnp.asarray(self.spec.action_high, action.dtype)[jnp.asarray(self.action_idx)]
+        a = jnp.clip(action, -1.0, 1.0)
+        return P.embed_action(self.spec, lo + 0.5 * (a + 1.0) * (hi - lo), self.variant)
+
+    def reset(self, rng: jax.Array) -> State:
+        k_reset, k_obs, k_next = jax.random.split(rng, 3)
+        es = self.peg.reset_to(k_reset, self.params, self.primitive)
+        full = self.peg.observe(es, self.params)
+        zero = jnp.zeros((), full.dtype)
+        metrics = {"important_error": jnp.abs(full[self.spec.important_idx]
+                                              - self.spec.target[self.spec.important_idx]),
+                   "success": zero}
+        return State(pipeline_state=es, obs=self._obs(es, k_obs), reward=zero, done=zero,
+                     metrics=metrics, info={"rng": k_next})
+
+    def step(self, state: State, action: jax.Array) -> State:
+        if action.shape[-1:] != (self.action_size,):
+            raise ValueError(f"action must have shape ({self.action_size},), got {action.shape}")
+        rng, k_obs = jax.random.split(state.info["rng"])
+        es = self.peg.step(state.pipeline_state, self._scale(action), self.params)
+        full = self.peg.observe(es, self.params)
+        rew = P.reward(self.spec, full)
+        done = (es.step >= self.horizon) | P.error(self.spec, full)
+        metrics = {"important_error": jnp.abs(full[self.spec.important_idx]
+                                              - self.spec.target[self.spec.important_idx]),
+                   "success": P.success(self.spec, full).astype(full.dtype)}
+        info = dict(state.info, rng=rng)
+        return state.replace(pipeline_state=es, obs=self._obs(es, k_obs), reward=rew.astype(full.dtype),
+                             done=done.astype(full.dtype), metrics=metrics, info=info)
+
+    @property
+    def observation_size(self) -> int:
+        return len(self.state_idx)
+
+    @property
+    def action_size(self) -> int:
+        return len(self.action_idx)
+
+    @property
+    def backend(self) -> str:
+        return "mjx"

@@ -1,0 +1,51 @@
+"""brax Env wrapper of the learned primitives: sizes, jit reset/step, reward,
+and a short rollout through brax's training wrappers (vmap + auto-reset)."""
+
+import numpy as np
+import pytest
+import jax
+import jax.numpy as jnp
+from brax.envs.wrappers import training
+
+from softpeg_jax.envs import PRIMITIVES
+from softpeg_jax.envs.brax_env import PegPrimitiveEnv
+
+
+def test_sizes_and_validation():
+    assert (PegPrimitiveEnv("fit").observation_size, PegPrimitiveEnv("fit").action_size) == (2, 1)
+    assert (PegPrimitiveEnv("align").observation_size, PegPrimitiveEnv("align").action_size) == (2, 1)
+    assert (PegPrimitiveEnv("insertion").observation_size, PegPrimitiveEnv("insertion").action_size) == (2, 2)
+    full = PegPrimitiveEnv("align", "full")
+    assert (full.observation_size, full.action_size, full.backend) == (6, 2, "mjx")
+    with pytest.raises(ValueError, match="unknown primitive"):
+        PegPrimitiveEnv("approach")
+    with pytest.raises(ValueError, match="variant"):
+        PegPrimitiveEnv("fit", "tiny")
+
+
+@pytest.fixture(scope="module")
+def rollout():
+    env = training.wrap(PegPrimitiveEnv("fit", "low"), episode_length=PRIMITIVES["fit"].horizon)
+    reset = jax.jit(env.reset)
+    step = jax.jit(env.step)
+    n, t = 2, 17  # run past one episode to exercise auto-reset
+    st = reset(jax.random.split(jax.random.PRNGKey(0), n))
+    first = st
+    rewards, dones, ys = [], [], []
+    for _ in range(t):
+        st = step(st, jnp.ones((n, 1)))  # full speed +y
+        rewards.append(np.asarray(st.reward))
+        dones.append(np.asarray(st.done))
+        ys.append(np.asarray(st.obs[:, 0]))
+    return first, np.array(rewards), np.array(dones), np.array(ys)
+
+
+def test_brax_rollout(rollout):
+    first, rewards, dones, ys = rollout
+    assert first.obs.shape == (2, 2)
+    assert np.all(np.isfinite(rewards)) and np.all((rewards >= 0) & (rewards <= 1))
+    # moving +y at u_max drives the peg into the slot: reward rises from ~0
+    assert rewards[0].max() < 0.01 and rewards.max() > 0.5
+    assert np.all(dones[PRIMITIVES["fit"].horizon - 1] == 1.0)
+    # auto-reset puts y back near the fit start after the episode ended
+    assert np.all(ys[-1] < -0.005)
