@@ -117,7 +117,7 @@ def scripted_cli(args) -> int:
     n = int(args.episodes)
     jit_m = float(args.jitter_mm) * 1e-3
     print(f"scripted skill graph: episodes={n} seed={args.seed} hole jitter=+-{args.jitter_mm} mm "
-          f"device={jax.devices()[0].device_kind}", flush=True)
+          f"device={jax.devices()[0].device_kind} dtype={jnp.zeros(()).dtype}", flush=True)
     t0 = time.time()
     ok, res = run_scripted(jax.random.PRNGKey(int(args.seed)), n, jit_m, return_result=True)
     ok = np.asarray(ok)
