@@ -149,20 +149,37 @@ class PrimitivePrograms:
     ``init(keys, env_params, prev)`` and ``learn(sessions, env_params, prev)``
     take dicts variant -> batched (leading axis = sessions) pytrees and return
     dicts of the same: one program, one ``vmap`` per variant.
+
+    With a ``mesh`` (see :mod:`softpeg_jax.distributed`) the program is a
+    ``shard_map`` over the mesh's session axis: inputs must be global arrays
+    whose session axis is a multiple of the mesh size (``SessionLayout.put``)
+    and env_params replicated. ``session_chunk`` runs each device's sessions
+    that many at a time (``lax.map``); ``remat`` rematerialises the rollout in
+    the policy gradient. Neither changes the results.
     """
 
-    def __init__(self, sweep: SweepConfig, primitive: str, env=None):
-        self.trainers = {v: make_train(sweep.train_config(primitive, v), env) for v in sweep.variants}
+    def __init__(self, sweep: SweepConfig, primitive: str, env=None, *, mesh=None,
+                 session_chunk: int | None = None, remat: bool = False):
+        from softpeg_jax import distributed as dist
+
+        self.mesh, self.session_chunk, self.remat = mesh, session_chunk, remat
+
+        def tcfg(v):
+            c = sweep.train_config(primitive, v)
+            return dataclasses.replace(c, opt=dataclasses.replace(c.opt, remat=True)) if remat else c
+
+        self.trainers = {v: make_train(tcfg(v), env) for v in sweep.variants}
+        per = lambda f, axes: dist.batch_sessions(f, axes, session_chunk)  # noqa: E731
 
         def init(keys, env_params, prev):
             return {
-                v: jax.vmap(t.init, in_axes=(0, None, 0))(keys[v], env_params, prev[v])
+                v: per(t.init, (0, None, 0))(keys[v], env_params, prev[v])
                 for v, t in self.trainers.items()
             }
 
         def learn(sessions, env_params, prev):
             return {
-                v: jax.vmap(t.learn_trial, in_axes=(0, None, 0))(sessions[v], env_params, prev[v])
+                v: per(t.learn_trial, (0, None, 0))(sessions[v], env_params, prev[v])
                 for v, t in self.trainers.items()
             }
 
@@ -170,19 +187,21 @@ class PrimitivePrograms:
             def one(t):
                 run = lambda p, k, pr: t.run_policy(p, env_params, k, pr)[1][-1]  # final obs
                 per_run = jax.vmap(run, in_axes=(None, 0, None))  # runs
-                return jax.vmap(per_run, in_axes=(0, 0, 0))  # sessions
+                return per(per_run, (0, 0, 0))  # sessions
 
             return {v: one(t)(policies[v], keys[v], prev[v]) for v, t in self.trainers.items()}
 
-        self.init = jax.jit(init)
-        self.learn = jax.jit(learn)
-        self.evaluate = jax.jit(evaluate)
+        self.init = dist.shard_sessions(init, mesh, replicated_args=(1,), n_args=3)
+        self.learn = dist.shard_sessions(learn, mesh, replicated_args=(1,), n_args=3)
+        self.evaluate = dist.shard_sessions(evaluate, mesh, replicated_args=(1,), n_args=4)
 
 
 @functools.lru_cache(maxsize=16)
-def primitive_programs(config: SweepConfig, primitive: str) -> PrimitivePrograms:
+def primitive_programs(config: SweepConfig, primitive: str, mesh=None, session_chunk=None,
+                       remat: bool = False) -> PrimitivePrograms:
     """Cached :class:`PrimitivePrograms` (a resumed or repeated sweep reuses compilations)."""
-    return PrimitivePrograms(config, primitive, _env())
+    return PrimitivePrograms(config, primitive, _env(), mesh=mesh, session_chunk=session_chunk,
+                             remat=remat)
 
 
 @functools.lru_cache(maxsize=1)
@@ -214,6 +233,7 @@ def run_sweep(
     resume: bool = False,
     progress: Callable[[str], None] = _log,
     stop_after_trials: int | None = None,
+    parallel=None,
 ) -> dict:
     """Run (or resume) the sweep; write the run folder; return the results dict.
 
@@ -224,6 +244,11 @@ def run_sweep(
       progress: called with one line per trial.
       stop_after_trials: stop (as if interrupted) after this many trials in this
         call, checkpoint included; for tests of resume.
+      parallel: a :class:`softpeg_jax.distributed.Parallel` (sessions sharded
+        over a device mesh spanning every process, chunking, remat); ``None``:
+        one device, as before. In a multi-process run every process calls
+        ``run_sweep`` with the same arguments; process 0 writes the run
+        folder's files, all of them take part in the orbax checkpoints.
 
     Returns:
       ``{"results": {primitive: {variant: {...}}}, "evaluation": ..., "timing": ...}``.
@@ -233,14 +258,23 @@ def run_sweep(
         raise ValueError(
             f"SweepConfig.float64={config.float64} but jax_enable_x64={jax.config.jax_enable_x64}; "
             "set jax.config.update('jax_enable_x64', True) before running a float64 sweep")
+    from softpeg_jax import distributed as dist
+
+    mesh = None if parallel is None else parallel.resolved_mesh()
+    layout = dist.SessionLayout(config.n_seeds, mesh)
+    main = dist.is_main_process()
+    if not main:
+        progress = lambda s: None  # noqa: E731
     run = ckpt.RunFolder(out_dir)
     if resume:
         run.check_config(config.to_json())
-    else:
+    elif main:
         run.create(config.to_json())
+    dist.barrier("softpeg-run-folder")
 
     env = _env()
     env_params = default_params()
+    env_params_in = layout.replicate(env_params)
     n_trials = config.n_random_trials + config.n_learning_trials
     state = run.restore_latest() if resume else None
     if resume and state is None:
@@ -255,19 +289,22 @@ def run_sweep(
     for pi, primitive in enumerate(config.primitives):
         if pi < start_pi:
             continue  # finished before the interruption
-        progs = primitive_programs(config, primitive)
         prev = _previous_policies(config, primitive, policies)
+        prev_in = layout.put(prev)
+        progs = _programs_for(config, primitive, parallel, mesh, layout, env_params_in, prev_in)
         if state is not None and state["progress"]["primitive"] == pi and state["sessions"]:
-            sessions = ckpt.sessions_from_tree(state["sessions"], progs, config, env_params, prev)
+            sessions = layout.put(
+                ckpt.sessions_from_tree(state["sessions"], progs, config, env_params, prev))
             done = int(state["progress"]["trial"])
             progress(f"[{primitive}] resumed at trial {done}/{n_trials}")
         else:
             t0 = time.perf_counter()
-            keys = _session_keys(config.seed, pi, config.variants, config.n_seeds)
-            out = progs.init(keys, env_params, prev)
+            keys = layout.put(_session_keys(config.seed, pi, config.variants, config.n_seeds))
+            out = progs.init(keys, env_params_in, prev_in)
             sessions = {v: o[0] for v, o in out.items()}
+            host = layout.get({v: o[1] for v, o in out.items()})
             metrics[primitive] = {
-                v: _alloc_metrics(_metrics_to_host(o[1]), n_trials) for v, o in out.items()
+                v: _alloc_metrics(_metrics_to_host(m), n_trials) for v, m in host.items()
             }
             jax.block_until_ready(sessions)
             timing[f"{primitive}/init_s"] = time.perf_counter() - t0
@@ -276,15 +313,16 @@ def run_sweep(
         t_learn = time.perf_counter()
         while done < n_trials:
             if stop_after_trials is not None and trials_this_call >= stop_after_trials:
-                run.save(_state(pi, done, sessions, metrics, policies, timing))
+                run.save(_state(pi, done, layout.get(sessions), metrics, policies, timing))
                 progress(f"stopped after {trials_this_call} trials (checkpoint at trial {done})")
                 run.close()
                 return {}
             t0 = time.perf_counter()
-            out = progs.learn(sessions, env_params, prev)
+            out = progs.learn(sessions, env_params_in, prev_in)
             sessions = {v: o[0] for v, o in out.items()}
-            for v, o in out.items():
-                m = _metrics_to_host(o[1])
+            host = layout.get({v: o[1] for v, o in out.items()})
+            for v, hm in host.items():
+                m = _metrics_to_host(hm)
                 for k, a in m.items():
                     metrics[primitive][v][k][:, done] = a
             done += 1
@@ -298,18 +336,48 @@ def run_sweep(
             progress(f"[{primitive}] trial {done - config.n_random_trials}/{config.n_learning_trials}"
                      f" ({dt:.1f}s)  {summary}")
             if config.checkpoint_every and (done - config.n_random_trials) % config.checkpoint_every == 0:
-                run.save(_state(pi, done, sessions, metrics, policies, timing))
+                run.save(_state(pi, done, layout.get(sessions), metrics, policies, timing))
         timing[f"{primitive}/learn_s"] = timing.get(f"{primitive}/learn_s", 0.0) + (
             time.perf_counter() - t_learn)
-        policies[primitive] = {v: jax.device_get(s.policy) for v, s in sessions.items()}
+        policies[primitive] = layout.get({v: s.policy for v, s in sessions.items()})
         run.save(_state(pi + 1, 0, {}, metrics, policies, timing))
         state = None
 
-    evaluation = evaluate_policies(config, env, env_params, policies, progress)
+    evaluation = evaluate_policies(config, env, env_params, policies, progress, parallel=parallel)
     results = assemble_results(config, metrics, evaluation, timing)
-    run.write_outputs(results)
+    if mesh is not None:
+        results["parallel"] = {
+            "n_devices": int(mesh.size), "n_processes": int(jax.process_count()),
+            "padded_sessions": int(layout.n_pad), "session_chunk": progs.session_chunk,
+            "remat": bool(parallel.remat),
+        }
+    if main:
+        run.write_outputs(results)
+    dist.barrier("softpeg-outputs")
     run.close()
     return results
+
+
+def _programs_for(config, primitive, parallel, mesh, layout, env_params_in, prev_in):
+    """The primitive's programs under ``parallel``, resolving ``session_chunk='auto'``."""
+    if parallel is None:
+        return primitive_programs(config, primitive)
+    from softpeg_jax import distributed as dist
+
+    chunk = parallel.session_chunk
+    if chunk == "auto" and dist.memory_limit(mesh.local_devices[0]) is None:
+        chunk = None  # the backend reports no limit (CPU): no chunking
+    if chunk == "auto":
+
+        probe = primitive_programs(config, primitive, mesh, None, parallel.remat)
+        keys = layout.put(_session_keys(config.seed, 0, config.variants, config.n_seeds))
+        sess = jax.eval_shape(lambda k: {v: o[0] for v, o in probe.init(k, env_params_in, prev_in).items()},
+                              keys)
+        sess = jax.tree_util.tree_map(
+            lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=layout.sharding), sess)
+        chunk = dist.auto_session_chunk(probe.learn, (sess, env_params_in, prev_in),
+                                        layout.n_pad // mesh.size)
+    return primitive_programs(config, primitive, mesh, chunk, parallel.remat)
 
 
 def _alloc_metrics(random_part: dict[str, np.ndarray], n_trials: int) -> dict[str, np.ndarray]:
@@ -341,7 +409,7 @@ def _state(pi, trial, sessions, metrics, policies, timing) -> dict:
     }
 
 
-def evaluate_policies(config, env, env_params, policies, progress=_log) -> dict:
+def evaluate_policies(config, env, env_params, policies, progress=_log, parallel=None) -> dict:
     """Success rates of the learned policies: ``eval_runs`` runs per session.
 
     Under the sequential protocol each primitive starts where the learned
@@ -350,15 +418,22 @@ def evaluate_policies(config, env, env_params, policies, progress=_log) -> dict:
     """
     seq = SweepConfig(**{**dataclasses.asdict(config), "protocol": "sequential"}) \
         if tuple(config.primitives) == LEARNED_PRIMITIVES[: len(config.primitives)] else config
+    from softpeg_jax import distributed as dist
+
+    mesh = None if parallel is None else parallel.resolved_mesh()
+    layout = dist.SessionLayout(config.n_seeds, mesh)
+    chunk = None if parallel is None or parallel.session_chunk == "auto" else parallel.session_chunk
     out: dict[str, dict[str, dict]] = {}
     for pi, primitive in enumerate(config.primitives):
-        progs = primitive_programs(seq, primitive)
+        progs = (primitive_programs(seq, primitive) if parallel is None else
+                 primitive_programs(seq, primitive, mesh, chunk, parallel.remat))
         prev = _previous_policies(seq, primitive, policies)
         base = jax.random.fold_in(jax.random.PRNGKey(config.seed + 10_000), pi)
         keys = {v: jax.random.split(jax.random.fold_in(base, i), (config.n_seeds, config.eval_runs))
                 for i, v in enumerate(config.variants)}
-        final = progs.evaluate({v: policies[primitive][v] for v in config.variants}, env_params,
-                               keys, prev)
+        final = layout.get(progs.evaluate(
+            layout.put({v: policies[primitive][v] for v in config.variants}),
+            layout.replicate(env_params), layout.put(keys), layout.put(prev)))
         spec = progs.trainers[config.variants[0]].config.spec
         out[primitive] = {}
         for v, obs in final.items():

@@ -33,6 +33,32 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--protocol", choices=("direct", "sequential"))
     p.add_argument("--checkpoint-every", type=int, help="trials between checkpoints (0: per primitive)")
     p.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
+    g = p.add_argument_group("scale-out (never changes the results)")
+    g.add_argument("--coordinator", help="multi-process: coordinator HOST:PORT (process 0's); "
+                   "or env JAX_COORDINATOR_ADDRESS")
+    g.add_argument("--num-processes", type=positive_int, help="multi-process: number of processes "
+                   "(or env JAX_NUM_PROCESSES)")
+    g.add_argument("--process-id", type=int, help="multi-process: this process's index "
+                   "(or env JAX_PROCESS_ID)")
+    g.add_argument("--session-chunk", type=_chunk, default="auto",
+                   help="sessions per device run at once: an int, 'auto' (from device memory; "
+                   "no chunking where the backend reports no limit) or 'none' (default auto)")
+    g.add_argument("--remat", action="store_true",
+                   help="rematerialise the rollout in the policy gradient (less memory)")
+    g.add_argument("--single-device", action="store_true",
+                   help="do not shard sessions over devices (the pre-mesh code path)")
+
+
+def _chunk(text: str):
+    if text in ("auto", "none"):
+        return None if text == "none" else "auto"
+    try:
+        c = int(text)
+    except ValueError:
+        c = 0
+    if c < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive int, 'auto' or 'none', got {text!r}")
+    return c
 
 
 def config_from_args(args: argparse.Namespace):
@@ -55,16 +81,23 @@ def run(args: argparse.Namespace) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", not args.float32)
+    from softpeg_jax import distributed as dist
     from softpeg_jax.checkpoint import CheckpointError
     from softpeg_jax.sweep import run_sweep
     from softpeg_jax import report
 
     try:
+        dist.initialize(getattr(args, "coordinator", None), getattr(args, "num_processes", None),
+                        getattr(args, "process_id", None))
+        parallel = None if getattr(args, "single_device", False) else dist.Parallel(
+            session_chunk=getattr(args, "session_chunk", "auto"), remat=getattr(args, "remat", False))
         cfg = config_from_args(args)
-        results = run_sweep(cfg, args.out, resume=args.resume)
+        results = run_sweep(cfg, args.out, resume=args.resume, parallel=parallel)
     except (ValueError, CheckpointError) as e:
         print(f"softpeg sweep: error: {e}", file=sys.stderr)
         return 2
+    if not dist.is_main_process():
+        return 0
     print(report.markdown_table(results))
     print(f"wrote {args.out}/results.json, table.md, fig4.png")
     return 0

@@ -29,13 +29,16 @@ __all__ = ["PolicyOptConfig", "PolicyOptInfo", "optimise_policy", "select_best"]
 class PolicyOptConfig:
     """n_steps: fixed iteration budget per restart; learning_rate: Adam step;
     n_restarts: parallel restarts (restart 0 warm-starts from ``init_params``
-    when given); optimiser: 'adam' | 'lbfgs'; horizon: T of the rollout."""
+    when given); optimiser: 'adam' | 'lbfgs'; horizon: T of the rollout; remat: rematerialise
+    the rollout's per-step propagation in the gradient (less memory, more compute;
+    same results)."""
 
     n_steps: int = 100
     learning_rate: float = 0.02
     n_restarts: int = 4
     optimiser: str = "adam"
     horizon: int = 15
+    remat: bool = False
 
     def __post_init__(self):
         if self.n_steps < 0 or self.n_restarts < 1 or self.horizon < 1:
@@ -82,7 +85,8 @@ def _random_inits(key, spec, m0, s0, R):
 
 def _optimise_core(inits, gp_model, spec, m0, s0, target, weights, config):
     def loss(p):
-        return -expected_return_core(gp_model, spec, p, m0, s0, config.horizon, target, weights)
+        return -expected_return_core(gp_model, spec, p, m0, s0, config.horizon, target, weights,
+                                     config.remat)
 
     def one(p0):
         best_p, best_v, trace = _run_optimiser(loss, p0, config.n_steps, config.optimiser, config.learning_rate)

@@ -79,12 +79,18 @@ def propagate(gp_model: GPModel, spec: PolicySpec, policy_params, m, s):
     return _propagate_jit(gp_model, spec, policy_params, jnp.asarray(m), jnp.asarray(s))
 
 
-def rollout_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights) -> Trajectory:
+def rollout_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights,
+                 remat: bool = False) -> Trajectory:
+    """``remat`` (static): rematerialise each step's propagation in the backward
+    pass (``jax.checkpoint``): the gradient stores only the (m, s) carries."""
     r0, v0 = expected_reward_core(m0, s0, target, weights)
+    prop = propagate_core
+    if remat:
+        prop = jax.checkpoint(propagate_core, static_argnums=(1,))
 
     def step(carry, _):
         m, s = carry
-        m, s = propagate_core(gp_model, spec, policy_params, m, s)
+        m, s = prop(gp_model, spec, policy_params, m, s)
         r, v = expected_reward_core(m, s, target, weights)
         return (m, s), (m, s, r, v)
 
@@ -115,8 +121,9 @@ def rollout(gp_model: GPModel, spec: PolicySpec, policy_params, m0, s0, horizon:
                         jnp.asarray(target, m0.dtype), jnp.asarray(weights, m0.dtype))
 
 
-def expected_return_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights):
-    traj = rollout_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights)
+def expected_return_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights,
+                         remat: bool = False):
+    traj = rollout_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights, remat)
     return jnp.sum(traj.reward_means[1:])
 
 

@@ -1,0 +1,136 @@
+"""Scale-out: sessions sharded over (fake CPU) devices give the single-device results.
+
+The multi-device runs need XLA_FLAGS before JAX starts, so they run as
+subprocesses (``python -m sweeps.two_process_check --worker``), concurrently,
+with fast-compiling XLA:CPU flags (the same for every run compared). Tiny
+sweep: fit/low, 3 seeds (uneven against 2 and 4 devices), 1 random + 1
+learning trial.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from softpeg_jax import distributed as dist
+from sweeps import two_process_check as tpc
+
+
+# --------------------------------------------------------------------------- in-process units
+
+
+def test_batch_sessions_chunked_equals_vmap():
+    f = lambda x, c, y: (jnp.sin(x) * c + y.sum(), {"y": y * c})  # noqa: E731
+    xs, ys = jnp.arange(5.0), jnp.arange(15.0).reshape(5, 3)
+    want = dist.batch_sessions(f, (0, None, 0))(xs, 2.0, ys)
+    for chunk in (1, 2, 5, 8):
+        got = jax.jit(dist.batch_sessions(f, (0, None, 0), chunk))(xs, 2.0, ys)
+        jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-14), got, want)
+
+
+def test_layout_round_trip_and_padding_sizes():
+    mesh = dist.session_mesh()
+    layout = dist.SessionLayout(3, mesh)
+    assert layout.n_pad % mesh.size == 0 and layout.n_pad >= 3
+    tree = {"a": np.arange(6.0).reshape(3, 2), "b": (np.array([1, 2, 3], np.int32),)}
+    back = layout.get(layout.put(tree))
+    np.testing.assert_array_equal(back["a"], tree["a"])
+    np.testing.assert_array_equal(back["b"][0], tree["b"][0])
+    with pytest.raises(ValueError, match="leading session axis"):
+        layout.put({"a": np.zeros((4, 2))})
+    plain = dist.SessionLayout(3, None)
+    assert plain.n_pad == 3
+    np.testing.assert_array_equal(plain.get(plain.put(tree))["a"], tree["a"])
+    assert dist._pad_rows(np.arange(3), 4).tolist() == [0, 1, 2, 2]
+
+
+def test_initialize_and_parallel_validation(monkeypatch):
+    for k in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID"):
+        monkeypatch.delenv(k, raising=False)
+    assert dist.initialize() is False
+    assert dist.initialize(num_processes=1) is False
+    with pytest.raises(ValueError, match="--num-processes"):
+        dist.initialize("127.0.0.1:1234")
+    monkeypatch.setenv("JAX_COORDINATOR_ADDRESS", "127.0.0.1:1234")
+    monkeypatch.setenv("JAX_NUM_PROCESSES", "2")
+    monkeypatch.setenv("JAX_PROCESS_ID", "2")
+    with pytest.raises(ValueError, match="process_id"):
+        dist.initialize()
+    with pytest.raises(ValueError, match="session_chunk"):
+        dist.Parallel(session_chunk=0)
+    assert dist.Parallel(session_chunk="auto").session_chunk == "auto"
+    assert dist.memory_limit() is None  # CPU reports no limit -> 'auto' means no chunking
+
+
+def test_cli_scale_out_flags():
+    from softpeg_jax.cli import build_parser
+
+    args = build_parser().parse_args(
+        ["sweep", "--out", "x", "--coordinator", "127.0.0.1:9", "--num-processes", "2",
+         "--process-id", "1", "--session-chunk", "4", "--remat"])
+    assert (args.coordinator, args.num_processes, args.process_id) == ("127.0.0.1:9", 2, 1)
+    assert args.session_chunk == 4 and args.remat
+    args = build_parser().parse_args(["sweep", "--out", "x"])
+    assert args.session_chunk == "auto" and not args.remat and not args.single_device
+    assert build_parser().parse_args(["sweep", "--out", "x", "--session-chunk", "none"]).session_chunk is None
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["sweep", "--out", "x", "--session-chunk", "0"])
+
+
+# --------------------------------------------------------------------------- multi-device (subprocesses)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """Concurrent runs of the tiny sweep: 1 device plain; 4 devices; 2 devices chunk 1 + remat."""
+    root = tmp_path_factory.mktemp("dist")
+    specs = {
+        "single": (["single"], 1),
+        "mesh4": (["mesh"], 4),
+        "mesh2_chunk_remat": (["mesh", "--chunk", "1", "--remat"], 2),
+    }
+    procs = {name: tpc.spawn([str(root / name), *args], n) for name, (args, n) in specs.items()}
+    infos = {name: tpc.finish(p, name) for name, p in procs.items()}
+    return root, infos
+
+
+def test_sharded_uneven_sessions_equal_single_device(runs):
+    root, infos = runs
+    assert infos["single"]["devices"] == 1 and infos["single"]["parallel"] is None
+    assert infos["mesh4"]["devices"] == 4
+    assert infos["mesh4"]["parallel"]["padded_sessions"] == 4  # 3 sessions padded to 4 devices
+    ref = tpc.load_results(str(root / "single"))
+    assert len(ref["results"]["fit"]["low"]["error"]) == 3
+    assert np.all(np.isfinite(np.asarray(ref["results"]["fit"]["low"]["error"])))
+    assert tpc.compare(ref, tpc.load_results(str(root / "mesh4"))) == []
+
+
+def test_chunked_rematerialised_sharded_equals_single_device(runs):
+    root, infos = runs
+    par = infos["mesh2_chunk_remat"]["parallel"]
+    assert par == {"n_devices": 2, "n_processes": 1, "padded_sessions": 4, "session_chunk": 1,
+                   "remat": True}
+    ref = tpc.load_results(str(root / "single"))
+    assert tpc.compare(ref, tpc.load_results(str(root / "mesh2_chunk_remat"))) == []
+
+
+def test_sharded_checkpoint_holds_only_real_sessions(runs):
+    from softpeg_jax.checkpoint import CheckpointError, RunFolder, restore_policy
+
+    root, _ = runs
+    state = RunFolder(str(root / "mesh4")).restore_latest()
+    err = state["metrics"]["fit"]["low"]["error"]
+    assert err.shape[0] == 3
+    pol = restore_policy(str(root / "mesh4"), "fit", "low", session=2)
+    ref = restore_policy(str(root / "single"), "fit", "low", session=2)
+    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12),
+                           pol.params, ref.params)
+    with pytest.raises(CheckpointError, match="out of range"):
+        restore_policy(str(root / "mesh4"), "fit", "low", session=3)
+    with open(root / "mesh4" / "results.json") as f:
+        assert json.load(f)["parallel"]["n_devices"] == 4
