@@ -88,6 +88,7 @@ def test_vmap_over_sessions_matches_unbatched(gp_model):
             np.testing.assert_allclose(b[s], a, rtol=1e-5, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_linear_policy_lbfgs_runs(gp_model):
     spec = PolicySpec(kind="linear", state_dim=2, action_dim=1, u_max=(1.0,), saturation="sin")
     cfg = PolicyOptConfig(n_steps=8, n_restarts=2, optimiser="lbfgs", horizon=10)

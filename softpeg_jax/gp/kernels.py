@@ -7,6 +7,7 @@ for a single output; lift them with ``vmap`` over outputs / sessions.
 from __future__ import annotations
 
 import jax.numpy as jnp
+from jax.scipy.linalg import solve_triangular
 
 __all__ = [
     "default_jitter",
@@ -14,6 +15,7 @@ __all__ = [
     "se_kernel",
     "masked_gram",
     "symmetrise",
+    "chol_solve",
 ]
 
 
@@ -76,3 +78,14 @@ def masked_gram(X, mask, lengthscales, signal_var, noise_var, jitter=None) -> jn
     K = jnp.where(mm, K, jnp.zeros_like(K))
     diag = jnp.where(mask, noise_var + jitter * signal_var, jnp.ones_like(mask, dtype=K.dtype))
     return K + jnp.diag(diag)
+
+
+def chol_solve(L: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
+    """Solve ``(L Lᵀ) x = b`` with two triangular solves.
+
+    L: (N, N) lower Cholesky factor; b: (N,) or (N, K). (Used instead of
+    ``jax.scipy.linalg.cho_solve``, whose reverse-mode derivative w.r.t. the
+    factor is ~100× slower on XLA CPU.)
+    """
+    y = solve_triangular(L, b, lower=True)
+    return solve_triangular(L, y, lower=True, trans=1)

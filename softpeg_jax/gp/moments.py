@@ -23,9 +23,8 @@ from typing import Optional, Tuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.linalg import cho_solve
 
-from .kernels import symmetrise
+from .kernels import chol_solve, symmetrise
 from .regression import GPModel, make_gp_model, validate_gp_data
 from .validation import check_gaussian
 
@@ -82,7 +81,7 @@ def moment_match(
         il = 1.0 / ell
         inn = nu * il  # Λ^-½ ν
         L = _chol_psd_plus_identity(il[:, None] * s * il[None, :] + eye)
-        t = cho_solve((L, True), inn.T).T  # B⁻¹ Λ^-½ ν
+        t = chol_solve(L, inn.T).T  # B⁻¹ Λ^-½ ν
         half_logdet = jnp.sum(jnp.log(jnp.diagonal(L)))
         q = sf2 * jnp.exp(-0.5 * jnp.sum(inn * t, axis=1) - half_logdet) * fmask
         bq = b * q
@@ -108,8 +107,8 @@ def moment_match(
         L = _chol_psd_plus_identity(dh[:, None] * s * dh[None, :] + eye)
         u = nu * (ia / dh)
         v = nu * (ib / dh)
-        Pu = u - cho_solve((L, True), u.T).T  # (I − B⁻¹) u
-        Pv = v - cho_solve((L, True), v.T).T
+        Pu = u - chol_solve(L, u.T).T  # (I − B⁻¹) u
+        Pv = v - chol_solve(L, v.T).T
         qa = jnp.sum(u * Pu, axis=1)
         qb = jnp.sum(v * Pv, axis=1)
         half_logdet = jnp.sum(jnp.log(jnp.diagonal(L)))

@@ -21,9 +21,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax.scipy.linalg import cho_solve
+from jax.scipy.linalg import solve_triangular
 
-from .kernels import default_jitter, masked_gram, se_kernel
+from .kernels import chol_solve, default_jitter, masked_gram, se_kernel
 from .validation import check_finite, check_positive, check_shape, concrete
 
 __all__ = [
@@ -175,10 +175,10 @@ def _factorise_one(X, y, mask, ell, sf2, sn2, y_mean):
     K = masked_gram(X, mask, ell, sf2, sn2)
     L = jnp.linalg.cholesky(K)
     mm = mask[:, None] & mask[None, :]
-    iK = cho_solve((L, True), jnp.eye(K.shape[0], dtype=K.dtype))
+    iK = chol_solve(L, jnp.eye(K.shape[0], dtype=K.dtype))
     iK = jnp.where(mm, 0.5 * (iK + iK.T), 0.0)
     r = jnp.where(mask, y - y_mean, 0.0)
-    beta = jnp.where(mask, cho_solve((L, True), r), 0.0)
+    beta = jnp.where(mask, chol_solve(L, r), 0.0)
     return beta, iK
 
 
@@ -238,9 +238,9 @@ def nlml(X, y, mask, lengthscales, signal_var, noise_var) -> jnp.ndarray:
     K = masked_gram(X, mask, lengthscales, signal_var, noise_var)
     L = jnp.linalg.cholesky(K)
     r = jnp.where(mask, y, 0.0)
-    alpha = cho_solve((L, True), r)
+    a = solve_triangular(L, r, lower=True)  # yᵀK⁻¹y = ‖L⁻¹y‖²
     n = jnp.sum(mask.astype(K.dtype))
-    return 0.5 * r @ alpha + jnp.sum(jnp.log(jnp.diagonal(L))) + 0.5 * n * jnp.log(2 * jnp.pi)
+    return 0.5 * a @ a + jnp.sum(jnp.log(jnp.diagonal(L))) + 0.5 * n * jnp.log(2 * jnp.pi)
 
 
 def masked_mean_std(A, mask):

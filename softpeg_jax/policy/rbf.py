@@ -13,9 +13,8 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jax.scipy.linalg import cho_solve
 
-from ..gp.kernels import masked_gram, se_kernel
+from ..gp.kernels import chol_solve, masked_gram, se_kernel
 from ..gp.moments import moment_match
 
 __all__ = ["RBFPolicyParams", "rbf_weights", "rbf_action", "rbf_moments", "init_rbf"]
@@ -39,7 +38,7 @@ def rbf_weights(params: RBFPolicyParams, noise_var) -> jnp.ndarray:
 
     def one_out(log_ell, t):
         K = masked_gram(params.centres, mask, jnp.exp(log_ell), one, jnp.asarray(noise_var, dtype))
-        return cho_solve((jnp.linalg.cholesky(K), True), t)
+        return chol_solve(jnp.linalg.cholesky(K), t)
 
     return jax.vmap(one_out, in_axes=(0, 1))(params.log_lengthscales, params.targets)
 

@@ -1,0 +1,163 @@
+"""Benchmark of the PILCO kernels: rollout value-and-gradient and GP fitting.
+
+Times (excluding compilation, reported separately) for
+
+* one value-and-gradient of J(θ) over a T-step moment-matched rollout
+  (RBF policy, sin saturation) w.r.t. the policy parameters, and
+* one GP fit (fixed optimiser budget, all restarts and outputs),
+
+for N training points, the low-dimensional system (3 GP inputs = 2 states +
+1 action, E = 2 outputs) and the full system (8 inputs = 6 + 2, E = 6), for a
+single session and a batch of sessions (vmap), in float64.
+
+    python -m sweeps.benchmark_kernels            # full table (GPU-sized)
+    python -m sweeps.benchmark_kernels --quick    # small smoke run
+    python -m sweeps.benchmark_kernels --out bench.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from softpeg_jax.gp import GPFitConfig, make_gp_model  # noqa: E402
+from softpeg_jax.gp.regression import _fit_gp_core  # noqa: E402
+from softpeg_jax.pilco.rollout import expected_return_core  # noqa: E402
+from softpeg_jax.policy import PolicySpec, init_policy  # noqa: E402
+
+DIMS = {"low": (2, 1), "full": (6, 2)}  # (state dim D, action dim F); GP inputs D+F, outputs D
+
+
+def _session_data(rng, N, D, F):
+    x = rng.normal(size=(N, D))
+    u = rng.uniform(-1, 1, size=(N, F))
+    A = np.eye(D) + 0.1 * rng.normal(size=(D, D))
+    B = 0.1 * rng.normal(size=(D, F))
+    dx = (x @ (A - np.eye(D)).T + u @ B.T) * 0.5 + 0.05 * np.sin(x) + 1e-3 * rng.normal(size=(N, D))
+    return np.concatenate([x, u], 1), dx
+
+
+def _problem(seed, N, D, F, batch, n_basis):
+    rng = np.random.default_rng(seed)
+    spec = PolicySpec(kind="rbf", state_dim=D, action_dim=F, n_basis=n_basis, u_max=(1.0,) * F, saturation="sin")
+    m0 = jnp.zeros(D)
+    s0 = 0.01 * jnp.eye(D)
+    Xs, Ys, models, params = [], [], [], []
+    for b in range(batch):
+        X, Y = _session_data(rng, N, D, F)
+        Xs.append(X)
+        Ys.append(Y)
+        ell = rng.uniform(1.0, 3.0, size=(D, D + F))
+        models.append(make_gp_model(X, Y, np.ones(N, bool), ell, np.full(D, 0.1), np.full(D, 1e-4)))
+        params.append(init_policy(jax.random.PRNGKey(seed * 1000 + b), spec, m0, s0 * 10))
+    stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
+    return spec, m0, s0, jnp.stack(Xs), jnp.stack(Ys), stack(models), stack(params)
+
+
+def _time(fn, args, reps):
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(*args))  # warm-up
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts), compile_s
+
+
+def bench_rollout(spec, m0, s0, models, params, batch, horizon, reps):
+    target = jnp.ones(spec.state_dim) * 0.5
+    weights = jnp.ones(spec.state_dim)
+
+    def vg(model, p):
+        return jax.value_and_grad(
+            lambda q: expected_return_core(model, spec, q, m0, s0, horizon, target, weights))(p)
+
+    if batch == 1:
+        one = jax.tree_util.tree_map(lambda a: a[0], (models, params))
+        return _time(vg, one, reps)
+    return _time(jax.vmap(vg), (models, params), reps)
+
+
+def bench_fit(X, Y, batch, cfg, reps):
+    N = X.shape[1]
+    keys = jax.random.split(jax.random.PRNGKey(0), batch)
+    mask = jnp.ones((batch, N), bool)
+
+    def fit(k, x, y, m):
+        model, info = _fit_gp_core(k, x, y, m, cfg)
+        return model.beta, info.nlml
+
+    if batch == 1:
+        return _time(fit, (keys[0], X[0], Y[0], mask[0]), reps)
+    return _time(jax.vmap(fit), (keys, X, Y, mask), reps)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="small set: N=60, batches 1 and 4, short fits")
+    ap.add_argument("--out", type=str, default=None, help="write the results as JSON")
+    ap.add_argument("--sizes", type=str, default=None, help="comma list of N (default 60,180,330)")
+    ap.add_argument("--batches", type=str, default=None, help="comma list of batch sizes (default 1,60)")
+    ap.add_argument("--dims", type=str, default="low,full")
+    ap.add_argument("--horizon", type=int, default=15)
+    ap.add_argument("--n-basis", type=int, default=10)
+    ap.add_argument("--fit-steps", type=int, default=None, help="GP optimiser iterations (default 100)")
+    ap.add_argument("--fit-restarts", type=int, default=2)
+    ap.add_argument("--reps", type=int, default=None)
+    ap.add_argument("--skip-fit", action="store_true")
+    ap.add_argument("--skip-rollout", action="store_true")
+    a = ap.parse_args(argv)
+    sizes = [int(s) for s in (a.sizes or ("60" if a.quick else "60,180,330")).split(",")]
+    batches = [int(s) for s in (a.batches or ("1,4" if a.quick else "1,60")).split(",")]
+    fit_steps = a.fit_steps if a.fit_steps is not None else (20 if a.quick else 100)
+    reps = a.reps if a.reps is not None else (2 if a.quick else 3)
+    cfg = GPFitConfig(n_restarts=a.fit_restarts, n_steps=fit_steps)
+    dev = jax.devices()[0]
+    print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, python {platform.python_version()}, "
+          f"float64, horizon {a.horizon}, H={a.n_basis}, fit: adam {fit_steps} steps x {a.fit_restarts} restarts")
+    hdr = f"{'dims':<5} {'N':>4} {'batch':>5} | {'rollout v&g ms':>14} {'compile s':>9} | {'GP fit ms':>10} {'compile s':>9}"
+    print(hdr)
+    print("-" * len(hdr))
+    rows = []
+    for dims in a.dims.split(","):
+        D, F = DIMS[dims]
+        for N in sizes:
+            for B in batches:
+                spec, m0, s0, X, Y, models, params = _problem(N + B, N, D, F, B, a.n_basis)
+                row = dict(dims=dims, gp_inputs=D + F, outputs=D, N=N, batch=B)
+                if not a.skip_rollout:
+                    t, c = bench_rollout(spec, m0, s0, models, params, B, a.horizon, reps)
+                    row.update(rollout_vg_s=t, rollout_compile_s=c)
+                if not a.skip_fit:
+                    t, c = bench_fit(X, Y, B, cfg, reps)
+                    row.update(fit_s=t, fit_compile_s=c)
+                rows.append(row)
+                f = lambda k: f"{row[k] * 1e3:14.1f}" if k in row else f"{'-':>14}"  # noqa: E731
+                g = lambda k: f"{row[k]:9.2f}" if k in row else f"{'-':>9}"  # noqa: E731
+                print(f"{dims:<5} {N:>4} {B:>5} | {f('rollout_vg_s')} {g('rollout_compile_s')} | "
+                      f"{f('fit_s')[4:]} {g('fit_compile_s')}", flush=True)
+    result = dict(device=dev.device_kind, platform=dev.platform, jax=jax.__version__, horizon=a.horizon,
+                  n_basis=a.n_basis, fit_steps=fit_steps, fit_restarts=a.fit_restarts, reps=reps, rows=rows)
+    if a.out:
+        with open(a.out, "w") as fh:
+            json.dump(result, fh, indent=2)
+        print(f"wrote {a.out}")
+    return result
+
+
+if __name__ == "__main__":
+    sys.exit(0 if main() else 1)
