@@ -113,6 +113,11 @@ class SafeRobot:
             self._thread.join(timeout=2 * self.config.period + 1.0)
         try:
             self.stop(reason="exit" if exc_type is None else f"exit on {exc_type.__name__}")
+        except Exception as e:
+            self.log.event(self._now_safe(), "stop_failed", error=f"{type(e).__name__}: {e}")
+            if exc_type is None:
+                raise
+            # keep the original error; the failed stop is in the log (and the message says why)
         finally:
             self.log.event(self._now_safe(), "end")
         return False  # never swallow
