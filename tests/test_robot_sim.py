@@ -63,6 +63,22 @@ def test_cli_run_with_untrained_policies_retries_and_logs(tmp_path, capsys):
     pol = [x for x in read_log(out / "robot_log.jsonl") if x.get("event") == "policies"][0]
     assert pol["position_only"] and pol["sources"]["fit"] == "fresh:fit/low_pos"
 
+    # replay that log with the same policies: same decisions, same policy commands
+    rep = tmp_path / "replay"
+    rc = cli.main(["robot", "run", "--backend", "replay", "--replay", str(out), "--untrained", "--position-only",
+                   "--retries", "1", "--horizon", "fit=5", "--out", str(rep)])
+    assert rc == 1
+    again = json.loads((rep / "summary.json").read_text())
+    assert [(p["name"], p["status"]) for p in again["primitives"]] == \
+        [(p["name"], p["status"]) for p in summary["primitives"]]
+
+    def fit_cmds(d):
+        return np.array([x["cmd"] for x in read_log(d / "robot_log.jsonl")
+                         if x["kind"] == "tick" and x.get("primitive") == "fit"])
+
+    assert len(fit_cmds(out)) == 10
+    np.testing.assert_allclose(fit_cmds(rep), fit_cmds(out), atol=1e-12)
+
 
 def test_cli_run_errors(tmp_path, capsys):
     assert cli.main(["robot", "run", "--backend", "sim", "--run", str(tmp_path / "missing")]) == 2
