@@ -192,7 +192,8 @@ class PegEnv:
         Sets the wrist mode of the primitive (rigid for 'approach', soft otherwise),
         then scans ``obs_t -> controller(obs_t) -> step``. Returns
         ``(final_state, obs (T+1, 6), actions (T, 2))``; obs[0] is the start
-        observation, actions are the clipped commands actually applied.
+        observation, obs are what the controller saw (with params.obs_noise
+        when ``key`` is given), actions are the clipped commands applied.
         """
         from softpeg_jax.envs.primitives import PRIMITIVES
 
