@@ -37,7 +37,7 @@ AXIS = "sessions"
 
 __all__ = [
     "AXIS", "Parallel", "SessionLayout", "initialize", "session_mesh", "batch_sessions",
-    "shard_sessions", "auto_session_chunk", "memory_limit", "is_main_process", "barrier", "gather_to_host",
+    "shard_sessions", "auto_session_chunk", "memory_limit", "is_main_process", "barrier", "gather_to_host", "localise_env_model",
 ]
 
 
@@ -83,7 +83,7 @@ def is_main_process() -> bool:
     return jax.process_index() == 0
 
 
-_SYNC_TIMEOUT_MS = 2 * 3600 * 1000  # processes may be far apart (compilation under load)
+_SYNC_TIMEOUT_MS = 3600 * 1000  # processes may be far apart (compilation under load)
 _sync_counter = [0]
 
 
@@ -150,6 +150,34 @@ def gather_to_host(tree: Any) -> Any:
     client.wait_at_barrier(f"{base}/read", _SYNC_TIMEOUT_MS)
     client.key_value_delete(f"{base}/{me}")
     return jax.tree_util.tree_unflatten(treedef, out)
+
+
+def localise_env_model(env) -> None:
+    """Multi-process: put the env's cached MJX model on this process's first device.
+
+    ``mjx.put_model`` defaults to ``jax.devices()[0]``, which belongs to
+    process 0: in other processes the model's arrays would have no local data
+    and the traced programs could not close over them. Same model and dtype
+    cast as ``PegEnv._put``; no-op in a single process or for other envs.
+    """
+    if jax.process_count() == 1 or not hasattr(env, "_mjx_models") or not hasattr(env, "mj_model"):
+        return
+    import jax.numpy as jnp
+    from mujoco import mjx
+
+    dt = np.dtype(jnp.result_type(float))
+    cached = env._mjx_models.get(dt)
+    if cached is not None and all(not isinstance(a, jax.Array) or a.is_fully_addressable
+                                  for a in jax.tree_util.tree_leaves(cached)):
+        return
+    local = jax.local_devices()[0]
+    with jax.default_device(local):
+        m = mjx.put_model(env.mj_model, device=local)
+        if dt != np.float32:
+            m = jax.tree_util.tree_map(
+                lambda x: x.astype(dt) if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.floating)
+                else x, m)
+    env._mjx_models[dt] = m
 
 
 # --------------------------------------------------------------------------- layout

@@ -273,6 +273,7 @@ def run_sweep(
     dist.barrier("softpeg-run-folder")
 
     env = _env()
+    dist.localise_env_model(env)
     env_params = default_params()
     env_params_in = layout.replicate(env_params)
     n_trials = config.n_random_trials + config.n_learning_trials

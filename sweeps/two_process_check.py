@@ -50,6 +50,10 @@ def worker(argv) -> int:
     p.add_argument("--chunk", type=int)
     p.add_argument("--remat", action="store_true")
     a = p.parse_args(argv)
+    import faulthandler
+    import signal
+
+    faulthandler.register(signal.SIGUSR1)  # `kill -USR1 <pid>` prints where a worker is
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -59,7 +63,14 @@ def worker(argv) -> int:
     dist.initialize(a.coordinator, a.num_processes, a.process_id)
     par = None if a.mode == "single" else dist.Parallel(session_chunk=a.chunk, remat=a.remat)
     t0 = time.perf_counter()
-    res = run_sweep(tiny_config(a.seeds), a.out, parallel=par, progress=lambda s: None)
+    try:
+        res = run_sweep(tiny_config(a.seeds), a.out, parallel=par, progress=lambda s: None)
+    except BaseException:
+        import traceback
+
+        traceback.print_exc()
+        sys.stdout.flush()
+        os._exit(1)  # a normal exit would wait for the peers at jax.distributed's shutdown barrier
     wall = time.perf_counter() - t0
     print(json.dumps({"process": jax.process_index(), "devices": jax.device_count(),
                       "local_devices": jax.local_device_count(), "wall_s": wall,
@@ -80,17 +91,44 @@ def spawn(args, n_devices: int, **popen) -> subprocess.Popen:
     env.pop("JAX_COORDINATOR_ADDRESS", None)
     env.pop("JAX_NUM_PROCESSES", None)
     env.pop("JAX_PROCESS_ID", None)
-    return subprocess.Popen([sys.executable, "-m", "sweeps.two_process_check", "--worker", *args],
-                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True, **popen)
+    import tempfile
+
+    log = tempfile.TemporaryFile(mode="w+")  # a file, not a pipe: workers never block on output
+    proc = subprocess.Popen([sys.executable, "-m", "sweeps.two_process_check", "--worker", *args],
+                            cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT, text=True, **popen)
+    proc.log = log
+    return proc
 
 
 def finish(proc: subprocess.Popen, what: str, timeout: float = 900) -> dict:
-    out, _ = proc.communicate(timeout=timeout)
+    proc.wait(timeout=timeout)
+    proc.log.seek(0)
+    out = proc.log.read()
     if proc.returncode != 0:
         raise RuntimeError(f"{what} failed (rc {proc.returncode}):\n{out[-4000:]}")
     last = [l for l in out.splitlines() if l.startswith("{")]
     return json.loads(last[-1])
+
+
+def finish_all(procs: dict, timeout: float = 900) -> dict:
+    """Wait for every process; if one fails (or time runs out) stop the others
+    (a crashed peer otherwise leaves the rest waiting at a barrier) and raise."""
+    deadline = time.monotonic() + timeout
+    pending = dict(procs)
+    while pending:
+        for name, pr in list(pending.items()):
+            if pr.poll() is not None:
+                del pending[name]
+                if pr.returncode != 0:
+                    for other in pending.values():
+                        other.kill()
+                    finish(pr, name)  # raises with its output
+        if pending and time.monotonic() > deadline:
+            for pr in pending.values():
+                pr.kill()
+            raise RuntimeError(f"timed out after {timeout}s waiting for {sorted(pending)}")
+        time.sleep(0.5)
+    return {name: finish(pr, name) for name, pr in procs.items()}
 
 
 def compare(a, b, path="", rtol=1e-9, atol=1e-12) -> list[str]:
@@ -131,11 +169,12 @@ def main(argv=None) -> int:
     one, two = os.path.join(a.work, "one_process"), os.path.join(a.work, "two_processes")
     coord = f"127.0.0.1:{free_port()}"
     t0 = time.perf_counter()
-    procs = [spawn([one, "single", "--seeds", str(a.seeds)], 1)]
-    procs += [spawn([two, "mesh", "--seeds", str(a.seeds), "--coordinator", coord,
-                     "--num-processes", "2", "--process-id", str(i)], a.devices_per_process)
-              for i in range(2)]
-    infos = [finish(pr, name) for pr, name in zip(procs, ("one process", "process 0", "process 1"))]
+    procs = {"one process": spawn([one, "single", "--seeds", str(a.seeds)], 1)}
+    for i in range(2):
+        procs[f"process {i}"] = spawn([two, "mesh", "--seeds", str(a.seeds), "--coordinator", coord,
+                                       "--num-processes", "2", "--process-id", str(i)],
+                                      a.devices_per_process)
+    infos = list(finish_all(procs).values())
     wall = time.perf_counter() - t0
     for name, info in zip(("one process", "process 0", "process 1"), infos):
         print(f"{name}: {info}")

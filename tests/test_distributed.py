@@ -95,7 +95,7 @@ def runs(tmp_path_factory):
         "mesh2_chunk_remat": (["mesh", "--chunk", "1", "--remat"], 2),
     }
     procs = {name: tpc.spawn([str(root / name), *args], n) for name, (args, n) in specs.items()}
-    infos = {name: tpc.finish(p, name) for name, p in procs.items()}
+    infos = tpc.finish_all(procs)
     return root, infos
 
 
