@@ -97,7 +97,10 @@ def worker_memory(seeds: int, trials: int) -> dict:
 
 
 def _spawn(args, n_devices: int) -> subprocess.Popen:
-    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n_devices}",
+    # multi-threaded Eigen off: with several fake CPU devices, XLA:CPU's shared intra-op pool
+    # deadlocks in batched LAPACK calls (seen here: 4 devices parked in ParallelBatchMap).
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n_devices} "
+               "--xla_cpu_multi_thread_eigen=false",
                JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu"))
     return subprocess.Popen([sys.executable, "-m", "sweeps.benchmark_scaling", "--worker", *args],
                             cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

@@ -27,7 +27,10 @@ import time
 import numpy as np
 
 # Fast-compiling XLA:CPU settings for these tiny checks (same for every run compared).
-FAST_XLA = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+# Multi-threaded Eigen off: with several fake CPU devices the shared intra-op pool can deadlock
+# in batched LAPACK kernels (jaxlib's ParallelBatchMap), seen with 2 sessions per device.
+FAST_XLA = ("--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true "
+            "--xla_cpu_multi_thread_eigen=false")
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 

@@ -134,3 +134,25 @@ def test_sharded_checkpoint_holds_only_real_sessions(runs):
         restore_policy(str(root / "mesh4"), "fit", "low", session=3)
     with open(root / "mesh4" / "results.json") as f:
         assert json.load(f)["parallel"]["n_devices"] == 4
+
+
+def test_auto_session_chunk_from_memory_limit():
+    f = jax.jit(jax.vmap(lambda x: jnp.linalg.inv(jnp.outer(x, x) + jnp.eye(x.shape[0])).sum()))
+    args = (jax.ShapeDtypeStruct((64, 48), jnp.float64),)
+    ma = f.lower(*args).compile().memory_analysis()
+    need = ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes
+    assert ma.temp_size_in_bytes > 0
+
+    class Dev:  # a device that reports a memory limit (as GPUs do)
+        def __init__(self, limit):
+            self.limit = limit
+
+        def memory_stats(self):
+            return {"bytes_limit": self.limit, "bytes_in_use": 0}
+
+    assert dist.auto_session_chunk(f, args, 64, Dev(10 * need)) is None  # fits: no chunking
+    fixed = ma.argument_size_in_bytes + ma.output_size_in_bytes
+    half = dist.auto_session_chunk(f, args, 64, Dev(int((fixed + ma.temp_size_in_bytes / 2) / 0.8)))
+    assert half is not None and 16 <= half <= 40
+    assert dist.auto_session_chunk(f, args, 64, Dev(fixed + 1)) == 1
+    assert dist.auto_session_chunk(f, args, 64, jax.devices()[0]) is None  # CPU: no limit
