@@ -19,10 +19,21 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import sys
 import time
+
+# XLA:CPU's multi-threaded Eigen pool can wedge (all threads asleep inside
+# block_until_ready) on vmapped while-loop graphs on small core counts; seen
+# here with the vmapped GP fit (batch > 1). On machines without an NVIDIA
+# device, use single-threaded Eigen unless --eigen-threads is given (set
+# before jax starts). This made the hang rarer on the 2-core dev box but did
+# not remove it: if a CPU run stalls, use --skip-fit or --batches 1.
+if "--eigen-threads" not in sys.argv and not os.path.exists("/dev/nvidia0"):
+    if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
 
 import jax
 
@@ -120,6 +131,8 @@ def main(argv=None):
     ap.add_argument("--reps", type=int, default=None)
     ap.add_argument("--skip-fit", action="store_true")
     ap.add_argument("--skip-rollout", action="store_true")
+    ap.add_argument("--eigen-threads", action="store_true",
+                    help="keep XLA:CPU multi-threaded Eigen (default off on CPU-only hosts: it can deadlock)")
     a = ap.parse_args(argv)
     sizes = [int(s) for s in (a.sizes or ("60" if a.quick else "60,180,330")).split(",")]
     batches = [int(s) for s in (a.batches or ("1,4" if a.quick else "1,60")).split(",")]
@@ -128,7 +141,7 @@ def main(argv=None):
     cfg = GPFitConfig(n_restarts=a.fit_restarts, n_steps=fit_steps)
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, python {platform.python_version()}, "
-          f"float64, horizon {a.horizon}, H={a.n_basis}, fit: adam {fit_steps} steps x {a.fit_restarts} restarts")
+          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, float64, horizon {a.horizon}, H={a.n_basis}, fit: adam {fit_steps} steps x {a.fit_restarts} restarts")
     hdr = f"{'dims':<5} {'N':>4} {'batch':>5} | {'rollout v&g ms':>14} {'compile s':>9} | {'GP fit ms':>10} {'compile s':>9}"
     print(hdr)
     print("-" * len(hdr))
