@@ -367,7 +367,11 @@ def _programs_for(config, primitive, parallel, mesh, layout, env_params_in, prev
 
     chunk = parallel.session_chunk
     if chunk == "auto" and dist.memory_limit(mesh.local_devices[0]) is None:
-        chunk = None  # the backend reports no limit (CPU): no chunking
+        # The backend reports no limit (CPU): no chunking, except with several local CPU
+        # devices and several sessions each, where concurrent batched LAPACK calls
+        # (jaxlib's ParallelBatchMap) deadlock XLA:CPU's shared pool: one session at a time.
+        several = len(mesh.local_devices) > 1 and layout.n_pad // mesh.size > 1
+        chunk = 1 if several and mesh.local_devices[0].platform == "cpu" else None
     if chunk == "auto":
 
         probe = primitive_programs(config, primitive, mesh, None, parallel.remat)

@@ -96,11 +96,15 @@ def worker_memory(seeds: int, trials: int) -> dict:
     return out
 
 
+EXTRA_XLA = [""]
+
+
 def _spawn(args, n_devices: int) -> subprocess.Popen:
-    # multi-threaded Eigen off: with several fake CPU devices, XLA:CPU's shared intra-op pool
-    # deadlocks in batched LAPACK calls (seen here: 4 devices parked in ParallelBatchMap).
+    # Multi-threaded Eigen off for both layouts. NB: with several fake CPU devices and >1 session
+    # per device, batched LAPACK calls deadlock (4 devices parked in jaxlib's ParallelBatchMap,
+    # even with this flag): use --seeds <= --devices here.
     env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n_devices} "
-               "--xla_cpu_multi_thread_eigen=false",
+               "--xla_cpu_multi_thread_eigen=false" + EXTRA_XLA[0],
                JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu"))
     return subprocess.Popen([sys.executable, "-m", "sweeps.benchmark_scaling", "--worker", *args],
                             cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -121,7 +125,12 @@ def main(argv=None) -> int:
     p.add_argument("--devices", type=int, default=4)
     p.add_argument("--trials", type=int, default=3)
     p.add_argument("--sequential", action="store_true", help="run the subprocesses one at a time")
+    p.add_argument("--fast-compile", action="store_true",
+                   help="XLA:CPU -O0 (as the tests; the default -O2 build of the 4-device program "
+                   "was seen to deadlock in batched LAPACK calls on this machine)")
     a = p.parse_args(argv)
+    if a.fast_compile:
+        EXTRA_XLA[0] = " --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
     if a.worker:
         fn = {"time1": lambda: worker_time(a.seeds, a.trials, False),
               "timeN": lambda: worker_time(a.seeds, a.trials, True),
@@ -141,7 +150,8 @@ def main(argv=None) -> int:
 
     print(f"machine: {platform.machine()} {os.cpu_count()} cores ({platform.processor() or 'cpu'}), "
           f"sweep fit/low, {a.seeds} sessions, {a.trials} learning trials, float64; "
-          f"{'sequential' if a.sequential else 'concurrent'} subprocesses")
+          f"{'sequential' if a.sequential else 'concurrent'} subprocesses; XLA_FLAGS extra: "
+          f"{EXTRA_XLA[0].strip() or 'none'}")
     print()
     print("| layout | devices | init incl. compile (s) | 1st learn incl. compile (s) | learn trial (s) | mean error |")
     print("|---|---|---|---|---|---|")

@@ -27,8 +27,9 @@ import time
 import numpy as np
 
 # Fast-compiling XLA:CPU settings for these tiny checks (same for every run compared).
-# Multi-threaded Eigen off: with several fake CPU devices the shared intra-op pool can deadlock
-# in batched LAPACK kernels (jaxlib's ParallelBatchMap), seen with 2 sessions per device.
+# Multi-threaded Eigen off (less pool contention between fake devices). NB: several fake CPU
+# devices with >1 session each still deadlock in batched LAPACK kernels (jaxlib's
+# ParallelBatchMap); these checks use <= 1 session per device or session_chunk=1.
 FAST_XLA = ("--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true "
             "--xla_cpu_multi_thread_eigen=false")
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
