@@ -4,6 +4,14 @@ Re-implements Hamaya et al., "Learning Robotic Assembly Tasks with Lower
 Dimensional Systems by Leveraging Physical Softness and Environmental
 Constraints". Kernels compute in the dtype of their inputs; enable float64
 with ``jax.config.update("jax_enable_x64", True)`` (the CLI and sweeps do).
+
+Importing the package lowers CPU Cholesky factorisations to XLA's native
+implementation (see :mod:`softpeg_jax.platform`: jaxlib 0.10's batched LAPACK
+path can deadlock XLA:CPU's thread pool).
 """
+
+from softpeg_jax.platform import install_native_cpu_cholesky as _install
+
+_install()
 
 __version__ = "0.1.0"

@@ -40,6 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from softpeg_jax.platform import configure_xla_cpu
+
+    configure_xla_cpu()
     args = build_parser().parse_args(argv)
     return int(importlib.import_module(COMMANDS[args.command]).run(args) or 0)
 
