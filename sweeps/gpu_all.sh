@@ -19,7 +19,7 @@ else
   resume="--resume"
 fi
 start=$(date +%s)
-timeout "$budget" python3 -m softpeg_jax sweep --preset paper --out runs/paper $resume > "$out/paper.log" 2>&1
+timeout "$budget" python3 -m softpeg_jax sweep --preset paper --out runs/paper --session-chunk none $resume > "$out/paper.log" 2>&1
 echo "sweep rc=$? wall=$(( $(date +%s) - start ))s" >> "$out/paper.log"
 cp runs/paper/results.json runs/paper/table.md runs/paper/fig4.png "$out/" 2>/dev/null
 grep -v -i warn "$out/paper.log" | tail -40
