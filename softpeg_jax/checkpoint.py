@@ -16,12 +16,13 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from softpeg_jax.fileio import atomic_write_text
 
 FORMAT_VERSION = 1
 CONFIG_FILE = "config.json"
@@ -35,23 +36,7 @@ class CheckpointError(RuntimeError):
 # --------------------------------------------------------------------------- files
 
 
-def atomic_write_text(path: str, text: str) -> None:
-    """Write ``text`` to ``path`` via a temp file + ``os.replace`` (never half-written)."""
-    directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_json(path: str, obj: Any) -> None:
+def _write_json(path: str, obj: Any) -> None:
     atomic_write_text(path, json.dumps(obj, indent=1, allow_nan=True) + "\n")
 
 
@@ -136,7 +121,7 @@ class RunFolder:
                     "or choose another --out"
                 )
         os.makedirs(self.path, exist_ok=True)
-        atomic_write_json(self.config_path, config_json)
+        _write_json(self.config_path, config_json)
 
     def read_config(self) -> dict:
         if not os.path.isdir(self.path):
@@ -270,7 +255,7 @@ class RunFolder:
         """results.json, table.md and fig4.png (each written atomically)."""
         from softpeg_jax import report
 
-        atomic_write_json(os.path.join(self.path, "results.json"), results)
+        _write_json(os.path.join(self.path, "results.json"), results)
         atomic_write_text(os.path.join(self.path, "table.md"), report.markdown_table(results))
         report.plot_fig4(results, os.path.join(self.path, "fig4.png"))
 
