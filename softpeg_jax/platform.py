@@ -12,11 +12,15 @@ that no free thread can run: the program never returns. We saw exactly this
 ``BlockUntilReady``) in the vectorised training and the batched GP-fit
 benchmark. jaxlib 0.11 compiles that parallel path out.
 
-The fix used here: lower ``cholesky_p`` on CPU to XLA's own ``cholesky`` HLO
-(expanded by XLA into native loops) instead of the LAPACK custom call. Same
-factor to rounding (tests compare against NumPy), no LAPACK thread pool, and
-it covers MJX's Cholesky too. GPU lowering is untouched. Set
-``SOFTPEG_KEEP_LAPACK_CHOLESKY=1`` to keep jax's default.
+The fix used here: lower ``cholesky_p`` and ``triangular_solve_p`` (the
+``trsm`` behind ``solve_triangular``/``cho_solve``, which goes through the same
+``ParallelBatchMap``) on CPU to XLA's own ``cholesky`` / ``triangular-solve``
+HLO (expanded by XLA into native loops) instead of the LAPACK custom calls.
+Same results to rounding (tests compare against NumPy), no LAPACK thread
+pool, and it covers MJX's factorisations too. GPU lowering is untouched. Set
+``SOFTPEG_KEEP_LAPACK_CHOLESKY=1`` to keep jax's defaults.
+``tests/test_platform.py`` checks that the vectorised training program
+compiles without any LAPACK custom call.
 
 ``configure_xla_cpu`` additionally turns Eigen's multi-threading off through
 ``XLA_FLAGS`` (the other known wedge of this pool); the CLI and the test
@@ -46,7 +50,7 @@ def configure_xla_cpu() -> None:
 
 
 def install_native_cpu_cholesky() -> bool:
-    """Lower ``lax.linalg.cholesky`` on CPU to the XLA ``cholesky`` HLO. Idempotent.
+    """Lower Cholesky and triangular solves on CPU to XLA's native HLO ops. Idempotent.
 
     Returns True if the lowering is installed (False if disabled or if this
     JAX version lacks the expected internals, in which case a warning says so).
@@ -61,6 +65,8 @@ def install_native_cpu_cholesky() -> bool:
         from jax._src.lax import linalg as _linalg
 
         mlir.register_lowering(_linalg.cholesky_p, _linalg._cholesky_lowering, platform="cpu")
+        mlir.register_lowering(_linalg.triangular_solve_p, _linalg._triangular_solve_lowering,
+                               platform="cpu")
     except (ImportError, AttributeError) as e:  # pragma: no cover - other JAX versions
         warnings.warn(f"softpeg_jax: could not install the XLA-native CPU Cholesky ({e}); "
                       "batched LAPACK Cholesky may deadlock on small CPUs with jaxlib 0.10")
