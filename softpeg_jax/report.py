@@ -30,7 +30,6 @@ def trials_to_converge(success: np.ndarray) -> np.ndarray:
       (sessions,) float: the trial number, or ``nan`` if the last trial failed.
     """
     success = np.asarray(success, bool)
-    n = success.shape[1]
     # suffix_all[:, t] is True iff success[:, t:] are all True
     suffix_all = np.flip(np.logical_and.accumulate(np.flip(success, 1), axis=1), 1)
     out = np.full(success.shape[0], np.nan)
@@ -38,7 +37,6 @@ def trials_to_converge(success: np.ndarray) -> np.ndarray:
         idx = np.flatnonzero(suffix_all[s])
         if idx.size:
             out[s] = idx[0] + 1
-    del n
     return out
 
 
@@ -81,7 +79,6 @@ def summarise(results: dict) -> dict:
             if ev:
                 row["eval_success_rate"] = ev["success_rate"]
             out[primitive][v] = row
-        vs = list(per_var)
         if "low" in per_var and "full" in per_var:
             lo = np.asarray(per_var["low"]["error"], float)
             fu = np.asarray(per_var["full"]["error"], float)
@@ -91,7 +88,6 @@ def summarise(results: dict) -> dict:
                 "low_mean_error": float(np.nanmean(lo)),
                 "full_mean_error": float(np.nanmean(fu)),
             }
-        del vs
     return out
 
 

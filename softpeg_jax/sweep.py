@@ -17,7 +17,6 @@ import time
 from typing import Any, Callable
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from softpeg_jax import checkpoint as ckpt
