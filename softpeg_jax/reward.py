@@ -14,9 +14,8 @@ from typing import Tuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.linalg import solve_triangular
 
-from .gp.kernels import symmetrise
+from .gp.kernels import small_cholesky, small_solve_lower, symmetrise
 from .gp.validation import check_gaussian, check_psd, check_shape, concrete
 
 __all__ = ["reward", "expected_reward", "weight_sqrt"]
@@ -44,8 +43,8 @@ def reward(x, target, weights) -> jnp.ndarray:
 def _moment(Wh, d, s):
     D = d.shape[0]
     B = jnp.eye(D, dtype=d.dtype) + Wh @ s @ Wh
-    L = jnp.linalg.cholesky(symmetrise(B) + _JITTER * jnp.eye(D, dtype=d.dtype))
-    y = solve_triangular(L, Wh @ d, lower=True)
+    L = small_cholesky(symmetrise(B) + _JITTER * jnp.eye(D, dtype=d.dtype))
+    y = small_solve_lower(L, Wh @ d)
     return jnp.exp(-0.5 * y @ y - jnp.sum(jnp.log(jnp.diagonal(L))))
 
 

@@ -195,3 +195,36 @@ def test_predict_moments_rejects_bad_input(field, value, msg):
     kw[field] = value
     with pytest.raises(ValueError, match=msg):
         predict_moments(**kw)
+
+
+def test_unrolled_small_factorisations_match_lapack():
+    """The unrolled D x D Cholesky/solves (GPU default) equal the library path."""
+    from softpeg_jax.gp import kernels
+
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(7, 7))
+    A = A @ A.T + 7 * np.eye(7)
+    b = rng.normal(size=(7, 5))
+    old = kernels.UNROLL_MAX
+    try:
+        kernels.UNROLL_MAX = 8
+        L = kernels.small_cholesky(jnp.asarray(A))
+        x = kernels.small_chol_solve(L, jnp.asarray(b))
+        y = kernels.small_solve_lower(L, jnp.asarray(b[:, 0]))
+    finally:
+        kernels.UNROLL_MAX = old
+    np.testing.assert_allclose(L, np.linalg.cholesky(A), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(y, np.linalg.solve(np.linalg.cholesky(A), b[:, 0]), rtol=1e-10)
+    # gradients through the unrolled factorisation equal those through LAPACK
+    # (on symmetric inputs, as used: the two read different triangles)
+    f = lambda a: jnp.sum(kernels.small_chol_solve(  # noqa: E731
+        kernels.small_cholesky(kernels.symmetrise(a)), jnp.asarray(b)))
+    try:
+        kernels.UNROLL_MAX = 8
+        g_unrolled = jax.grad(f)(jnp.asarray(A))
+        kernels.UNROLL_MAX = 0
+        g_lapack = jax.grad(f)(jnp.asarray(A))
+    finally:
+        kernels.UNROLL_MAX = old
+    np.testing.assert_allclose(g_unrolled, g_lapack, rtol=1e-9, atol=1e-12)

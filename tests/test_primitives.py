@@ -112,3 +112,12 @@ def test_reset_to_matches_init_distribution(starts, name):
     # direct resets satisfy the primitive's pre-condition and are inside its range
     assert np.all(np.asarray(precondition(spec, o)))
     assert not np.any(np.asarray(error(spec, o)))
+
+
+def test_asymmetric_action_bounds_rejected():
+    import dataclasses
+
+    from softpeg_jax.envs.primitives import INSERTION
+
+    with pytest.raises(ValueError, match="symmetric"):
+        dataclasses.replace(INSERTION, action_low=(-0.02, -0.04), action_high=(0.02, 0.02))

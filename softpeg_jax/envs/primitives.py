@@ -57,7 +57,8 @@ class PrimitiveSpec:
         ``env.reset_to`` (PILCO's initial state Gaussian, diagonal).
       place_mean / place_std: (5,) (tip_y, tip_z, wrist_dy, wrist_dz, alpha)
         placement distribution used by ``env.reset_to``.
-      action_low / action_high: (2,) bounds of the learned commands (u_max).
+      action_low / action_high: (2,) bounds of the learned commands; symmetric,
+        action_high = u_max of the policy's saturation (checked).
       default_action: (2,) command of the unlearned action dims in the low-dim variant.
     """
 
@@ -88,6 +89,15 @@ class PrimitiveSpec:
     default_action: tuple[float, ...]
     full_state_idx: tuple[int, ...] = FULL_STATE_IDX
     full_action_idx: tuple[int, ...] = FULL_ACTION_IDX
+
+    def __post_init__(self):
+        # The learned policies squash with u_max*sin(.), symmetric about 0: an
+        # asymmetric box would silently cap one direction at the smaller bound.
+        if tuple(-a for a in self.action_low) != tuple(self.action_high) or min(self.action_high) <= 0:
+            raise ValueError(
+                f"primitive {self.name!r}: action bounds must be symmetric and positive "
+                f"(action_low == -action_high > 0), got {self.action_low} / {self.action_high}"
+            )
 
     def state_idx(self, variant: str) -> tuple[int, ...]:
         """State indices of variant 'low' or 'full'."""
@@ -173,7 +183,7 @@ INSERTION = PrimitiveSpec(
     op_low=(-0.003, -0.0165, -0.12) + tuple(-v for v in _VEL), op_high=(0.003, 0.0005, 0.12) + _VEL,
     init_mean=(0.00048, -0.00233, -0.01202, 0.0, 0.0, 0.0), init_std=(0.00001, 0.00013, 0.00325, 0.0, 0.0, 0.0),
     place_mean=(0.00048, -0.00193, -0.00011, 0.00006, -0.01211), place_std=(0.0001, 0.0, 0.0001, 0.0001, 0.003),
-    action_low=(-0.02, -0.04), action_high=(0.02, 0.02), default_action=(0.0, 0.0),
+    action_low=(-0.02, -0.04), action_high=(0.02, 0.04), default_action=(0.0, 0.0),
 )
 
 PRIMITIVES: dict[str, PrimitiveSpec] = {

@@ -16,7 +16,33 @@ __all__ = [
     "masked_gram",
     "symmetrise",
     "chol_solve",
+    "small_cholesky",
+    "small_chol_solve",
+    "small_solve_lower",
+    "UNROLL_MAX",
+    "unroll_max",
 ]
+
+# Largest matrix order factorised by the unrolled, fusible code below instead of
+# the LAPACK / cuSOLVER call. The D x D systems of moment matching (D <= 8 GP
+# inputs), the policy and the reward are tiny: on a GPU each library call costs
+# more in launch latency than its arithmetic, and a rollout makes dozens of
+# them per step; unrolled, XLA fuses them into a few elementwise kernels.
+# On XLA:CPU the library call is as fast and the unrolled graph compiles 3-4x
+# slower (full-dim rollout: 37 s vs 10 s), so ``None`` (the default) means 8 on
+# GPU and 0 elsewhere. Read at trace time; sweeps/benchmark_stages.py sets it
+# to 0 to time the library path ("before") in the same run (call
+# ``jax.clear_caches()`` after changing it).
+UNROLL_MAX = None
+
+
+def unroll_max() -> int:
+    """The effective ``UNROLL_MAX`` (resolves ``None`` by the default backend)."""
+    if UNROLL_MAX is not None:
+        return int(UNROLL_MAX)
+    import jax
+
+    return 8 if jax.default_backend() == "gpu" else 0
 
 
 def default_jitter(dtype) -> float:
@@ -78,6 +104,66 @@ def masked_gram(X, mask, lengthscales, signal_var, noise_var, jitter=None) -> jn
     K = jnp.where(mm, K, jnp.zeros_like(K))
     diag = jnp.where(mask, noise_var + jitter * signal_var, jnp.ones_like(mask, dtype=K.dtype))
     return K + jnp.diag(diag)
+
+
+def small_cholesky(A: jnp.ndarray) -> jnp.ndarray:
+    """Lower Cholesky factor of SPD ``A`` (..., n, n).
+
+    For n <= ``UNROLL_MAX`` the column algorithm is unrolled into elementwise
+    ops over the batch axes (fusible, exact same arithmetic as the textbook
+    algorithm; a non-PD input gives NaN like ``jnp.linalg.cholesky``); larger n
+    use ``jnp.linalg.cholesky``. Reads only the lower triangle.
+    """
+    n = A.shape[-1]
+    if n > unroll_max():
+        return jnp.linalg.cholesky(A)
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        d = A[..., j, j]
+        for k in range(j):
+            d = d - L[j][k] * L[j][k]
+        d = jnp.sqrt(d)
+        L[j][j] = d
+        for i in range(j + 1, n):
+            v = A[..., i, j]
+            for k in range(j):
+                v = v - L[i][k] * L[j][k]
+            L[i][j] = v / d
+    zero = jnp.zeros_like(A[..., 0, 0])
+    rows = [jnp.stack([L[i][j] if j <= i else zero for j in range(n)], axis=-1) for i in range(n)]
+    return jnp.stack(rows, axis=-2)
+
+
+def small_solve_lower(L: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
+    """``L⁻¹ b`` for lower-triangular L (n, n), b (n,) or (n, K): unrolled forward
+    substitution for n <= :func:`unroll_max`, else ``solve_triangular``."""
+    n = L.shape[-1]
+    if n > unroll_max():
+        return solve_triangular(L, b, lower=True)
+    y = []
+    for i in range(n):
+        v = b[i]
+        for k in range(i):
+            v = v - L[i, k] * y[k]
+        y.append(v / L[i, i])
+    return jnp.stack(y, axis=0)
+
+
+def small_chol_solve(L: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
+    """``chol_solve`` for a factor from :func:`small_cholesky`: unrolled forward
+    and back substitution for n <= :func:`unroll_max` (L (n, n); b (n,) or (n, K)),
+    else :func:`chol_solve`."""
+    n = L.shape[-1]
+    if n > unroll_max():
+        return chol_solve(L, b)
+    y = small_solve_lower(L, b)
+    x = [None] * n
+    for i in reversed(range(n)):  # Lᵀ x = y
+        v = y[i]
+        for k in range(i + 1, n):
+            v = v - L[k, i] * x[k]
+        x[i] = v / L[i, i]
+    return jnp.stack(x, axis=0)
 
 
 def chol_solve(L: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:

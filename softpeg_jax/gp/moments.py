@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .kernels import chol_solve, symmetrise
+from .kernels import small_chol_solve, small_cholesky, symmetrise
 from .regression import GPModel, make_gp_model, validate_gp_data
 from .validation import check_gaussian
 
@@ -36,7 +36,7 @@ _B_JITTER = 1e-12
 
 def _chol_psd_plus_identity(B):
     eye = jnp.eye(B.shape[-1], dtype=B.dtype)
-    return jnp.linalg.cholesky(symmetrise(B) + _B_JITTER * eye)
+    return small_cholesky(symmetrise(B) + _B_JITTER * eye)
 
 
 @jax.jit
@@ -81,7 +81,7 @@ def moment_match(
         il = 1.0 / ell
         inn = nu * il  # Λ^-½ ν
         L = _chol_psd_plus_identity(il[:, None] * s * il[None, :] + eye)
-        t = chol_solve(L, inn.T).T  # B⁻¹ Λ^-½ ν
+        t = small_chol_solve(L, inn.T).T  # B⁻¹ Λ^-½ ν
         half_logdet = jnp.sum(jnp.log(jnp.diagonal(L)))
         q = sf2 * jnp.exp(-0.5 * jnp.sum(inn * t, axis=1) - half_logdet) * fmask
         bq = b * q
@@ -107,8 +107,8 @@ def moment_match(
         L = _chol_psd_plus_identity(dh[:, None] * s * dh[None, :] + eye)
         u = nu * (ia / dh)
         v = nu * (ib / dh)
-        Pu = u - chol_solve(L, u.T).T  # (I − B⁻¹) u
-        Pv = v - chol_solve(L, v.T).T
+        Pu = u - small_chol_solve(L, u.T).T  # (I − B⁻¹) u
+        Pv = v - small_chol_solve(L, v.T).T
         qa = jnp.sum(u * Pu, axis=1)
         qb = jnp.sum(v * Pv, axis=1)
         half_logdet = jnp.sum(jnp.log(jnp.diagonal(L)))

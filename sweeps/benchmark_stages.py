@@ -1,0 +1,201 @@
+"""Stage benchmark of one PILCO learning trial at a sweep preset's sizes (issue 8).
+
+For each primitive, times (compilation excluded, reported separately):
+
+* ``learn``: the sweep's own program (``PrimitivePrograms.learn``: every
+  variant's sessions, GP fit → policy optimisation → MJX episode → record);
+* per variant, its stages alone, vmapped over the sessions: ``gp_fit``
+  (``fit_gp``), ``policy_opt`` (``optimise_policy``), ``episode`` (the MJX
+  rollout of the policy, ``Trainer.run_policy``);
+
+for the code "after" optimisation (the default) and "before" it (the small
+D×D factorisations through LAPACK/cuSOLVER instead of unrolled:
+``kernels.UNROLL_MAX = 0``), in the same process. It prints one table with the
+FLOP count of the trial as implemented (fixed-capacity buffer: every trial
+works on the full capacity N), the achieved rate and its fraction of a float64
+peak, the sweep time the trial times imply, and the peak device memory.
+
+    python -m sweeps.benchmark_stages --preset paper [--versions after,before]
+        [--primitives fit,align,insertion] [--stages] [--out stages.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+
+if not os.path.exists("/dev/nvidia0") and "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+
+from softpeg_jax.gp import fit_gp, kernels  # noqa: E402
+from softpeg_jax.pilco.optimise import optimise_policy  # noqa: E402
+from softpeg_jax.sweep import PRESETS, PrimitivePrograms, _env, _session_keys  # noqa: E402
+from softpeg_jax.envs import default_params  # noqa: E402
+from sweeps.flop_floor import gp_fit_flops, rollout_vg_flops  # noqa: E402
+
+VERSIONS = {"after": None, "before": 0}  # None: the default (unrolled on GPU)
+
+
+def _time(fn, args, reps):
+    """(median seconds, compile seconds, output) of ``fn(*args)``; ``fn`` jitted or not."""
+    t0 = time.perf_counter()
+    compiled = (fn if hasattr(fn, "lower") else jax.jit(fn)).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    out = jax.block_until_ready(compiled(*args))
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts), compile_s, out
+
+
+def trial_flops(trainer, sweep) -> float:
+    """FLOPs of one learning trial of one session as implemented (capacity N)."""
+    c = trainer.config
+    D, F = len(c.dims.state_idx), len(c.dims.action_idx)
+    n = c.capacity
+    return (gp_fit_flops(n, D + F, D, sweep.gp_steps, sweep.gp_restarts)
+            + sweep.opt_steps * sweep.opt_restarts * rollout_vg_flops(n, D, F, sweep.n_basis, c.T))
+
+
+def stage_programs(trainer):
+    """Vmapped stage functions of one variant (the calls ``learn_trial`` makes)."""
+    c = trainer.config
+    D = len(c.dims.state_idx)
+    spec = c.spec
+    dt = jnp.zeros(()).dtype
+    sel = c.dims.select_state
+    target = sel(jnp.asarray(spec.target, dt))
+    weights = sel(jnp.asarray(spec.reward_weights, dt))
+    m0 = sel(jnp.asarray(spec.init_mean, dt))
+    s0 = jnp.diag(sel(jnp.asarray(spec.init_std, dt)) ** 2)
+    opt_cfg = c.opt.__class__(**{**c.opt.__dict__, "horizon": c.T})
+
+    def norm(s):
+        p = s.policy
+        x = (s.inputs[:, :D] - p.state_shift) / p.state_scale
+        X = jnp.where(s.mask[:, None], jnp.concatenate([x, s.inputs[:, D:]], -1), 0.0)
+        return X, s.targets / p.state_scale
+
+    def gp(s):
+        X, Y = norm(s)
+        return fit_gp(s.key, X, Y, s.mask, c.gp)[0]
+
+    def opt(s, model):
+        p = s.policy
+        sc = p.state_scale
+        return optimise_policy(s.key, model, c.policy_spec, (m0 - p.state_shift) / sc,
+                               s0 / jnp.outer(sc, sc), (target - p.state_shift) / sc, weights * sc**2,
+                               opt_cfg, init_params=p.params)[0]
+
+    def episode(s, env_params):
+        return trainer.run_policy(s.policy, env_params, s.key)[1]
+
+    return (jax.vmap(gp), jax.vmap(opt), jax.vmap(episode, in_axes=(0, None)))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", choices=tuple(PRESETS), default="paper")
+    ap.add_argument("--seeds", type=int, default=None, help="sessions per variant (default: the preset's)")
+    ap.add_argument("--primitives", default="fit,align,insertion")
+    ap.add_argument("--versions", default="after,before", help="comma list of after,before")
+    ap.add_argument("--stages", action="store_true", help="also time each stage alone (version 'after')")
+    ap.add_argument("--reps", type=int, default=2)
+    ap.add_argument("--peak-tflops", type=float, default=67.0, help="float64 peak for the fraction")
+    ap.add_argument("--out", default=None, help="write the rows as JSON")
+    a = ap.parse_args(argv)
+    sweep = PRESETS[a.preset]
+    if a.seeds:
+        sweep = sweep.__class__(**{**sweep.__dict__, "n_seeds": a.seeds})
+    prims = [p.strip() for p in a.primitives.split(",") if p.strip()]
+    versions = [v.strip() for v in a.versions.split(",") if v.strip()]
+    for v in versions:
+        if v not in VERSIONS:
+            ap.error(f"unknown version {v!r}; expected after or before")
+    dev = jax.devices()[0]
+    print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, python "
+          f"{platform.python_version()}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}; preset "
+          f"{a.preset}: {sweep.n_seeds} seeds x {len(sweep.variants)} variants, gp "
+          f"{sweep.gp_restarts}x{sweep.gp_steps}, opt {sweep.opt_restarts}x{sweep.opt_steps}, float64",
+          flush=True)
+    env_params = default_params()
+    rows = []
+    for version in versions:
+        kernels.UNROLL_MAX = VERSIONS[version]
+        jax.clear_caches()
+        for pi, prim in enumerate(prims):
+            progs = PrimitivePrograms(sweep, prim, _env())
+            keys = _session_keys(sweep.seed, pi, sweep.variants, sweep.n_seeds)
+            prev = {v: () for v in sweep.variants}
+            sessions = {v: o[0] for v, o in progs.init(keys, env_params, prev).items()}
+            # the sweep's own jitted program (same HLO: a persistent compilation cache
+            # filled here serves `softpeg sweep --single-device`)
+            t, c, _ = _time(progs.learn, (sessions, env_params, prev), a.reps)
+            flops = sum(trial_flops(tr, sweep) for tr in progs.trainers.values()) * sweep.n_seeds
+            row = dict(version=version, primitive=prim, stage="learn", variant="all", time_s=t,
+                       compile_s=c, flops=flops)
+            rows.append(row)
+            _print(row, a.peak_tflops)
+            if a.stages and version == "after":
+                for v, tr in progs.trainers.items():
+                    gp, opt, ep = stage_programs(tr)
+                    s = sessions[v]
+                    t1, c1, model = _time(gp, (s,), a.reps)
+                    cfg = tr.config
+                    D, F = len(cfg.dims.state_idx), len(cfg.dims.action_idx)
+                    f_gp = gp_fit_flops(cfg.capacity, D + F, D, sweep.gp_steps, sweep.gp_restarts)
+                    f_opt = sweep.opt_steps * sweep.opt_restarts * rollout_vg_flops(
+                        cfg.capacity, D, F, sweep.n_basis, cfg.T)
+                    t2, c2, _ = _time(opt, (s, model), a.reps)
+                    t3, c3, _ = _time(ep, (s, env_params), a.reps)
+                    for name, tt, cc, ff in (("gp_fit", t1, c1, f_gp), ("policy_opt", t2, c2, f_opt),
+                                             ("episode", t3, c3, 0.0)):
+                        row = dict(version=version, primitive=prim, stage=name, variant=v, time_s=tt,
+                                   compile_s=cc, flops=ff * sweep.n_seeds)
+                        rows.append(row)
+                        _print(row, a.peak_tflops)
+    learn = {(r["version"], r["primitive"]): r["time_s"] for r in rows if r["stage"] == "learn"}
+    print("\nimplied sweep learning time (n_learning_trials x learn), excluding random trials, "
+          "evaluation and compilation:")
+    for version in versions:
+        tot = sum(sweep.n_learning_trials * t for (vv, _), t in learn.items() if vv == version)
+        print(f"  {version}: {tot:.1f} s")
+    if len(versions) == 2:
+        for prim in prims:
+            b, f = learn.get(("before", prim)), learn.get(("after", prim))
+            if b and f:
+                print(f"  speed-up {prim}: {b / f:.2f}x")
+    stats = getattr(dev, "memory_stats", lambda: None)() or {}
+    if stats:
+        print(f"peak device memory: {stats.get('peak_bytes_in_use', 0) / 2**30:.2f} GiB "
+              f"of {stats.get('bytes_limit', 0) / 2**30:.1f} GiB")
+    if a.out:
+        with open(a.out, "w") as fh:
+            json.dump(dict(device=dev.device_kind, jax=jax.__version__, preset=a.preset,
+                           n_seeds=sweep.n_seeds, rows=rows, memory=stats), fh, indent=2)
+    return 0
+
+
+def _print(row, peak):
+    rate = row["flops"] / row["time_s"] / 1e12 if row["flops"] else 0.0
+    frac = f"{rate / peak:6.1%}" if rate else "     -"
+    print(f"{row['version']:<6} {row['primitive']:<9} {row['stage']:<10} {row['variant']:<4} "
+          f"{row['time_s'] * 1e3:9.1f} ms  compile {row['compile_s']:6.1f} s  "
+          f"{row['flops'] / 1e9:9.1f} GFLOP  {rate:7.3f} TFLOP/s  {frac} of peak", flush=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
