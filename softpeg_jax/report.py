@@ -107,6 +107,10 @@ def markdown_table(results: dict) -> str:
         f"protocol {cfg.get('protocol', '?')}, device {results.get('device', '?')}",
         "",
     ]
+    if results.get("partial"):
+        part = results["partial"]
+        lines += [f"Interrupted run: finished {', '.join(part['finished'])} of the planned "
+                  f"{', '.join(part['planned'])}.", ""]
     trials = [t for t in TABLE_TRIALS if t <= int(cfg.get("n_learning_trials", 20))]
     head = ["primitive", "variant"] + [f"error @ trial {t}" for t in trials] + [
         "trials to converge (median)", "converged", "success @ last trial", "eval success"]

@@ -345,6 +345,9 @@ def run_sweep(
 
     evaluation = evaluate_policies(config, env, env_params, policies, progress, parallel=parallel)
     results = assemble_results(config, metrics, evaluation, timing)
+    stats = getattr(jax.local_devices()[0], "memory_stats", lambda: None)() or {}
+    if "peak_bytes_in_use" in stats:  # this process's peak on its first device (None on CPU)
+        results["peak_device_memory_bytes"] = int(stats["peak_bytes_in_use"])
     if mesh is not None:
         results["parallel"] = {
             "n_devices": int(mesh.size), "n_processes": int(jax.process_count()),
@@ -354,6 +357,46 @@ def run_sweep(
     if main:
         run.write_outputs(results)
     dist.barrier("softpeg-outputs")
+    run.close()
+    return results
+
+
+def report_interrupted(out_dir: str, progress: Callable[[str], None] = _log,
+                       device: str | None = None) -> dict:
+    """Results of the primitives an interrupted run has FINISHED, from its latest checkpoint.
+
+    Evaluates their learned policies here (``eval_runs`` per session, as
+    :func:`run_sweep` does), writes ``results.json`` (with ``"partial"``:
+    finished and planned primitives), ``table.md`` and ``fig4.png`` into the run
+    folder and returns the results. A later ``--resume`` of the run is unaffected
+    (it reads only config and checkpoints) and overwrites these files at the end.
+
+    Args:
+      out_dir: run folder. device: the device kind the run trained on (default:
+        recorded in the checkpoint, else "unrecorded").
+    Raises:
+      CheckpointError: no or unreadable checkpoint. ValueError: no primitive finished.
+    """
+    run = ckpt.RunFolder(out_dir)
+    config = SweepConfig.from_json(run.read_config())
+    if config.float64 != bool(jax.config.jax_enable_x64):
+        raise ValueError(f"run {out_dir} is float64={config.float64}; set jax_enable_x64 to match")
+    state = run.restore_latest()
+    if state is None:
+        raise ckpt.CheckpointError(f"run folder {out_dir} has no checkpoint yet")
+    done = tuple(config.primitives[: int(state["progress"]["primitive"])])
+    if not done:
+        raise ValueError(f"run {out_dir} has not finished any primitive yet "
+                         f"(it is at trial {state['progress']['trial']} of {config.primitives[0]})")
+    sub = dataclasses.replace(config, primitives=done)
+    policies = ckpt.policies_from_tree(state["policies"], config)
+    evaluation = evaluate_policies(sub, _env(), default_params(), policies, progress)
+    results = assemble_results(sub, {p: state["metrics"][p] for p in done}, evaluation,
+                               state.get("timing", {}))
+    results["device"] = device or state.get("device", "unrecorded")
+    results["partial"] = {"finished": list(done), "planned": list(config.primitives)}
+    results["config"] = config.to_json()
+    run.write_outputs(results)
     run.close()
     return results
 

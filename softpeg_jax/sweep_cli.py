@@ -26,6 +26,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", choices=("quick", "paper"), default="quick")
     p.add_argument("--out", required=True, help="run folder (new, or existing with --resume)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--report", action="store_true",
+                   help="no training: write results.json, table.md and fig4.png for the primitives "
+                   "that the interrupted run in --out has finished (evaluates their policies)")
     p.add_argument("--seeds", type=positive_int, help="sessions per variant (overrides the preset)")
     p.add_argument("--trials", type=positive_int, help="learning trials (overrides the preset)")
     p.add_argument("--primitives", type=_csv(("fit", "align", "insertion")))
@@ -86,6 +89,21 @@ def run(args: argparse.Namespace) -> int:
     from softpeg_jax.sweep import run_sweep
     from softpeg_jax import report
 
+    if args.report:
+        if args.resume:
+            print("softpeg sweep: error: --report and --resume are exclusive", file=sys.stderr)
+            return 2
+        try:
+            from softpeg_jax.sweep import report_interrupted
+
+            results = report_interrupted(args.out)
+        except (ValueError, CheckpointError) as e:
+            print(f"softpeg sweep: error: {e}", file=sys.stderr)
+            return 2
+        print(report.markdown_table(results))
+        print(f"wrote {args.out}/results.json, table.md, fig4.png (finished primitives: "
+              f"{','.join(results['partial']['finished'])})")
+        return 0
     try:
         dist.initialize(getattr(args, "coordinator", None), getattr(args, "num_processes", None),
                         getattr(args, "process_id", None))
