@@ -25,8 +25,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sweep", help="train all seeds x variants and write the Fig. 4 plot and table")
     p.add_argument("--preset", choices=("quick", "paper"), default="quick")
     p.add_argument("--out", required=True, help="run folder (new, or existing with --resume)")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out")
-    p.add_argument("--report", action="store_true",
+    once = p.add_mutually_exclusive_group()
+    once.add_argument("--resume", action="store_true", help="continue the run in --out")
+    once.add_argument("--report", action="store_true",
                    help="no training: write results.json, table.md and fig4.png for the primitives "
                    "that the interrupted run in --out has finished (evaluates their policies)")
     p.add_argument("--seeds", type=positive_int, help="sessions per variant (overrides the preset)")
@@ -90,9 +91,6 @@ def run(args: argparse.Namespace) -> int:
     from softpeg_jax import report
 
     if args.report:
-        if args.resume:
-            print("softpeg sweep: error: --report and --resume are exclusive", file=sys.stderr)
-            return 2
         try:
             from softpeg_jax.sweep import report_interrupted
 

@@ -21,7 +21,7 @@ from softpeg_jax.checkpoint import CheckpointError, RunFolder, restore_policy
 from softpeg_jax.envs import default_params
 from softpeg_jax.pilco.train import TrainConfig, make_train, variant_dims
 from softpeg_jax.policy import policy_action
-from softpeg_jax.sweep import SweepConfig, run_sweep
+from softpeg_jax.sweep import SweepConfig, report_interrupted, run_sweep
 
 TINY = SweepConfig(
     primitives=("fit",),
@@ -110,12 +110,30 @@ def test_resume_after_interrupt_equals_uninterrupted(uninterrupted, tmp_path):
     out = str(tmp_path / "interrupted")
     assert run_sweep(TINY, out, progress=lambda s: None, stop_after_trials=1) == {}
     assert not os.path.exists(os.path.join(out, "results.json"))
+    with pytest.raises(ValueError, match="not finished any primitive"):
+        report_interrupted(out, progress=lambda s: None)
     resumed = run_sweep(TINY, out, resume=True, progress=lambda s: None)
     for v in ("low", "full"):
         a = np.asarray(resumed["results"]["fit"][v]["error"])
         b = np.asarray(results["results"]["fit"][v]["error"])
         np.testing.assert_array_equal(a, b)
         assert resumed["evaluation"]["fit"][v] == results["evaluation"]["fit"][v]
+
+
+def test_report_of_finished_primitives_equals_the_run(uninterrupted, tmp_path):
+    out_full, results = uninterrupted
+    out = str(tmp_path / "report")
+    shutil.copytree(out_full, out)
+    os.remove(os.path.join(out, "results.json"))
+    rep = report_interrupted(out, progress=lambda s: None, device="test-device")
+    assert rep["partial"] == {"finished": ["fit"], "planned": ["fit"]}
+    assert rep["device"] == "test-device"
+    for v in ("low", "full"):
+        assert rep["results"]["fit"][v]["error"] == results["results"]["fit"][v]["error"]
+        assert rep["evaluation"]["fit"][v] == results["evaluation"]["fit"][v]
+    assert "Interrupted run: finished fit" in open(os.path.join(out, "table.md")).read()
+    with pytest.raises(CheckpointError, match="does not exist"):
+        report_interrupted(str(tmp_path / "nowhere"))
 
 
 def test_restore_gives_the_same_actions(uninterrupted):
@@ -180,6 +198,7 @@ def test_corrupt_checkpoint_gives_a_clear_error(uninterrupted, tmp_path):
         (["sweep", "--out", "x", "--primitives", "fit,wiggle"], "subset"),
         (["sweep", "--out", "x", "--variants", "low,medium"], "subset"),
         (["bogus"], "invalid choice"),
+        (["sweep", "--out", "x", "--report", "--resume"], "not allowed"),
     ],
 )
 def test_bad_flags_are_rejected(argv, message, capsys):
