@@ -8,15 +8,19 @@ For each primitive, times (compilation excluded, reported separately):
   (``fit_gp``), ``policy_opt`` (``optimise_policy``), ``episode`` (the MJX
   rollout of the policy, ``Trainer.run_policy``);
 
-for the code "after" optimisation (the default) and "before" it (the small
-D×D factorisations through LAPACK/cuSOLVER instead of unrolled:
-``kernels.UNROLL_MAX = 0``), in the same process. It prints one table with the
+for the code of this checkout ("current") and, with ``--baseline REV``, for
+the package as of git revision REV ("before" optimisation: ``e19e028`` is the
+last commit before the issue-8 changes), run right after in a subprocess from
+a ``git worktree`` of REV with the same arguments, so that both sets of rows
+come from one run on one machine. ``--no-unroll`` times the current code with
+the small D×D factorisations through LAPACK/cuSOLVER instead of unrolled
+(``kernels.UNROLL_MAX = 0``). It prints one table with the
 FLOP count of the trial as implemented (fixed-capacity buffer: every trial
 works on the full capacity N), the achieved rate and its fraction of a float64
 peak, the sweep time the trial times imply, and the peak device memory.
 
-    python -m sweeps.benchmark_stages --preset paper [--versions after,before]
-        [--primitives fit,align,insertion] [--stages] [--out stages.json]
+    python -m sweeps.benchmark_stages --preset paper [--baseline e19e028]
+        [--primitives fit,align,insertion] [--stages] [--no-unroll] [--out stages.json]
 """
 
 from __future__ import annotations
@@ -26,7 +30,9 @@ import json
 import os
 import platform
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 
 if not os.path.exists("/dev/nvidia0") and "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
@@ -43,8 +49,6 @@ from softpeg_jax.pilco.optimise import optimise_policy  # noqa: E402
 from softpeg_jax.sweep import PRESETS, PrimitivePrograms, _env, _session_keys  # noqa: E402
 from softpeg_jax.envs import default_params  # noqa: E402
 from sweeps.flop_floor import gp_fit_flops, rollout_vg_flops  # noqa: E402
-
-VERSIONS = {"after": None, "before": 0}  # None: the default (unrolled on GPU)
 
 
 def _time(fn, args, reps):
@@ -111,8 +115,12 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", choices=tuple(PRESETS), default="paper")
     ap.add_argument("--seeds", type=int, default=None, help="sessions per variant (default: the preset's)")
     ap.add_argument("--primitives", default="fit,align,insertion")
-    ap.add_argument("--versions", default="after,before", help="comma list of after,before")
-    ap.add_argument("--stages", action="store_true", help="also time each stage alone (version 'after')")
+    ap.add_argument("--baseline", default=None, metavar="REV",
+                    help="also time the package at git revision REV (subprocess, same arguments)")
+    ap.add_argument("--label", default="current", help=argparse.SUPPRESS)
+    ap.add_argument("--no-unroll", action="store_true",
+                    help="small factorisations through the linear-algebra library (UNROLL_MAX=0)")
+    ap.add_argument("--stages", action="store_true", help="also time each stage alone")
     ap.add_argument("--reps", type=int, default=2)
     ap.add_argument("--peak-tflops", type=float, default=67.0, help="float64 peak for the fraction")
     ap.add_argument("--out", default=None, help="write the rows as JSON")
@@ -121,10 +129,12 @@ def main(argv=None) -> int:
     if a.seeds:
         sweep = sweep.__class__(**{**sweep.__dict__, "n_seeds": a.seeds})
     prims = [p.strip() for p in a.primitives.split(",") if p.strip()]
-    versions = [v.strip() for v in a.versions.split(",") if v.strip()]
-    for v in versions:
-        if v not in VERSIONS:
-            ap.error(f"unknown version {v!r}; expected after or before")
+    for p in prims:
+        if p not in sweep.primitives:
+            ap.error(f"unknown primitive {p!r}; expected some of {','.join(sweep.primitives)}")
+    if a.no_unroll:
+        kernels.UNROLL_MAX = 0
+        a.label += " no-unroll"
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, python "
           f"{platform.python_version()}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}; preset "
@@ -132,10 +142,11 @@ def main(argv=None) -> int:
           f"{sweep.gp_restarts}x{sweep.gp_steps}, opt {sweep.opt_restarts}x{sweep.opt_steps}, float64",
           flush=True)
     env_params = default_params()
+    import softpeg_jax
+
+    print(f"package: {os.path.dirname(softpeg_jax.__file__)} (label {a.label!r})", flush=True)
     rows = []
-    for version in versions:
-        kernels.UNROLL_MAX = VERSIONS[version]
-        jax.clear_caches()
+    for version in (a.label,):
         for pi, prim in enumerate(prims):
             progs = PrimitivePrograms(sweep, prim, _env())
             keys = _session_keys(sweep.seed, pi, sweep.variants, sweep.n_seeds)
@@ -149,7 +160,7 @@ def main(argv=None) -> int:
                        compile_s=c, flops=flops)
             rows.append(row)
             _print(row, a.peak_tflops)
-            if a.stages and version == "after":
+            if a.stages:
                 for v, tr in progs.trainers.items():
                     gp, opt, ep = stage_programs(tr)
                     s = sessions[v]
@@ -167,21 +178,13 @@ def main(argv=None) -> int:
                                    compile_s=cc, flops=ff * sweep.n_seeds)
                         rows.append(row)
                         _print(row, a.peak_tflops)
-    learn = {(r["version"], r["primitive"]): r["time_s"] for r in rows if r["stage"] == "learn"}
-    print("\nimplied sweep learning time (n_learning_trials x learn), excluding random trials, "
-          "evaluation and compilation:")
-    for version in versions:
-        tot = sum(sweep.n_learning_trials * t for (vv, _), t in learn.items() if vv == version)
-        print(f"  {version}: {tot:.1f} s")
-    if len(versions) == 2:
-        for prim in prims:
-            b, f = learn.get(("before", prim)), learn.get(("after", prim))
-            if b and f:
-                print(f"  speed-up {prim}: {b / f:.2f}x")
     stats = getattr(dev, "memory_stats", lambda: None)() or {}
     if stats:
         print(f"peak device memory: {stats.get('peak_bytes_in_use', 0) / 2**30:.2f} GiB "
               f"of {stats.get('bytes_limit', 0) / 2**30:.1f} GiB")
+    if a.baseline:
+        rows += _baseline_rows(a.baseline, argv if argv is not None else sys.argv[1:])
+    _summary(rows, sweep, prims)
     if a.out:
         with open(a.out, "w") as fh:
             json.dump(dict(device=dev.device_kind, jax=jax.__version__, preset=a.preset,
@@ -189,10 +192,49 @@ def main(argv=None) -> int:
     return 0
 
 
+def _baseline_rows(rev: str, argv) -> list:
+    """Run this script against the package at git revision ``rev`` (a worktree) and
+    return its rows, labelled ``before <rev>``."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    tree = os.path.join(tempfile.gettempdir(), f"softpeg_baseline_{rev}")
+    if not os.path.isdir(tree):
+        subprocess.run(["git", "-C", root, "worktree", "add", "--detach", tree, rev], check=True,
+                       stdout=subprocess.DEVNULL)
+    out = os.path.join(tree, "baseline_rows.json")
+    skip = {"--baseline", "--out", "--label"}
+    args, it = [], iter(argv)
+    for x in it:
+        if x in skip:
+            next(it, None)
+        elif not any(x.startswith(k + "=") for k in skip):
+            args.append(x)
+    env = dict(os.environ, PYTHONPATH=tree + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    print(f"\n--- baseline {rev}: {tree}", flush=True)
+    subprocess.run([sys.executable, os.path.abspath(__file__), *args, "--label", f"before {rev}",
+                    "--out", out], check=True, env=env, cwd=tree)
+    with open(out) as fh:
+        return json.load(fh)["rows"]
+
+
+def _summary(rows, sweep, prims) -> None:
+    learn = {(r["version"], r["primitive"]): r["time_s"] for r in rows if r["stage"] == "learn"}
+    labels = list(dict.fromkeys(r["version"] for r in rows))
+    print("\nimplied sweep learning time (n_learning_trials x learn), excluding random trials, "
+          "evaluation and compilation:")
+    for lab in labels:
+        tot = sum(sweep.n_learning_trials * t for (vv, _), t in learn.items() if vv == lab)
+        print(f"  {lab}: {tot:.1f} s")
+    if len(labels) == 2:
+        for prim in prims:
+            b, f = learn.get((labels[1], prim)), learn.get((labels[0], prim))
+            if b and f:
+                print(f"  speed-up {prim} ({labels[0]} vs {labels[1]}): {b / f:.2f}x")
+
+
 def _print(row, peak):
     rate = row["flops"] / row["time_s"] / 1e12 if row["flops"] else 0.0
     frac = f"{rate / peak:6.1%}" if rate else "     -"
-    print(f"{row['version']:<6} {row['primitive']:<9} {row['stage']:<10} {row['variant']:<4} "
+    print(f"{row['version']:<14} {row['primitive']:<9} {row['stage']:<10} {row['variant']:<4} "
           f"{row['time_s'] * 1e3:9.1f} ms  compile {row['compile_s']:6.1f} s  "
           f"{row['flops'] / 1e9:9.1f} GFLOP  {rate:7.3f} TFLOP/s  {frac} of peak", flush=True)
 

@@ -93,16 +93,13 @@ def moment_match(
     log_k = jnp.log(signal_var)[:, None] - 0.5 * jnp.sum(
         (nu[None, :, :] / lengthscales[:, None, :]) ** 2, axis=-1
     )  # (E, N): log k_a(x̃_i, μ)
-    ia_idx, ib_idx = np.triu_indices(E)
-    ia_idx = jnp.asarray(ia_idx)
-    ib_idx = jnp.asarray(ib_idx)
+    mask2 = fmask[:, None] * fmask[None, :]
     with_var = iK is not None
-    iK_arr = iK.astype(dtype) if with_var else jnp.zeros((E, 1, 1), dtype)
 
-    @jax.checkpoint
-    def pair(a, b):
-        ia = lengthscales[a] ** -2
-        ib = lengthscales[b] ** -2
+    def q_matrix(ell_a, ell_b, lk_a, lk_b):
+        """Q_ij = k_a(x_i, μ) k_b(x_j, μ) |R|^-½ exp(½ z_ijᵀ R⁻¹Σ z_ij) (N, N)."""
+        ia = ell_a ** -2
+        ib = ell_b ** -2
         dh = jnp.sqrt(ia + ib)
         L = _chol_psd_plus_identity(dh[:, None] * s * dh[None, :] + eye)
         u = nu * (ia / dh)
@@ -113,24 +110,37 @@ def moment_match(
         qb = jnp.sum(v * Pv, axis=1)
         half_logdet = jnp.sum(jnp.log(jnp.diagonal(L)))
         expo = (
-            log_k[a][:, None]
-            + log_k[b][None, :]
+            lk_a[:, None]
+            + lk_b[None, :]
             + 0.5 * (qa[:, None] + qb[None, :] + 2.0 * (u @ Pv.T))
             - half_logdet
         )
-        Q = jnp.exp(expo) * (fmask[:, None] * fmask[None, :])
-        val = beta[a] @ Q @ beta[b]
-        if with_var:
-            tr = jnp.sum(iK_arr[a] * Q)  # tr(iK_a Q), iK symmetric
-        else:
-            tr = jnp.zeros((), dtype)
-        return val, tr
+        return jnp.exp(expo) * mask2
 
-    vals, trs = jax.vmap(pair)(ia_idx, ib_idx)
-    M2 = jnp.zeros((E, E), dtype).at[ia_idx, ib_idx].set(vals).at[ib_idx, ia_idx].set(vals)
-    if with_var:
-        var_term = jnp.where(ia_idx == ib_idx, signal_var[ia_idx] - trs, 0.0)
-        M2 = M2 + jnp.zeros((E, E), dtype).at[ia_idx, ib_idx].add(var_term)
+    # Diagonal pairs a = b carry the posterior-variance term tr(iK_a Q_aa); the
+    # off-diagonal ones need only β_aᵀ Q_ab β_b, so iK (E, N, N) is read E times,
+    # not E(E+1)/2 (and never gathered per pair). Each pair's N×N Q is
+    # rematerialised in the backward pass rather than stored.
+    @jax.checkpoint
+    def same_pair(ell, lk, b, iKa):
+        Q = q_matrix(ell, ell, lk, lk)
+        tr = jnp.sum(iKa * Q) if with_var else jnp.zeros((), dtype)  # tr(iK_a Q), iK symmetric
+        return b @ Q @ b, tr
+
+    @jax.checkpoint
+    def cross_pair(ell_a, ell_b, lk_a, lk_b, b_a, b_b):
+        return b_a @ q_matrix(ell_a, ell_b, lk_a, lk_b) @ b_b
+
+    iK_arg = iK.astype(dtype) if with_var else jnp.zeros((), dtype)
+    diag_vals, trs = jax.vmap(same_pair, in_axes=(0, 0, 0, 0 if with_var else None))(
+        lengthscales, log_k, beta, iK_arg)
+    diag_term = diag_vals + (signal_var - trs if with_var else 0.0)
+    M2 = jnp.diag(diag_term)
+    if E > 1:
+        iu, ju = np.triu_indices(E, k=1)
+        off = jax.vmap(cross_pair)(lengthscales[iu], lengthscales[ju], log_k[iu], log_k[ju],
+                                   beta[iu], beta[ju])
+        M2 = M2.at[iu, ju].set(off).at[ju, iu].set(off)
     cov = symmetrise(M2 - jnp.outer(mean, mean))
     return mean, cov, io.T
 
