@@ -12,15 +12,25 @@ that no free thread can run: the program never returns. We saw exactly this
 ``BlockUntilReady``) in the vectorised training and the batched GP-fit
 benchmark. jaxlib 0.11 compiles that parallel path out.
 
-The fix used here: lower ``cholesky_p`` and ``triangular_solve_p`` (the
-``trsm`` behind ``solve_triangular``/``cho_solve``, which goes through the same
-``ParallelBatchMap``) on CPU to XLA's own ``cholesky`` / ``triangular-solve``
-HLO (expanded by XLA into native loops) instead of the LAPACK custom calls.
-Same results to rounding (tests compare against NumPy), no LAPACK thread
-pool, and it covers MJX's factorisations too. GPU lowering is untouched. Set
+The fix used here never hands LAPACK a *batch*. On CPU, ``cholesky_p`` and
+``triangular_solve_p`` (the ``trsm`` behind ``solve_triangular``/``cho_solve``,
+which goes through the same ``ParallelBatchMap``) lower as follows:
+
+* one matrix of order >= ``LAPACK_MIN_ORDER`` (32): jax's LAPACK call;
+* a batch of such matrices: a loop (``lax.map``) of single-matrix LAPACK
+  calls, which never touch the thread pool;
+* smaller matrices, batched or not (MJX's mass matrices, the D×D systems of
+  moment matching): XLA's own ``cholesky`` / ``triangular-solve`` HLO, which
+  XLA expands into native loops.
+
+The native expansion alone also avoids the deadlock, but it is about 10×
+slower than LAPACK on the N×N Gram matrices of the GP fit (60 Adam steps on
+8 GPs of N = 105: 9.8 s native against 1.0 s LAPACK on this project's 2-core
+CPU). Same results to rounding (tests compare against NumPy), and MJX's
+factorisations are covered too. GPU lowering is untouched. Set
 ``SOFTPEG_KEEP_LAPACK_CHOLESKY=1`` to keep jax's defaults.
-``tests/test_platform.py`` checks that the vectorised training program
-compiles without any LAPACK custom call.
+``tests/test_platform.py`` checks that no LAPACK custom call in the
+vectorised training program gets a batched operand.
 
 ``configure_xla_cpu`` additionally turns Eigen's multi-threading off through
 ``XLA_FLAGS`` (the other known wedge of this pool); the CLI and the test
@@ -33,6 +43,7 @@ import os
 import warnings
 
 CPU_SAFE_FLAG = "--xla_cpu_multi_thread_eigen=false"
+LAPACK_MIN_ORDER = 32
 _installed = False
 
 
@@ -64,12 +75,43 @@ def install_native_cpu_cholesky() -> bool:
         from jax._src.interpreters import mlir
         from jax._src.lax import linalg as _linalg
 
-        mlir.register_lowering(_linalg.cholesky_p, _linalg._cholesky_lowering, platform="cpu")
-        mlir.register_lowering(_linalg.triangular_solve_p, _linalg._triangular_solve_lowering,
-                               platform="cpu")
+        mlir.register_lowering(
+            _linalg.cholesky_p,
+            _unbatched_lapack(_linalg.cholesky_p, _linalg._cholesky_cpu_lowering,
+                              _linalg._cholesky_lowering),
+            platform="cpu")
+        mlir.register_lowering(
+            _linalg.triangular_solve_p,
+            _unbatched_lapack(_linalg.triangular_solve_p, _linalg._triangular_solve_cpu_lower,
+                              _linalg._triangular_solve_lowering),
+            platform="cpu")
     except (ImportError, AttributeError) as e:  # pragma: no cover - other JAX versions
         warnings.warn(f"softpeg_jax: could not install the XLA-native CPU Cholesky ({e}); "
                       "batched LAPACK Cholesky may deadlock on small CPUs with jaxlib 0.10")
         return False
     _installed = True
     return True
+
+
+def _unbatched_lapack(prim, lapack_rule, native_rule):
+    """A CPU lowering of ``prim`` (first operand (..., n, n)) that gives LAPACK
+    one matrix at a time (see the module docstring)."""
+    from jax import lax
+    from jax._src.interpreters import mlir
+
+    def lowering(ctx, *args, **params):
+        aval = ctx.avals_in[0]
+        if aval.shape[-1] < LAPACK_MIN_ORDER:
+            return native_rule(ctx, *args, **params)
+        if len(aval.shape) == 2:
+            return lapack_rule(ctx, *args, **params)
+
+        def looped(*xs):
+            batch = xs[0].shape[:-2]
+            flat = tuple(x.reshape((-1,) + x.shape[len(batch):]) for x in xs)
+            out = lax.map(lambda ms: prim.bind(*ms, **params), flat)
+            return out.reshape(batch + out.shape[1:])
+
+        return mlir.lower_fun(looped, multiple_results=False)(ctx, *args)
+
+    return lowering
