@@ -154,7 +154,10 @@ def test_disconnect_stops_the_arm_after_reconnecting(bridge, tmp_path):
 def test_approach_and_contact_over_ros(bridge, tmp_path):
     fx, b = bridge
     cfg = skills.SkillConfig(rate=10.0)
-    safe = dataclasses.replace(SAFE, a_max=(0.5, 0.5))
+    # This test is about the skills over ROS, not the watchdog (tested above):
+    # allow 1 s of pose silence so that a loaded CI machine's scheduling gaps
+    # (the fake arm publishes from a thread of this process) do not trip it.
+    safe = dataclasses.replace(SAFE, a_max=(0.5, 0.5), stale_periods=10.0)
     with RunLog(tmp_path / "l.jsonl") as log, SafeRobot(b, safe, log) as r:
         obs = skills.Observer()
         assert skills.approach(r, cfg, obs).status == "transition"
