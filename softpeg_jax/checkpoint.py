@@ -175,6 +175,7 @@ class RunFolder:
         }
         meta = {
             "format_version": FORMAT_VERSION,
+            "device": jax.devices()[0].device_kind,  # where the run trains (for --report)
             "progress": {k: int(v) for k, v in prog.items()},
             "timing": {k: float(v) for k, v in state["timing"].items()},
             "structure": {
@@ -238,6 +239,7 @@ class RunFolder:
             raise CheckpointError(f"checkpoint {where} is malformed: {e}") from e
         return {
             "progress": meta["progress"],
+            "device": meta.get("device", "unrecorded"),
             "timing": meta["timing"],
             "sessions": arrays["sessions"],
             "metrics": metrics,

@@ -132,6 +132,7 @@ def test_report_of_finished_primitives_equals_the_run(uninterrupted, tmp_path):
         assert rep["results"]["fit"][v]["error"] == results["results"]["fit"][v]["error"]
         assert rep["evaluation"]["fit"][v] == results["evaluation"]["fit"][v]
     assert "Interrupted run: finished fit" in open(os.path.join(out, "table.md")).read()
+    assert report_interrupted(out, progress=lambda s: None)["device"] == jax.devices()[0].device_kind
     with pytest.raises(CheckpointError, match="does not exist"):
         report_interrupted(str(tmp_path / "nowhere"))
 
