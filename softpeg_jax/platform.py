@@ -61,7 +61,9 @@ def configure_xla_cpu() -> None:
 
 
 def install_native_cpu_cholesky() -> bool:
-    """Lower Cholesky and triangular solves on CPU to XLA's native HLO ops. Idempotent.
+    """Install the CPU lowering of Cholesky and triangular solves described above
+    (LAPACK one matrix at a time; XLA's native HLO below ``LAPACK_MIN_ORDER``). Idempotent.
+    (The name is historical: session 1's version lowered every size natively.)
 
     Returns True if the lowering is installed (False if disabled or if this
     JAX version lacks the expected internals, in which case a warning says so).
@@ -86,7 +88,7 @@ def install_native_cpu_cholesky() -> bool:
                               _linalg._triangular_solve_lowering),
             platform="cpu")
     except (ImportError, AttributeError) as e:  # pragma: no cover - other JAX versions
-        warnings.warn(f"softpeg_jax: could not install the XLA-native CPU Cholesky ({e}); "
+        warnings.warn(f"softpeg_jax: could not install the CPU Cholesky lowering ({e}); "
                       "batched LAPACK Cholesky may deadlock on small CPUs with jaxlib 0.10")
         return False
     _installed = True

@@ -86,14 +86,17 @@ def run(args: argparse.Namespace) -> int:
 
     jax.config.update("jax_enable_x64", not args.float32)
     from softpeg_jax import distributed as dist
-    from softpeg_jax.checkpoint import CheckpointError
+    from softpeg_jax.checkpoint import CheckpointError, RunFolder
     from softpeg_jax.sweep import run_sweep
     from softpeg_jax import report
 
     if args.report:
         try:
-            from softpeg_jax.sweep import report_interrupted
+            from softpeg_jax.sweep import SweepConfig, report_interrupted
 
+            # the run's own precision (its config), whatever --float32 says
+            cfg = SweepConfig.from_json(RunFolder(args.out).read_config())
+            jax.config.update("jax_enable_x64", cfg.float64)
             results = report_interrupted(args.out)
         except (ValueError, CheckpointError) as e:
             print(f"softpeg sweep: error: {e}", file=sys.stderr)

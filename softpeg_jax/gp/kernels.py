@@ -6,6 +6,7 @@ for a single output; lift them with ``vmap`` over outputs / sessions.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
 
@@ -40,8 +41,6 @@ def unroll_max() -> int:
     """The effective ``UNROLL_MAX`` (resolves ``None`` by the default backend)."""
     if UNROLL_MAX is not None:
         return int(UNROLL_MAX)
-    import jax
-
     return 8 if jax.default_backend() == "gpu" else 0
 
 
