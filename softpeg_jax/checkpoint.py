@@ -176,6 +176,7 @@ class RunFolder:
         meta = {
             "format_version": FORMAT_VERSION,
             "device": jax.devices()[0].device_kind,  # where the run trains (for --report)
+            "trained_on": {k: str(v) for k, v in state.get("trained_on", {}).items()},
             "progress": {k: int(v) for k, v in prog.items()},
             "timing": {k: float(v) for k, v in state["timing"].items()},
             "structure": {
@@ -240,6 +241,7 @@ class RunFolder:
         return {
             "progress": meta["progress"],
             "device": meta.get("device", "unrecorded"),
+            "trained_on": dict(meta.get("trained_on", {})),
             "timing": meta["timing"],
             "sessions": arrays["sessions"],
             "metrics": metrics,

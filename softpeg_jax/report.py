@@ -78,6 +78,9 @@ def summarise(results: dict) -> dict:
             ev = results.get("evaluation", {}).get(primitive, {}).get(v)
             if ev:
                 row["eval_success_rate"] = ev["success_rate"]
+                if len(ev.get("chain", ())) > 1:
+                    row["eval_chain_success_rate"] = ev["chain_success_rate"]
+                    row["eval_graph_success_rate"] = ev["graph_success_rate"]
             out[primitive][v] = row
         if "low" in per_var and "full" in per_var:
             lo = np.asarray(per_var["low"]["error"], float)
@@ -113,7 +116,8 @@ def markdown_table(results: dict) -> str:
                   f"{', '.join(part['planned'])}.", ""]
     trials = [t for t in TABLE_TRIALS if t <= int(cfg.get("n_learning_trials", 20))]
     head = ["primitive", "variant"] + [f"error @ trial {t}" for t in trials] + [
-        "trials to converge (median)", "converged", "success @ last trial", "eval success"]
+        "trials to converge (median)", "converged", "success @ last trial", "eval success",
+        "eval chain success", "eval skill graph"]
     lines.append("| " + " | ".join(head) + " |")
     lines.append("|" + "---|" * len(head))
     for primitive, per_var in summ.items():
@@ -128,6 +132,8 @@ def markdown_table(results: dict) -> str:
                 f"{row['converged_fraction']:.0%}",
                 f"{row['final_success_rate']:.0%}",
                 f"{row['eval_success_rate']:.0%}" if "eval_success_rate" in row else "—",
+                f"{row['eval_chain_success_rate']:.0%}" if "eval_chain_success_rate" in row else "—",
+                f"{row['eval_graph_success_rate']:.0%}" if "eval_graph_success_rate" in row else "—",
             ]
             lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "Significance (two-sided Mann–Whitney U, low vs full):", ""]
@@ -139,6 +145,16 @@ def markdown_table(results: dict) -> str:
                 f"per-session mean error p = {t['mean_error_p']:.3g} "
                 f"(mean error low {t['low_mean_error']:.4g} vs full {t['full_mean_error']:.4g})"
             )
+    chains = {tuple(ev.get("chain", ())) for per in results.get("evaluation", {}).values()
+              for ev in per.values()}
+    if any(len(c) > 1 for c in chains):
+        lines += ["", "Evaluation: each primitive starts where the learned earlier ones end (the "
+                  "skill graph's order, every primitive for its horizon). *eval success*: this "
+                  "primitive's success condition at its end; *eval chain success*: every "
+                  "primitive of the chain met its success condition in the same run; *eval skill "
+                  "graph*: every hand-over of the chain held as in the skill graph (transition "
+                  "condition of a primitive and pre-condition of the next) and this primitive "
+                  "succeeded — one attempt, no retries."]
     nan_total = sum(row["nan_sessions"] for per in summ.values() for k, row in per.items()
                     if not k.startswith("_"))
     lines += ["", f"Sessions with a caught numerical failure: {nan_total}.", ""]

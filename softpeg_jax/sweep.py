@@ -20,7 +20,8 @@ import jax
 import numpy as np
 
 from softpeg_jax import checkpoint as ckpt
-from softpeg_jax.envs import default_params, make_peg_env
+from softpeg_jax.envs import PRIMITIVES, default_params, make_peg_env
+from softpeg_jax.envs import primitives as P
 from softpeg_jax.gp import GPFitConfig
 from softpeg_jax.pilco.optimise import PolicyOptConfig
 from softpeg_jax.pilco.train import (
@@ -184,7 +185,7 @@ class PrimitivePrograms:
 
         def evaluate(policies, env_params, keys, prev):
             def one(t):
-                run = lambda p, k, pr: t.run_policy(p, env_params, k, pr)[1][-1]  # final obs
+                run = lambda p, k, pr: t.run_chain(p, env_params, k, pr)  # (stages, 6) final obs
                 per_run = jax.vmap(run, in_axes=(None, 0, None))  # runs
                 return per(per_run, (0, 0, 0))  # sessions
 
@@ -283,12 +284,16 @@ def run_sweep(
         {} if state is None else ckpt.policies_from_tree(state["policies"], config))
     metrics: dict[str, dict[str, dict[str, np.ndarray]]] = {} if state is None else state["metrics"]
     timing: dict[str, float] = {} if state is None else dict(state.get("timing", {}))
+    trained_on: dict[str, str] = {} if state is None else dict(state.get("trained_on", {}))
+    here = jax.devices()[0].device_kind
     trials_this_call = 0
 
     start_pi = 0 if state is None else int(state["progress"]["primitive"])
     for pi, primitive in enumerate(config.primitives):
         if pi < start_pi:
             continue  # finished before the interruption
+        if here not in trained_on.get(primitive, "").split(" + "):
+            trained_on[primitive] = " + ".join(filter(None, (trained_on.get(primitive), here)))
         prev = _previous_policies(config, primitive, policies)
         prev_in = layout.put(prev)
         progs = _programs_for(config, primitive, parallel, mesh, layout, env_params_in, prev_in)
@@ -313,7 +318,7 @@ def run_sweep(
         t_learn = time.perf_counter()
         while done < n_trials:
             if stop_after_trials is not None and trials_this_call >= stop_after_trials:
-                run.save(_state(pi, done, layout.get(sessions), metrics, policies, timing))
+                run.save(_state(pi, done, layout.get(sessions), metrics, policies, timing, trained_on))
                 progress(f"stopped after {trials_this_call} trials (checkpoint at trial {done})")
                 run.close()
                 return {}
@@ -336,15 +341,15 @@ def run_sweep(
             progress(f"[{primitive}] trial {done - config.n_random_trials}/{config.n_learning_trials}"
                      f" ({dt:.1f}s)  {summary}")
             if config.checkpoint_every and (done - config.n_random_trials) % config.checkpoint_every == 0:
-                run.save(_state(pi, done, layout.get(sessions), metrics, policies, timing))
+                run.save(_state(pi, done, layout.get(sessions), metrics, policies, timing, trained_on))
         timing[f"{primitive}/learn_s"] = timing.get(f"{primitive}/learn_s", 0.0) + (
             time.perf_counter() - t_learn)
         policies[primitive] = layout.get({v: s.policy for v, s in sessions.items()})
-        run.save(_state(pi + 1, 0, {}, metrics, policies, timing))
+        run.save(_state(pi + 1, 0, {}, metrics, policies, timing, trained_on))
         state = None
 
     evaluation = evaluate_policies(config, env, env_params, policies, progress, parallel=parallel)
-    results = assemble_results(config, metrics, evaluation, timing)
+    results = assemble_results(config, metrics, evaluation, timing, trained_on)
     stats = getattr(jax.local_devices()[0], "memory_stats", lambda: None)() or {}
     if "peak_bytes_in_use" in stats:  # this process's peak on its first device (None on CPU)
         results["peak_device_memory_bytes"] = int(stats["peak_bytes_in_use"])
@@ -392,9 +397,11 @@ def report_interrupted(out_dir: str, progress: Callable[[str], None] = _log,
     policies = ckpt.policies_from_tree(state["policies"], config)
     evaluation = evaluate_policies(sub, _env(), default_params(), policies, progress)
     results = assemble_results(sub, {p: state["metrics"][p] for p in done}, evaluation,
-                               state.get("timing", {}))
-    results["device"] = device or state.get("device", "unrecorded")
-    results["partial"] = {"finished": list(done), "planned": list(config.primitives)}
+                               state.get("timing", {}), state.get("trained_on", {}))
+    results["device"] = device or _devices_line(results["trained_on"]) or state.get("device", "unrecorded")
+    results["evaluated_on"] = jax.devices()[0].device_kind
+    if len(done) < len(config.primitives):
+        results["partial"] = {"finished": list(done), "planned": list(config.primitives)}
     results["config"] = config.to_json()
     run.write_outputs(results)
     run.close()
@@ -446,8 +453,9 @@ def _previous_policies(config: SweepConfig, primitive: str, policies: dict) -> d
     return {v: tuple(policies[p][v] for p in earlier) for v in config.variants}
 
 
-def _state(pi, trial, sessions, metrics, policies, timing) -> dict:
+def _state(pi, trial, sessions, metrics, policies, timing, trained_on) -> dict:
     return {
+        "trained_on": trained_on,
         "progress": {"primitive": pi, "trial": trial},
         "sessions": {v: s for v, s in sessions.items()},
         "metrics": metrics,
@@ -462,6 +470,12 @@ def evaluate_policies(config, env, env_params, policies, progress=_log, parallel
     Under the sequential protocol each primitive starts where the learned
     earlier ones end, as in the paper's skill-graph evaluation (8/10, 9/10,
     10/10 on the real robot); otherwise from its own start distribution.
+    Per primitive and variant: ``success_rate`` (its own success condition),
+    ``chain_success_rate`` (every primitive of the chain succeeded in the same
+    run) and ``graph_success_rate`` (every hand-over held as in
+    :func:`softpeg_jax.envs.skill_graph.run_skill_graph`: transition of a
+    primitive and pre-condition of the next; then success). The two chain
+    rates equal ``success_rate`` for a direct start.
     """
     seq = SweepConfig(**{**dataclasses.asdict(config), "protocol": "sequential"}) \
         if tuple(config.primitives) == LEARNED_PRIMITIVES[: len(config.primitives)] else config
@@ -481,24 +495,52 @@ def evaluate_policies(config, env, env_params, policies, progress=_log, parallel
         final = layout.get(progs.evaluate(
             layout.put({v: policies[primitive][v] for v in config.variants}),
             layout.replicate(env_params), layout.put(keys), layout.put(prev)))
-        spec = progs.trainers[config.variants[0]].config.spec
+        chain = [PRIMITIVES[p] for p in seq.primitives[: pi + 1]] if seq.protocol == "sequential" \
+            else [PRIMITIVES[primitive]]
+        spec = chain[-1]
         out[primitive] = {}
         for v, obs in final.items():
-            err = np.abs(np.asarray(obs)[..., spec.important_idx] - spec.target[spec.important_idx])
-            succ = err < spec.success_tol
+            obs = np.asarray(obs)  # (sessions, runs, stages, 6)
+            stage_ok = np.stack([np.asarray(P.success(sp, obs[..., i, :]))
+                                 for i, sp in enumerate(chain)], axis=-1)  # (sessions, runs, stages)
+            # the skill graph's hand-over: transition of stage i and pre-condition of i + 1
+            handover = [np.asarray(P.transition(sp, obs[..., i, :]) & P.precondition(chain[i + 1], obs[..., i, :]))
+                        for i, sp in enumerate(chain[:-1])]
+            graph_ok = np.all(np.stack(handover + [stage_ok[..., -1]], axis=-1), axis=-1)
+            err = np.abs(obs[..., -1, spec.important_idx] - spec.target[spec.important_idx])
+            succ = stage_ok[..., -1]
+            chain_ok = np.all(stage_ok, axis=-1)
             out[primitive][v] = {
                 "success_rate": float(np.mean(succ)),
                 "success_per_session": np.mean(succ, axis=1).tolist(),
+                "chain": [sp.name for sp in chain],
+                "chain_success_rate": float(np.mean(chain_ok)),
+                "graph_success_rate": float(np.mean(graph_ok)),
                 "error_mean": float(np.nanmean(err)),
                 "start": seq.protocol,
             }
-            progress(f"[eval {primitive}/{v}] success {np.mean(succ):.2f} over "
-                     f"{succ.size} runs ({seq.protocol} starts)")
+            progress(f"[eval {primitive}/{v}] success {np.mean(succ):.2f}; chain "
+                     f"{'→'.join(sp.name for sp in chain)}: all succeed {np.mean(chain_ok):.2f}, "
+                     f"with hand-over conditions {np.mean(graph_ok):.2f}; {succ.size} runs "
+                     f"({seq.protocol} starts)")
     return out
 
 
-def assemble_results(config: SweepConfig, metrics, evaluation, timing) -> dict:
-    """The ``results.json`` document (learning trials 1..n_learning on the trial axis)."""
+def _devices_line(trained_on: dict[str, str]) -> str:
+    """'NVIDIA H100' or, for a run resumed on other cards, 'fit: H200; align, insertion: H100'."""
+    kinds = list(dict.fromkeys(trained_on.values()))
+    if len(kinds) <= 1:
+        return kinds[0] if kinds else ""
+    return "; ".join(", ".join(p for p, k in trained_on.items() if k == kind) + f": {kind}"
+                     for kind in kinds)
+
+
+def assemble_results(config: SweepConfig, metrics, evaluation, timing, trained_on=None) -> dict:
+    """The ``results.json`` document (learning trials 1..n_learning on the trial axis).
+
+    ``trained_on``: primitive -> device kind(s) its training ran on (a resumed
+    run may span several); ``device`` summarises it.
+    """
     r = config.n_random_trials
     res: dict[str, Any] = {}
     for primitive, per_var in metrics.items():
@@ -519,6 +561,7 @@ def assemble_results(config: SweepConfig, metrics, evaluation, timing) -> dict:
         "results": res,
         "evaluation": evaluation,
         "timing": timing,
-        "device": jax.devices()[0].device_kind,
+        "device": _devices_line(trained_on or {}) or jax.devices()[0].device_kind,
+        "trained_on": dict(trained_on or {}),
         "backend": jax.default_backend(),
     }

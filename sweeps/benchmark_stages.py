@@ -38,14 +38,16 @@ import time
 if not os.path.exists("/dev/nvidia0") and "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
 
+if any(a.startswith("--baseline") for a in sys.argv[1:]):
+    # the baseline runs in a child process on the same GPU: neither may grab 75 % of it
+    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
-import jax.numpy as jnp  # noqa: E402
 
-from softpeg_jax.gp import fit_gp, kernels  # noqa: E402
-from softpeg_jax.pilco.optimise import optimise_policy  # noqa: E402
+from softpeg_jax.gp import kernels  # noqa: E402
 from softpeg_jax.sweep import PRESETS, PrimitivePrograms, _env, _session_keys  # noqa: E402
 from softpeg_jax.envs import default_params  # noqa: E402
 from sweeps.flop_floor import gp_fit_flops, rollout_vg_flops  # noqa: E402
@@ -75,39 +77,19 @@ def trial_flops(trainer, sweep) -> float:
 
 
 def stage_programs(trainer):
-    """Vmapped stage functions of one variant (the calls ``learn_trial`` makes)."""
-    c = trainer.config
-    D = len(c.dims.state_idx)
-    spec = c.spec
-    dt = jnp.zeros(()).dtype
-    sel = c.dims.select_state
-    target = sel(jnp.asarray(spec.target, dt))
-    weights = sel(jnp.asarray(spec.reward_weights, dt))
-    m0 = sel(jnp.asarray(spec.init_mean, dt))
-    s0 = jnp.diag(sel(jnp.asarray(spec.init_std, dt)) ** 2)
-    opt_cfg = c.opt.__class__(**{**c.opt.__dict__, "horizon": c.T})
+    """Vmapped stage functions of one variant: the calls ``learn_trial`` makes.
 
-    def norm(s):
-        p = s.policy
-        x = (s.inputs[:, :D] - p.state_shift) / p.state_scale
-        X = jnp.where(s.mask[:, None], jnp.concatenate([x, s.inputs[:, D:]], -1), 0.0)
-        return X, s.targets / p.state_scale
-
-    def gp(s):
-        X, Y = norm(s)
-        return fit_gp(s.key, X, Y, s.mask, c.gp)[0]
-
-    def opt(s, model):
-        p = s.policy
-        sc = p.state_scale
-        return optimise_policy(s.key, model, c.policy_spec, (m0 - p.state_shift) / sc,
-                               s0 / jnp.outer(sc, sc), (target - p.state_shift) / sc, weights * sc**2,
-                               opt_cfg, init_params=p.params)[0]
+    ``None`` for a package revision whose ``Trainer`` does not expose its stages
+    (before ``fit_dynamics``/``improve_policy`` existed).
+    """
+    if not hasattr(trainer, "fit_dynamics"):
+        return None
 
     def episode(s, env_params):
         return trainer.run_policy(s.policy, env_params, s.key)[1]
 
-    return (jax.vmap(gp), jax.vmap(opt), jax.vmap(episode, in_axes=(0, None)))
+    return (jax.vmap(trainer.fit_dynamics), jax.vmap(lambda s, m: trainer.improve_policy(s, m)[0]),
+            jax.vmap(episode, in_axes=(0, None)))
 
 
 def main(argv=None) -> int:
@@ -116,7 +98,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=None, help="sessions per variant (default: the preset's)")
     ap.add_argument("--primitives", default="fit,align,insertion")
     ap.add_argument("--baseline", default=None, metavar="REV",
-                    help="also time the package at git revision REV (subprocess, same arguments)")
+                    help="also time the package at git revision REV, or in directory REV holding an old "
+                         "softpeg_jax/ (subprocess, same arguments)")
     ap.add_argument("--label", default="current", help=argparse.SUPPRESS)
     ap.add_argument("--no-unroll", action="store_true",
                     help="small factorisations through the linear-algebra library (UNROLL_MAX=0)")
@@ -162,7 +145,11 @@ def main(argv=None) -> int:
             _print(row, a.peak_tflops)
             if a.stages:
                 for v, tr in progs.trainers.items():
-                    gp, opt, ep = stage_programs(tr)
+                    stages = stage_programs(tr)
+                    if stages is None:
+                        print(f"{a.label}: this revision does not expose the stages; learn row only")
+                        break
+                    gp, opt, ep = stages
                     s = sessions[v]
                     t1, c1, model = _time(gp, (s,), a.reps)
                     cfg = tr.config
@@ -194,9 +181,15 @@ def main(argv=None) -> int:
 
 def _baseline_rows(rev: str, argv) -> list:
     """Run this script against the package at git revision ``rev`` (a worktree) and
-    return its rows, labelled ``before <rev>``."""
+    return its rows, labelled ``before <rev>``. ``rev`` may also be a directory that
+    holds the old ``softpeg_jax/`` (e.g. ``git archive REV softpeg_jax | tar -x -C DIR``,
+    for machines without the git history)."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    tree = os.path.join(tempfile.gettempdir(), f"softpeg_baseline_{rev}")
+    if os.path.isdir(os.path.join(rev, "softpeg_jax")):
+        tree = os.path.abspath(rev)
+        rev = os.path.basename(tree.rstrip(os.sep))
+    else:
+        tree = os.path.join(tempfile.gettempdir(), f"softpeg_baseline_{rev}")
     if not os.path.isdir(tree):
         subprocess.run(["git", "-C", root, "worktree", "add", "--detach", tree, rev], check=True,
                        stdout=subprocess.DEVNULL)

@@ -210,10 +210,20 @@ class TrialMetrics(NamedTuple):
 
 
 class Trainer(NamedTuple):
+    """The pure functions of one learning session (see :func:`make_train`).
+
+    ``fit_dynamics`` and ``improve_policy`` are the first two stages of
+    ``learn_trial`` on their own (for profiling and for users who drive the
+    loop themselves); ``learn_trial`` is exactly them, then an episode.
+    """
+
     init: Callable[..., tuple[Session, TrialMetrics]]
     learn_trial: Callable[..., tuple[Session, TrialMetrics]]
     train: Callable[..., tuple[Session, TrialMetrics]]
     run_policy: Callable[..., tuple[Any, jax.Array, jax.Array]]
+    run_chain: Callable[..., jax.Array]
+    fit_dynamics: Callable[..., Any]
+    improve_policy: Callable[..., tuple[TrainedPolicy, jax.Array, jax.Array]]
     config: TrainConfig
 
 
@@ -305,18 +315,24 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         return state, jnp.concatenate([obs, obs_T[None]], axis=0), actions
 
     def start_state(key, env_params, prev):
-        """Primitive start: direct reset, or the earlier learned primitives run first."""
+        """Primitive start: direct reset, or the earlier learned primitives run first.
+
+        Returns ``(state, ends)``: the start EnvState and the (noisy) observation
+        at the end of each earlier primitive, ``(len(prev), 6)`` (empty when direct).
+        """
         if not prev_names:
-            return env.reset_to(key, env_params, config.primitive)
+            return env.reset_to(key, env_params, config.primitive), jnp.zeros((0, 6), dtype)
         k_reset, key = jax.random.split(key)
         state = env.reset_to(k_reset, env_params, prev_names[0])
+        ends = []
         for pcfg, params in zip(prev_cfgs, prev):
             ctrl = policy_controller(
                 pcfg.policy_spec, pcfg.dims, jnp.asarray(pcfg.spec.default_action, dtype), params
             )
             key, k_ep = jax.random.split(key)
             state, _, _ = _run_fixed(state, env_params, ctrl, k_ep, pcfg.T)
-        return state
+            ends.append(env.observe(state, env_params, jax.random.fold_in(k_ep, 1)))
+        return state, jnp.stack(ends)
 
     def _run_fixed(state, env_params, ctrl, key, horizon):
         def body(carry, _):
@@ -369,7 +385,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
 
     def random_trial(session, env_params, prev):
         key, k_start, k_ep = jax.random.split(session.key, 3)
-        state = start_state(k_start, env_params, prev)
+        state, _ = start_state(k_start, env_params, prev)
 
         def controller(obs, k):
             u = jax.random.uniform(k, (F,), dtype, act_low, act_high)
@@ -421,21 +437,37 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         X = jnp.concatenate([x, session.inputs[:, D:]], axis=-1)
         return jnp.where(session.mask[:, None], X, 0.0), session.targets / pol.state_scale
 
-    def learn_trial(session, env_params, prev=()):
-        """Fit GP → optimise policy → run it → append data → metrics."""
-        key, k_gp, k_opt, k_start, k_ep = jax.random.split(session.key, 5)
+    def fit_dynamics(session, key=None):
+        """GP dynamics on the session's data in normalised coordinates -> ``GPModel``."""
         X, Y = normalised_data(session)
-        gp_model, _ = fit_gp(k_gp, X, Y, session.mask, config.gp)
+        key = jax.random.split(session.key, 5)[1] if key is None else key
+        return fit_gp(key, X, Y, session.mask, config.gp)[0]
+
+    def improve_policy(session, gp_model, key=None):
+        """Optimise the policy against ``gp_model`` from the normalised start Gaussian.
+
+        Returns ``(policy, predicted_return, ok)``: the new :class:`TrainedPolicy`
+        (the session's old one where the optimisation failed numerically), the
+        optimiser's best J(θ) and the finiteness flag ``ok``.
+        """
+        key = jax.random.split(session.key, 5)[2] if key is None else key
         nm0, ns0, ntarget, nweights = normalised_problem(session.policy.state_shift,
                                                          session.policy.state_scale)
         params, info = optimise_policy(
-            k_opt, gp_model, pspec, nm0, ns0, ntarget, nweights, opt_config,
+            key, gp_model, pspec, nm0, ns0, ntarget, nweights, opt_config,
             init_params=session.policy.params,
         )
         predicted = jnp.asarray(info.best_return, dtype)
         ok = jnp.isfinite(predicted) & _all_finite(params) & _all_finite(gp_model.beta)
-        params = session.policy._replace(params=_tree_where(ok, params, session.policy.params))
-        state = start_state(k_start, env_params, prev)
+        policy = session.policy._replace(params=_tree_where(ok, params, session.policy.params))
+        return policy, predicted, ok
+
+    def learn_trial(session, env_params, prev=()):
+        """Fit GP → optimise policy → run it → append data → metrics."""
+        key, k_gp, k_opt, k_start, k_ep = jax.random.split(session.key, 5)
+        gp_model = fit_dynamics(session, k_gp)
+        params, predicted, ok = improve_policy(session, gp_model, k_opt)
+        state, _ = start_state(k_start, env_params, prev)
         ctrl = policy_controller(pspec, dims, default_action, params)
         _, obs, actions = run_episode(state, env_params, lambda o, k: ctrl(o), k_ep)
         gp_info = (gp_model.lengthscales, gp_model.signal_var, gp_model.noise_var)
@@ -455,9 +487,22 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
     def run_policy(params, env_params, key, prev=()):
         """Evaluate ``params`` for one trial (no learning): (final EnvState, obs, actions)."""
         k_start, k_ep = jax.random.split(key)
-        state = start_state(k_start, env_params, prev)
+        state, _ = start_state(k_start, env_params, prev)
         ctrl = policy_controller(pspec, dims, default_action, params)
         return run_episode(state, env_params, lambda o, k: ctrl(o), k_ep)
 
+    def run_chain(params, env_params, key, prev=()):
+        """One run of the chain of primitives that ends with this one (no learning).
+
+        The same run as :func:`run_policy` (same key use); returns the
+        observation at the end of every primitive of the chain,
+        ``(len(prev) + 1, 6)``: the earlier ones (``prev``), then this one.
+        """
+        k_start, k_ep = jax.random.split(key)
+        state, ends = start_state(k_start, env_params, prev)
+        ctrl = policy_controller(pspec, dims, default_action, params)
+        _, obs, _ = run_episode(state, env_params, lambda o, k: ctrl(o), k_ep)
+        return jnp.concatenate([ends, obs[-1:]], axis=0)
+
     return Trainer(init=init, learn_trial=learn_trial, train=train, run_policy=run_policy,
-                   config=config)
+                   run_chain=run_chain, fit_dynamics=fit_dynamics, improve_policy=improve_policy, config=config)
