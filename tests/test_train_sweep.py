@@ -6,6 +6,7 @@ All sweeps here share one SweepConfig so the jitted programs compile once.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import json
 import os
@@ -39,7 +40,9 @@ TINY = SweepConfig(
 
 
 @pytest.fixture(scope="module")
-def uninterrupted(tmp_path_factory):
+def uninterrupted(request, tmp_path_factory):
+    if any("whole_session_programs" in item.fixturenames for item in request.session.items):
+        request.getfixturevalue("whole_session_programs")  # its compilation overlaps this sweep
     out = str(tmp_path_factory.mktemp("runs") / "full")
     results = run_sweep(TINY, out, progress=lambda s: None)
     return out, results
@@ -57,35 +60,6 @@ def test_variant_dims_follow_the_paper():
         variant_dims("fit", "medium")
     with pytest.raises(ValueError, match="primitive"):
         TrainConfig(primitive="wiggle")
-
-
-def test_one_jitted_call_trains_seeds_by_variants_and_matches_unbatched():
-    """2 seeds x 2 variants in one jitted call; each batched session equals its unbatched run."""
-    cfgs = {v: TINY.train_config("fit", v) for v in TINY.variants}
-    trainers = {v: make_train(c) for v, c in cfgs.items()}
-    params = default_params()
-    keys = jax.random.split(jax.random.PRNGKey(3), 2)
-
-    @jax.jit
-    def all_sessions(keys):
-        return {v: jax.vmap(t.train, in_axes=(0, None))(keys, params) for v, t in trainers.items()}
-
-    out = all_sessions(keys)
-    n_trials = TINY.n_random_trials + TINY.n_learning_trials
-    for v, (session, metrics) in out.items():
-        assert metrics.error.shape == (2, n_trials)
-        assert np.all(np.isfinite(np.asarray(metrics.error)))
-        assert not np.any(np.asarray(metrics.nan))
-        T = cfgs[v].T
-        assert np.asarray(session.mask).sum(axis=1).tolist() == [n_trials * T] * 2
-        assert np.asarray(metrics.learned).tolist() == [[False, True, True]] * 2
-        assert np.all(np.isfinite(np.asarray(metrics.predicted_return)[:, 1:]))
-    # unbatched session 1 of the low variant, same key
-    single = jax.jit(trainers["low"].train)(keys[1], params)
-    np.testing.assert_allclose(np.asarray(single[1].error), np.asarray(out["low"][1].error[1]),
-                               rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(np.asarray(single[0].inputs), np.asarray(out["low"][0].inputs[1]),
-                               rtol=1e-9, atol=1e-12)
 
 
 def test_sweep_writes_the_run_folder(uninterrupted):
@@ -126,12 +100,13 @@ def test_report_of_finished_primitives_equals_the_run(uninterrupted, tmp_path):
     shutil.copytree(out_full, out)
     os.remove(os.path.join(out, "results.json"))
     rep = report_interrupted(out, progress=lambda s: None, device="test-device")
-    assert rep["partial"] == {"finished": ["fit"], "planned": ["fit"]}
+    assert "partial" not in rep  # every planned primitive had finished
     assert rep["device"] == "test-device"
+    assert rep["trained_on"] == {"fit": jax.devices()[0].device_kind}
     for v in ("low", "full"):
         assert rep["results"]["fit"][v]["error"] == results["results"]["fit"][v]["error"]
         assert rep["evaluation"]["fit"][v] == results["evaluation"]["fit"][v]
-    assert "Interrupted run: finished fit" in open(os.path.join(out, "table.md")).read()
+    assert "Interrupted run" not in open(os.path.join(out, "table.md")).read()
     assert report_interrupted(out, progress=lambda s: None)["device"] == jax.devices()[0].device_kind
     with pytest.raises(CheckpointError, match="does not exist"):
         report_interrupted(str(tmp_path / "nowhere"))
@@ -188,6 +163,56 @@ def test_corrupt_checkpoint_gives_a_clear_error(uninterrupted, tmp_path):
     os.remove(os.path.join(out, "config.json"))
     with pytest.raises(CheckpointError, match="config.json"):
         restore_policy(out, "fit", "low")
+
+
+def _whole_session_programs():
+    """test_one_jitted_call_...'s programs, lowered and compiled: the whole-session ``train``
+    of 2 seeds x both variants vmapped in one program, and one low-variant session unbatched."""
+    cfgs = {v: TINY.train_config("fit", v) for v in TINY.variants}
+    trainers = {v: make_train(c) for v, c in cfgs.items()}
+    params = default_params()
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+
+    @jax.jit
+    def all_sessions(keys):
+        return {v: jax.vmap(t.train, in_axes=(0, None))(keys, params) for v, t in trainers.items()}
+
+    batched = all_sessions.lower(keys).compile()
+    single = jax.jit(trainers["low"].train).lower(keys[1], params).compile()
+    return cfgs, params, keys, batched, single
+
+
+@pytest.fixture(scope="module")
+def whole_session_programs():
+    """A future of :func:`_whole_session_programs`, traced and compiled in a background thread.
+
+    The two programs take about 3 CPU-minutes of XLA compilation, which runs without the
+    GIL: started before the sweep of ``uninterrupted`` (which requests this fixture first
+    when the test is selected), it uses the core the single-threaded suite leaves idle.
+    """
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        yield pool.submit(_whole_session_programs)
+
+
+def test_one_jitted_call_trains_seeds_by_variants_and_matches_unbatched(whole_session_programs):
+    """2 seeds x 2 variants in one jitted call; each batched session equals its unbatched run."""
+    cfgs, params, keys, all_sessions, single_session = whole_session_programs.result()
+    out = all_sessions(keys)
+    n_trials = TINY.n_random_trials + TINY.n_learning_trials
+    for v, (session, metrics) in out.items():
+        assert metrics.error.shape == (2, n_trials)
+        assert np.all(np.isfinite(np.asarray(metrics.error)))
+        assert not np.any(np.asarray(metrics.nan))
+        T = cfgs[v].T
+        assert np.asarray(session.mask).sum(axis=1).tolist() == [n_trials * T] * 2
+        assert np.asarray(metrics.learned).tolist() == [[False, True, True]] * 2
+        assert np.all(np.isfinite(np.asarray(metrics.predicted_return)[:, 1:]))
+    # unbatched session 1 of the low variant, same key
+    single = single_session(keys[1], params)
+    np.testing.assert_allclose(np.asarray(single[1].error), np.asarray(out["low"][1].error[1]),
+                               rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(single[0].inputs), np.asarray(out["low"][0].inputs[1]),
+                               rtol=1e-9, atol=1e-12)
 
 
 @pytest.mark.parametrize(
