@@ -141,7 +141,8 @@ def compare(a, b, path="", rtol=1e-9, atol=1e-12) -> list[str]:
         if set(a) != set(b):
             return [f"{path}: keys {sorted(a)} vs {sorted(b)}"]
         return [d for k in a for d in compare(a[k], b[k], f"{path}.{k}", rtol, atol)]
-    if isinstance(a, str) or isinstance(b, str):
+    if isinstance(a, str) or isinstance(b, str) or (
+            isinstance(a, list) and any(isinstance(v, str) for v in a)):  # names, e.g. "chain"
         return [] if a == b else [f"{path}: {a!r} vs {b!r}"]
     x, y = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     if x.shape != y.shape:
