@@ -1,8 +1,9 @@
 """Scale-out: sessions sharded over (fake CPU) devices give the single-device results.
 
 The multi-device runs need XLA_FLAGS before JAX starts, so they run as
-subprocesses (``python -m sweeps.two_process_check --worker``), concurrently,
-with fast-compiling XLA:CPU flags (the same for every run compared). Tiny
+subprocesses (``python -m sweeps.two_process_check --worker``), in the
+background from the start of the session (see BackgroundRuns), with
+fast-compiling XLA:CPU flags (the same for every run compared). Tiny
 sweep: fit/low, 3 seeds (uneven against 2 and 4 devices), 1 random + 1
 learning trial.
 """
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -85,18 +87,78 @@ def test_cli_scale_out_flags():
 # --------------------------------------------------------------------------- multi-device (subprocesses)
 
 
+RUN_SPECS = {  # name: (worker args, fake CPU devices)
+    "single": (["single"], 1),
+    "mesh4": (["mesh"], 4),
+    "mesh2_chunk_remat": (["mesh", "--chunk", "1", "--remat"], 2),
+}
+
+
+class BackgroundRuns:
+    """The runs of the tiny sweep in RUN_SPECS (1 device plain; 4 devices; 2 devices chunk 1 +
+    remat), in subprocesses at the lowest CPU priority.
+
+    tests/conftest.py creates this at the start of the session (and runs this module last):
+    the runs then go one at a time on the core that the in-process tests leave idle (one
+    at a time: a compiling worker takes about 1 GB). :meth:`finish` starts whatever has
+    not started yet at once and waits for all of them.
+    """
+
+    def __init__(self, root):
+        self.root = root
+        self.procs = {}
+        self._todo = list(RUN_SPECS)
+        self._lock = threading.Lock()
+        threading.Thread(target=self._one_at_a_time, daemon=True).start()
+
+    def _failed(self):
+        return any(p.poll() not in (None, 0) for p in self.procs.values())
+
+    def _spawn_next(self):  # holding self._lock
+        name = self._todo.pop(0)
+        args, n_devices = RUN_SPECS[name]
+        proc = tpc.spawn([str(self.root / name), *args], n_devices)
+        try:
+            os.setpriority(os.PRIO_PROCESS, proc.pid, 19)
+        except OSError:
+            pass
+        self.procs[name] = proc
+        return proc
+
+    def _one_at_a_time(self):
+        while True:
+            with self._lock:
+                if not self._todo or self._failed():
+                    return
+                proc = self._spawn_next()
+            proc.wait()
+
+    def finish(self):
+        """{name: worker info} of every run (``tpc.finish_all``: raises if one failed)."""
+        with self._lock:
+            while self._todo and not self._failed():
+                self._spawn_next()
+        return tpc.finish_all(self.procs)
+
+    def kill(self):
+        with self._lock:
+            self._todo.clear()
+            for proc in self.procs.values():
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+
+
+def start_background_runs(tmp_path_factory):
+    return BackgroundRuns(tmp_path_factory.mktemp("dist"))
+
+
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    """Concurrent runs of the tiny sweep: 1 device plain; 4 devices; 2 devices chunk 1 + remat."""
-    root = tmp_path_factory.mktemp("dist")
-    specs = {
-        "single": (["single"], 1),
-        "mesh4": (["mesh"], 4),
-        "mesh2_chunk_remat": (["mesh", "--chunk", "1", "--remat"], 2),
-    }
-    procs = {name: tpc.spawn([str(root / name), *args], n) for name, (args, n) in specs.items()}
-    infos = tpc.finish_all(procs)
-    return root, infos
+def runs(background_runs, tmp_path_factory):
+    """(run root, worker infos) of the runs of :class:`BackgroundRuns`."""
+    handle = background_runs.get(__name__) or start_background_runs(tmp_path_factory)
+    infos = handle.finish()
+    return handle.root, infos
 
 
 def test_sharded_uneven_sessions_equal_single_device(runs):

@@ -6,7 +6,6 @@ All sweeps here share one SweepConfig so the jitted programs compile once.
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
 import json
 import os
@@ -20,9 +19,9 @@ import pytest
 from softpeg_jax import cli
 from softpeg_jax.checkpoint import CheckpointError, RunFolder, restore_policy
 from softpeg_jax.envs import default_params
-from softpeg_jax.pilco.train import TrainConfig, make_train, variant_dims
+from softpeg_jax.pilco.train import TrainConfig, variant_dims
 from softpeg_jax.policy import policy_action
-from softpeg_jax.sweep import SweepConfig, report_interrupted, run_sweep
+from softpeg_jax.sweep import SweepConfig, primitive_programs, report_interrupted, run_sweep
 
 TINY = SweepConfig(
     primitives=("fit",),
@@ -40,9 +39,7 @@ TINY = SweepConfig(
 
 
 @pytest.fixture(scope="module")
-def uninterrupted(request, tmp_path_factory):
-    if any("whole_session_programs" in item.fixturenames for item in request.session.items):
-        request.getfixturevalue("whole_session_programs")  # its compilation overlaps this sweep
+def uninterrupted(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("runs") / "full")
     results = run_sweep(TINY, out, progress=lambda s: None)
     return out, results
@@ -60,6 +57,47 @@ def test_variant_dims_follow_the_paper():
         variant_dims("fit", "medium")
     with pytest.raises(ValueError, match="primitive"):
         TrainConfig(primitive="wiggle")
+
+
+def test_one_jitted_call_trains_seeds_by_variants_and_matches_unbatched():
+    """2 seeds x 2 variants in one jitted call per trial; each batched session equals its
+    unbatched run of the whole-session ``train`` (one program).
+
+    The batched calls are the sweep's programs for TINY (``primitive_programs`` is cached),
+    so they compile once for this test and ``uninterrupted``'s sweep together.
+    """
+    progs = primitive_programs(TINY, "fit")
+    params = default_params()
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    prev = {v: () for v in TINY.variants}
+    out = progs.init({v: keys for v in TINY.variants}, params, prev)
+    sessions = {v: o[0] for v, o in out.items()}
+    trials = {v: [o[1]] for v, o in out.items()}
+    for _ in range(TINY.n_learning_trials):
+        out = progs.learn(sessions, params, prev)
+        sessions = {v: o[0] for v, o in out.items()}
+        for v, o in out.items():
+            trials[v].append(jax.tree_util.tree_map(lambda a: a[:, None], o[1]))
+    n_trials = TINY.n_random_trials + TINY.n_learning_trials
+    for v in TINY.variants:
+        session = sessions[v]
+        metrics = jax.tree_util.tree_map(lambda *a: np.concatenate(a, axis=1), *trials[v])
+        assert metrics.error.shape == (2, n_trials)
+        assert np.all(np.isfinite(np.asarray(metrics.error)))
+        assert not np.any(np.asarray(metrics.nan))
+        T = progs.trainers[v].config.T
+        assert np.asarray(session.mask).sum(axis=1).tolist() == [n_trials * T] * 2
+        assert np.asarray(metrics.learned).tolist() == [[False, True, True]] * 2
+        assert np.all(np.isfinite(np.asarray(metrics.predicted_return)[:, 1:]))
+        trials[v] = metrics
+    # unbatched session 1 of the low variant, same key, the whole session in one program
+    single = jax.jit(progs.trainers["low"].train)(keys[1], params)
+    assert single[1].error.shape == (n_trials,)
+    assert np.asarray(single[1].learned).tolist() == [False, True, True]
+    np.testing.assert_allclose(np.asarray(single[1].error), np.asarray(trials["low"].error[1]),
+                               rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(single[0].inputs), np.asarray(sessions["low"].inputs[1]),
+                               rtol=1e-9, atol=1e-12)
 
 
 def test_sweep_writes_the_run_folder(uninterrupted):
@@ -165,56 +203,6 @@ def test_corrupt_checkpoint_gives_a_clear_error(uninterrupted, tmp_path):
         restore_policy(out, "fit", "low")
 
 
-def _whole_session_programs():
-    """test_one_jitted_call_...'s programs, lowered and compiled: the whole-session ``train``
-    of 2 seeds x both variants vmapped in one program, and one low-variant session unbatched."""
-    cfgs = {v: TINY.train_config("fit", v) for v in TINY.variants}
-    trainers = {v: make_train(c) for v, c in cfgs.items()}
-    params = default_params()
-    keys = jax.random.split(jax.random.PRNGKey(3), 2)
-
-    @jax.jit
-    def all_sessions(keys):
-        return {v: jax.vmap(t.train, in_axes=(0, None))(keys, params) for v, t in trainers.items()}
-
-    batched = all_sessions.lower(keys).compile()
-    single = jax.jit(trainers["low"].train).lower(keys[1], params).compile()
-    return cfgs, params, keys, batched, single
-
-
-@pytest.fixture(scope="module")
-def whole_session_programs():
-    """A future of :func:`_whole_session_programs`, traced and compiled in a background thread.
-
-    The two programs take about 3 CPU-minutes of XLA compilation, which runs without the
-    GIL: started before the sweep of ``uninterrupted`` (which requests this fixture first
-    when the test is selected), it uses the core the single-threaded suite leaves idle.
-    """
-    with concurrent.futures.ThreadPoolExecutor(1) as pool:
-        yield pool.submit(_whole_session_programs)
-
-
-def test_one_jitted_call_trains_seeds_by_variants_and_matches_unbatched(whole_session_programs):
-    """2 seeds x 2 variants in one jitted call; each batched session equals its unbatched run."""
-    cfgs, params, keys, all_sessions, single_session = whole_session_programs.result()
-    out = all_sessions(keys)
-    n_trials = TINY.n_random_trials + TINY.n_learning_trials
-    for v, (session, metrics) in out.items():
-        assert metrics.error.shape == (2, n_trials)
-        assert np.all(np.isfinite(np.asarray(metrics.error)))
-        assert not np.any(np.asarray(metrics.nan))
-        T = cfgs[v].T
-        assert np.asarray(session.mask).sum(axis=1).tolist() == [n_trials * T] * 2
-        assert np.asarray(metrics.learned).tolist() == [[False, True, True]] * 2
-        assert np.all(np.isfinite(np.asarray(metrics.predicted_return)[:, 1:]))
-    # unbatched session 1 of the low variant, same key
-    single = single_session(keys[1], params)
-    np.testing.assert_allclose(np.asarray(single[1].error), np.asarray(out["low"][1].error[1]),
-                               rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(np.asarray(single[0].inputs), np.asarray(out["low"][0].inputs[1]),
-                               rtol=1e-9, atol=1e-12)
-
-
 @pytest.mark.parametrize(
     "argv, message",
     [
@@ -225,6 +213,7 @@ def test_one_jitted_call_trains_seeds_by_variants_and_matches_unbatched(whole_se
         (["sweep", "--out", "x", "--variants", "low,medium"], "subset"),
         (["bogus"], "invalid choice"),
         (["sweep", "--out", "x", "--report", "--resume"], "not allowed"),
+        (["sweep", "--out", "x", "--cross-pair-dtype", "float16"], "invalid choice"),
     ],
 )
 def test_bad_flags_are_rejected(argv, message, capsys):

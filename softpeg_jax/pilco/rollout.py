@@ -38,14 +38,14 @@ class Trajectory(NamedTuple):
     reward_vars: jnp.ndarray
 
 
-def propagate_core(gp_model: GPModel, spec: PolicySpec, policy_params, m, s):
-    D = m.shape[0]
+def propagate_core(gp_model: GPModel, spec: PolicySpec, policy_params, m, s, cross_pair_dtype=None):
+    """One step (module doc); ``cross_pair_dtype`` (static): see ``gp.moment_match``."""
     s = symmetrise(s)
     mu, su, cu = policy_moments_core(spec, policy_params, m, s)
     scu = s @ cu  # (D, F) = cov[x, u]
     mt = jnp.concatenate([m, mu.astype(m.dtype)])
     st = jnp.block([[s, scu], [scu.T, su]])
-    md, sd, iod = gp_moments(gp_model, mt, st)
+    md, sd, iod = gp_moments(gp_model, mt, st, cross_pair_dtype)
     A = jnp.concatenate([s, scu], axis=1) @ iod  # (D, D) = cov[x, Δ]
     m_next = m + md
     s_next = symmetrise(s + sd + A + A.T)
@@ -80,17 +80,18 @@ def propagate(gp_model: GPModel, spec: PolicySpec, policy_params, m, s):
 
 
 def rollout_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights,
-                 remat: bool = False) -> Trajectory:
+                 remat: bool = False, cross_pair_dtype=None) -> Trajectory:
     """``remat`` (static): rematerialise each step's propagation in the backward
-    pass (``jax.checkpoint``): the gradient stores only the (m, s) carries."""
+    pass (``jax.checkpoint``): the gradient stores only the (m, s) carries.
+    ``cross_pair_dtype`` (static): see ``gp.moment_match``."""
     r0, v0 = expected_reward_core(m0, s0, target, weights)
     prop = propagate_core
     if remat:
-        prop = jax.checkpoint(propagate_core, static_argnums=(1,))
+        prop = jax.checkpoint(propagate_core, static_argnums=(1, 5))
 
     def step(carry, _):
         m, s = carry
-        m, s = prop(gp_model, spec, policy_params, m, s)
+        m, s = prop(gp_model, spec, policy_params, m, s, cross_pair_dtype)
         r, v = expected_reward_core(m, s, target, weights)
         return (m, s), (m, s, r, v)
 
@@ -122,8 +123,9 @@ def rollout(gp_model: GPModel, spec: PolicySpec, policy_params, m0, s0, horizon:
 
 
 def expected_return_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights,
-                         remat: bool = False):
-    traj = rollout_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights, remat)
+                         remat: bool = False, cross_pair_dtype=None):
+    traj = rollout_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights, remat,
+                        cross_pair_dtype)
     return jnp.sum(traj.reward_means[1:])
 
 
