@@ -23,7 +23,6 @@ from softpeg_jax import checkpoint as ckpt
 from softpeg_jax.envs import PRIMITIVES, default_params, make_peg_env
 from softpeg_jax.envs import primitives as P
 from softpeg_jax.gp import GPFitConfig
-from softpeg_jax.gp.moments import CROSS_PAIR_DTYPES
 from softpeg_jax.pilco.optimise import PolicyOptConfig
 from softpeg_jax.pilco.train import (
     LEARNED_PRIMITIVES,
@@ -52,10 +51,6 @@ class SweepConfig:
       eval_runs: evaluation runs per session of the learned policies at the end.
       seed: master seed.
       float64: compute in float64 (needs ``jax_enable_x64``; the CLI sets it).
-      cross_pair_dtype: ``None`` or 'float32' / 'float64': precision of the
-        dynamics GP's off-diagonal output-pair matrices in the policy search's
-        rollouts (``PolicyOptConfig.cross_pair_dtype``; GP fits, episodes and
-        everything else stay in the sweep's precision).
     """
 
     primitives: tuple[str, ...] = LEARNED_PRIMITIVES
@@ -74,12 +69,8 @@ class SweepConfig:
     eval_runs: int = 10
     seed: int = 0
     float64: bool = True
-    cross_pair_dtype: str | None = None
 
     def __post_init__(self) -> None:
-        if self.cross_pair_dtype not in CROSS_PAIR_DTYPES:
-            raise ValueError(f"SweepConfig.cross_pair_dtype must be one of {CROSS_PAIR_DTYPES}, "
-                             f"got {self.cross_pair_dtype!r}")
         if not self.primitives:
             raise ValueError("SweepConfig.primitives is empty")
         for p in self.primitives:
@@ -124,7 +115,6 @@ class SweepConfig:
                 n_restarts=self.opt_restarts,
                 n_steps=self.opt_steps,
                 learning_rate=self.opt_learning_rate,
-                cross_pair_dtype=self.cross_pair_dtype,
             ),
         )
 

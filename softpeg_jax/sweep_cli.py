@@ -37,9 +37,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--protocol", choices=("direct", "sequential"))
     p.add_argument("--checkpoint-every", type=int, help="trials between checkpoints (0: per primitive)")
     p.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
-    p.add_argument("--cross-pair-dtype", choices=("float32", "float64"),
-                   help="precision of the dynamics GP's off-diagonal output-pair matrices in the "
-                   "policy search (default: the run's; float32 is faster on GPUs)")
     g = p.add_argument_group("scale-out (never changes the results)")
     g.add_argument("--coordinator", help="multi-process: coordinator HOST:PORT (process 0's); "
                    "or env JAX_COORDINATOR_ADDRESS")
@@ -80,7 +77,6 @@ def config_from_args(args: argparse.Namespace):
         "protocol": args.protocol,
         "checkpoint_every": args.checkpoint_every,
         "float64": False if args.float32 else None,
-        "cross_pair_dtype": getattr(args, "cross_pair_dtype", None),
     }
     return dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
 

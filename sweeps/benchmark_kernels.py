@@ -89,14 +89,13 @@ def _time(fn, args, reps):
     return statistics.median(ts), compile_s
 
 
-def bench_rollout(spec, m0, s0, models, params, batch, horizon, reps, cross_pair_dtype=None):
+def bench_rollout(spec, m0, s0, models, params, batch, horizon, reps):
     target = jnp.ones(spec.state_dim) * 0.5
     weights = jnp.ones(spec.state_dim)
 
     def vg(model, p):
         return jax.value_and_grad(
-            lambda q: expected_return_core(model, spec, q, m0, s0, horizon, target, weights, False,
-                                           cross_pair_dtype))(p)
+            lambda q: expected_return_core(model, spec, q, m0, s0, horizon, target, weights))(p)
 
     if batch == 1:
         one = jax.tree_util.tree_map(lambda a: a[0], (models, params))
@@ -130,8 +129,6 @@ def main(argv=None):
     ap.add_argument("--fit-steps", type=int, default=None, help="GP optimiser iterations (default 100)")
     ap.add_argument("--fit-restarts", type=int, default=2)
     ap.add_argument("--reps", type=int, default=None)
-    ap.add_argument("--cross-pair-dtype", choices=("float32", "float64"), default=None,
-                    help="precision of the GP's off-diagonal output pairs in the rollout (gp.moment_match)")
     ap.add_argument("--skip-fit", action="store_true")
     ap.add_argument("--skip-rollout", action="store_true")
     ap.add_argument("--eigen-threads", action="store_true",
@@ -144,8 +141,7 @@ def main(argv=None):
     cfg = GPFitConfig(n_restarts=a.fit_restarts, n_steps=fit_steps)
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, python {platform.python_version()}, "
-          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, float64{', cross pairs ' + a.cross_pair_dtype if a.cross_pair_dtype else ''}, horizon {a.horizon}, "
-          f"H={a.n_basis}, fit: adam {fit_steps} steps x {a.fit_restarts} restarts")
+          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, float64, horizon {a.horizon}, H={a.n_basis}, fit: adam {fit_steps} steps x {a.fit_restarts} restarts")
     hdr = f"{'dims':<5} {'N':>4} {'batch':>5} | {'rollout v&g ms':>14} {'compile s':>9} | {'GP fit ms':>10} {'compile s':>9}"
     print(hdr)
     print("-" * len(hdr))
@@ -157,7 +153,7 @@ def main(argv=None):
                 spec, m0, s0, X, Y, models, params = _problem(N + B, N, D, F, B, a.n_basis)
                 row = dict(dims=dims, gp_inputs=D + F, outputs=D, N=N, batch=B)
                 if not a.skip_rollout:
-                    t, c = bench_rollout(spec, m0, s0, models, params, B, a.horizon, reps, a.cross_pair_dtype)
+                    t, c = bench_rollout(spec, m0, s0, models, params, B, a.horizon, reps)
                     row.update(rollout_vg_s=t, rollout_compile_s=c)
                 if not a.skip_fit:
                     t, c = bench_fit(X, Y, B, cfg, reps)
@@ -168,7 +164,6 @@ def main(argv=None):
                 print(f"{dims:<5} {N:>4} {B:>5} | {f('rollout_vg_s')} {g('rollout_compile_s')} | "
                       f"{f('fit_s')[4:]} {g('fit_compile_s')}", flush=True)
     result = dict(device=dev.device_kind, platform=dev.platform, jax=jax.__version__, horizon=a.horizon,
-                  cross_pair_dtype=a.cross_pair_dtype,
                   n_basis=a.n_basis, fit_steps=fit_steps, fit_restarts=a.fit_restarts, reps=reps, rows=rows)
     if a.out:
         with open(a.out, "w") as fh:

@@ -14,15 +14,13 @@ last commit before the issue-8 changes), run right after in a subprocess from
 a ``git worktree`` of REV with the same arguments, so that both sets of rows
 come from one run on one machine. ``--no-unroll`` times the current code with
 the small D×D factorisations through LAPACK/cuSOLVER instead of unrolled
-(``kernels.UNROLL_MAX = 0``); ``--cross-pair-dtype float32`` times it with the
-dynamics GP's off-diagonal output pairs in float32 (``gp.moment_match``). It prints one table with the
+(``kernels.UNROLL_MAX = 0``). It prints one table with the
 FLOP count of the trial as implemented (fixed-capacity buffer: every trial
 works on the full capacity N), the achieved rate and its fraction of a float64
 peak, the sweep time the trial times imply, and the peak device memory.
 
     python -m sweeps.benchmark_stages --preset paper [--baseline e19e028]
-        [--primitives fit,align,insertion] [--stages] [--no-unroll] [--cross-pair-dtype float32]
-        [--out stages.json]
+        [--primitives fit,align,insertion] [--stages] [--no-unroll] [--out stages.json]
 """
 
 from __future__ import annotations
@@ -105,8 +103,6 @@ def main(argv=None) -> int:
     ap.add_argument("--label", default="current", help=argparse.SUPPRESS)
     ap.add_argument("--no-unroll", action="store_true",
                     help="small factorisations through the linear-algebra library (UNROLL_MAX=0)")
-    ap.add_argument("--cross-pair-dtype", choices=("float32", "float64"), default=None,
-                    help="SweepConfig.cross_pair_dtype of the current code (not passed to --baseline)")
     ap.add_argument("--stages", action="store_true", help="also time each stage alone")
     ap.add_argument("--reps", type=int, default=2)
     ap.add_argument("--peak-tflops", type=float, default=67.0, help="float64 peak for the fraction")
@@ -115,9 +111,6 @@ def main(argv=None) -> int:
     sweep = PRESETS[a.preset]
     if a.seeds:
         sweep = sweep.__class__(**{**sweep.__dict__, "n_seeds": a.seeds})
-    if a.cross_pair_dtype:
-        sweep = sweep.__class__(**{**sweep.__dict__, "cross_pair_dtype": a.cross_pair_dtype})
-        a.label += f" cross-{a.cross_pair_dtype.replace('float', 'f')}"
     prims = [p.strip() for p in a.primitives.split(",") if p.strip()]
     for p in prims:
         if p not in sweep.primitives:
@@ -129,8 +122,7 @@ def main(argv=None) -> int:
     print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, python "
           f"{platform.python_version()}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}; preset "
           f"{a.preset}: {sweep.n_seeds} seeds x {len(sweep.variants)} variants, gp "
-          f"{sweep.gp_restarts}x{sweep.gp_steps}, opt {sweep.opt_restarts}x{sweep.opt_steps}, float64"
-          f"{'' if not getattr(sweep, 'cross_pair_dtype', None) else ', cross pairs ' + sweep.cross_pair_dtype}",
+          f"{sweep.gp_restarts}x{sweep.gp_steps}, opt {sweep.opt_restarts}x{sweep.opt_steps}, float64",
           flush=True)
     env_params = default_params()
     import softpeg_jax
@@ -202,7 +194,7 @@ def _baseline_rows(rev: str, argv) -> list:
         subprocess.run(["git", "-C", root, "worktree", "add", "--detach", tree, rev], check=True,
                        stdout=subprocess.DEVNULL)
     out = os.path.join(tree, "baseline_rows.json")
-    skip = {"--baseline", "--out", "--label", "--cross-pair-dtype"}
+    skip = {"--baseline", "--out", "--label"}
     args, it = [], iter(argv)
     for x in it:
         if x in skip:

@@ -213,7 +213,6 @@ def test_corrupt_checkpoint_gives_a_clear_error(uninterrupted, tmp_path):
         (["sweep", "--out", "x", "--variants", "low,medium"], "subset"),
         (["bogus"], "invalid choice"),
         (["sweep", "--out", "x", "--report", "--resume"], "not allowed"),
-        (["sweep", "--out", "x", "--cross-pair-dtype", "float16"], "invalid choice"),
     ],
 )
 def test_bad_flags_are_rejected(argv, message, capsys):

@@ -18,7 +18,6 @@ so singular input covariances are fine).
 
 from __future__ import annotations
 
-import functools
 from typing import Optional, Tuple
 
 import jax
@@ -31,9 +30,6 @@ from .validation import check_gaussian
 
 __all__ = ["moment_match", "gp_moments", "predict_moments"]
 
-# Precisions accepted for the off-diagonal output pairs' N×N matrices (None: the inputs').
-CROSS_PAIR_DTYPES = (None, "float32", "float64")
-
 # Absolute jitter on the (≥ I) matrices B and B_ab.
 _B_JITTER = 1e-12
 
@@ -43,7 +39,7 @@ def _chol_psd_plus_identity(B):
     return small_cholesky(symmetrise(B) + _B_JITTER * eye)
 
 
-@functools.partial(jax.jit, static_argnames=("cross_pair_dtype",))
+@jax.jit
 def moment_match(
     X: jnp.ndarray,
     mask: jnp.ndarray,
@@ -53,7 +49,6 @@ def moment_match(
     m: jnp.ndarray,
     s: jnp.ndarray,
     iK: Optional[jnp.ndarray] = None,
-    cross_pair_dtype: Optional[str] = None,
 ) -> Tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """Moments of ``f(x̃) = [β_aᵀ k_a(X, x̃)]_a`` for x̃ ~ N(m, s).
 
@@ -65,17 +60,9 @@ def moment_match(
       iK: (E, N, N) ``(K_a+σ_a²I)⁻¹`` for a probabilistic GP (adds the
         posterior-variance term ``δ_ab (s_a² − tr(iK_a Q))``) or ``None`` for a
         deterministic function.
-      cross_pair_dtype: (static) ``None`` (default): everything in the inputs'
-        dtype. ``"float32"``: the N×N matrices Q_ab of the off-diagonal output
-        pairs a < b are formed in float32 (their per-row terms and the sum
-        ``β_aᵀ Q_ab β_b`` stay in the inputs' dtype); the diagonal pairs, which
-        carry the cancellation-prone ``s_a² − tr(iK_a Q_aa)``, never are.
-        Relative error of the covariance about 1e-6 (tests/test_moments_mixed.py).
     Returns:
       mean (E,), cov (E, E) (symmetrised, no noise), io (D, E) = s⁻¹cov[x̃, f].
     """
-    if cross_pair_dtype not in CROSS_PAIR_DTYPES:
-        raise ValueError(f"cross_pair_dtype must be one of {CROSS_PAIR_DTYPES}, got {cross_pair_dtype!r}")
     dtype = jnp.result_type(X, beta, m, s)
     X = X.astype(dtype)
     m = m.astype(dtype)
@@ -109,8 +96,8 @@ def moment_match(
     mask2 = fmask[:, None] * fmask[None, :]
     with_var = iK is not None
 
-    def q_factors(ell_a, ell_b):
-        """log Q_ij = lk_a,i + lk_b,j + ½(qa_i + qb_j + 2 u_iᵀ Pv_j) − half_logdet."""
+    def q_matrix(ell_a, ell_b, lk_a, lk_b):
+        """Q_ij = k_a(x_i, μ) k_b(x_j, μ) |R|^-½ exp(½ z_ijᵀ R⁻¹Σ z_ij) (N, N)."""
         ia = ell_a ** -2
         ib = ell_b ** -2
         dh = jnp.sqrt(ia + ib)
@@ -122,11 +109,6 @@ def moment_match(
         qa = jnp.sum(u * Pu, axis=1)
         qb = jnp.sum(v * Pv, axis=1)
         half_logdet = jnp.sum(jnp.log(jnp.diagonal(L)))
-        return u, Pv, qa, qb, half_logdet
-
-    def q_matrix(ell_a, ell_b, lk_a, lk_b):
-        """Q_ij = k_a(x_i, μ) k_b(x_j, μ) |R|^-½ exp(½ z_ijᵀ R⁻¹Σ z_ij) (N, N)."""
-        u, Pv, qa, qb, half_logdet = q_factors(ell_a, ell_b)
         expo = (
             lk_a[:, None]
             + lk_b[None, :]
@@ -147,17 +129,7 @@ def moment_match(
 
     @jax.checkpoint
     def cross_pair(ell_a, ell_b, lk_a, lk_b, b_a, b_b):
-        if cross_pair_dtype is None:
-            return b_a @ q_matrix(ell_a, ell_b, lk_a, lk_b) @ b_b
-        # Q_ab in low precision: per-row / per-column terms summed in `dtype`,
-        # then one fused exp-and-weighted-sum over the N×N entries.
-        low = jnp.dtype(cross_pair_dtype)
-        u, Pv, qa, qb, half_logdet = q_factors(ell_a, ell_b)
-        row = (lk_a + 0.5 * qa - half_logdet).astype(low)
-        col = (lk_b + 0.5 * qb).astype(low)
-        Q = jnp.exp(row[:, None] + col[None, :] + u.astype(low) @ Pv.astype(low).T)
-        w_a, w_b = b_a * fmask, b_b * fmask
-        return jnp.sum(Q.astype(dtype) * (w_a[:, None] * w_b[None, :]))
+        return b_a @ q_matrix(ell_a, ell_b, lk_a, lk_b) @ b_b
 
     iK_arg = iK.astype(dtype) if with_var else jnp.zeros((), dtype)
     diag_vals, trs = jax.vmap(same_pair, in_axes=(0, 0, 0, 0 if with_var else None))(
@@ -173,14 +145,12 @@ def moment_match(
     return mean, cov, io.T
 
 
-@functools.partial(jax.jit, static_argnames=("cross_pair_dtype",))
-def gp_moments(model: GPModel, m: jnp.ndarray, s: jnp.ndarray, cross_pair_dtype: Optional[str] = None):
+@jax.jit
+def gp_moments(model: GPModel, m: jnp.ndarray, s: jnp.ndarray):
     """Exact moments of the GP prediction at x̃ ~ N(m, s).
 
     Args:
       model: a :class:`GPModel` (raw units). m: (D,). s: (D, D).
-      cross_pair_dtype: (static) precision of the off-diagonal output pairs'
-        N×N matrices, see :func:`moment_match`.
     Returns:
       mean (E,) (includes ``model.y_mean``), cov (E, E) (latent f: no noise
       added), io (D, E) = s⁻¹cov[x̃, f].
@@ -188,8 +158,8 @@ def gp_moments(model: GPModel, m: jnp.ndarray, s: jnp.ndarray, cross_pair_dtype:
     cov = diag(signal_var), io = 0.
     """
     mean, cov, io = moment_match(
-        model.X, model.mask, model.beta, model.lengthscales, model.signal_var, m, s, iK=model.iK,
-        cross_pair_dtype=cross_pair_dtype)
+        model.X, model.mask, model.beta, model.lengthscales, model.signal_var, m, s, iK=model.iK
+    )
     return mean + model.y_mean.astype(mean.dtype), cov, io
 
 

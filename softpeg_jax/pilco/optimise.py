@@ -15,7 +15,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ..gp.moments import CROSS_PAIR_DTYPES
 from ..gp.regression import GPModel, _run_optimiser
 from ..gp.validation import check_gaussian
 from ..policy import PolicySpec, validate_policy_params
@@ -32,10 +31,7 @@ class PolicyOptConfig:
     n_restarts: parallel restarts (restart 0 warm-starts from ``init_params``
     when given); optimiser: 'adam' | 'lbfgs'; horizon: T of the rollout; remat: rematerialise
     the rollout's per-step propagation in the gradient (less memory, more compute;
-    same results); cross_pair_dtype: None (the inputs' precision) or 'float32' /
-    'float64': precision of the dynamics GP's off-diagonal output-pair matrices in
-    the rollout (``gp.moment_match``; 'float32' is faster on GPUs, J changes by
-    about 1e-6 relative)."""
+    same results)."""
 
     n_steps: int = 100
     learning_rate: float = 0.02
@@ -43,12 +39,8 @@ class PolicyOptConfig:
     optimiser: str = "adam"
     horizon: int = 15
     remat: bool = False
-    cross_pair_dtype: str | None = None
 
     def __post_init__(self):
-        if self.cross_pair_dtype not in CROSS_PAIR_DTYPES:
-            raise ValueError(f"PolicyOptConfig.cross_pair_dtype must be one of {CROSS_PAIR_DTYPES}, "
-                             f"got {self.cross_pair_dtype!r}")
         if self.n_steps < 0 or self.n_restarts < 1 or self.horizon < 1:
             raise ValueError("PolicyOptConfig: n_steps >= 0, n_restarts >= 1, horizon >= 1 required")
         if self.optimiser not in ("adam", "lbfgs"):
@@ -94,7 +86,7 @@ def _random_inits(key, spec, m0, s0, R):
 def _optimise_core(inits, gp_model, spec, m0, s0, target, weights, config):
     def loss(p):
         return -expected_return_core(gp_model, spec, p, m0, s0, config.horizon, target, weights,
-                                     config.remat, config.cross_pair_dtype)
+                                     config.remat)
 
     def one(p0):
         best_p, best_v, trace = _run_optimiser(loss, p0, config.n_steps, config.optimiser, config.learning_rate)

@@ -38,14 +38,14 @@ class Trajectory(NamedTuple):
     reward_vars: jnp.ndarray
 
 
-def propagate_core(gp_model: GPModel, spec: PolicySpec, policy_params, m, s, cross_pair_dtype=None):
-    """One step (module doc); ``cross_pair_dtype`` (static): see ``gp.moment_match``."""
+def propagate_core(gp_model: GPModel, spec: PolicySpec, policy_params, m, s):
+    D = m.shape[0]
     s = symmetrise(s)
     mu, su, cu = policy_moments_core(spec, policy_params, m, s)
     scu = s @ cu  # (D, F) = cov[x, u]
     mt = jnp.concatenate([m, mu.astype(m.dtype)])
     st = jnp.block([[s, scu], [scu.T, su]])
-    md, sd, iod = gp_moments(gp_model, mt, st, cross_pair_dtype)
+    md, sd, iod = gp_moments(gp_model, mt, st)
     A = jnp.concatenate([s, scu], axis=1) @ iod  # (D, D) = cov[x, Δ]
     m_next = m + md
     s_next = symmetrise(s + sd + A + A.T)
@@ -80,18 +80,17 @@ def propagate(gp_model: GPModel, spec: PolicySpec, policy_params, m, s):
 
 
 def rollout_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights,
-                 remat: bool = False, cross_pair_dtype=None) -> Trajectory:
+                 remat: bool = False) -> Trajectory:
     """``remat`` (static): rematerialise each step's propagation in the backward
-    pass (``jax.checkpoint``): the gradient stores only the (m, s) carries.
-    ``cross_pair_dtype`` (static): see ``gp.moment_match``."""
+    pass (``jax.checkpoint``): the gradient stores only the (m, s) carries."""
     r0, v0 = expected_reward_core(m0, s0, target, weights)
     prop = propagate_core
     if remat:
-        prop = jax.checkpoint(propagate_core, static_argnums=(1, 5))
+        prop = jax.checkpoint(propagate_core, static_argnums=(1,))
 
     def step(carry, _):
         m, s = carry
-        m, s = prop(gp_model, spec, policy_params, m, s, cross_pair_dtype)
+        m, s = prop(gp_model, spec, policy_params, m, s)
         r, v = expected_reward_core(m, s, target, weights)
         return (m, s), (m, s, r, v)
 
@@ -123,9 +122,8 @@ def rollout(gp_model: GPModel, spec: PolicySpec, policy_params, m0, s0, horizon:
 
 
 def expected_return_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights,
-                         remat: bool = False, cross_pair_dtype=None):
-    traj = rollout_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights, remat,
-                        cross_pair_dtype)
+                         remat: bool = False):
+    traj = rollout_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights, remat)
     return jnp.sum(traj.reward_means[1:])
 
 
