@@ -53,11 +53,15 @@ from softpeg_jax.envs import default_params  # noqa: E402
 from sweeps.flop_floor import gp_fit_flops, rollout_vg_flops  # noqa: E402
 
 
-def _time(fn, args, reps):
-    """(median seconds, compile seconds, output) of ``fn(*args)``; ``fn`` jitted or not."""
+def _time(fn, args, reps, what=""):
+    """(median seconds, compile seconds, output) of ``fn(*args)``; ``fn`` jitted or not.
+    Prints the compile time as soon as it is known (a run cut off by a time limit
+    still tells where its time went)."""
     t0 = time.perf_counter()
     compiled = (fn if hasattr(fn, "lower") else jax.jit(fn)).lower(*args).compile()
     compile_s = time.perf_counter() - t0
+    if what:
+        print(f"  ({what}: compiled in {compile_s:.1f} s)", flush=True)
     out = jax.block_until_ready(compiled(*args))
     ts = []
     for _ in range(reps):
@@ -134,10 +138,14 @@ def main(argv=None) -> int:
             progs = PrimitivePrograms(sweep, prim, _env())
             keys = _session_keys(sweep.seed, pi, sweep.variants, sweep.n_seeds)
             prev = {v: () for v in sweep.variants}
+            t0 = time.perf_counter()
             sessions = {v: o[0] for v, o in progs.init(keys, env_params, prev).items()}
+            jax.block_until_ready(sessions)
+            print(f"  ({prim}: random trials, compilation included, {time.perf_counter() - t0:.1f} s)",
+                  flush=True)
             # the sweep's own jitted program (same HLO: a persistent compilation cache
             # filled here serves `softpeg sweep --single-device`)
-            t, c, _ = _time(progs.learn, (sessions, env_params, prev), a.reps)
+            t, c, _ = _time(progs.learn, (sessions, env_params, prev), a.reps, f"{prim} learn")
             flops = sum(trial_flops(tr, sweep) for tr in progs.trainers.values()) * sweep.n_seeds
             row = dict(version=version, primitive=prim, stage="learn", variant="all", time_s=t,
                        compile_s=c, flops=flops)
