@@ -10,7 +10,6 @@ import sys
 import numpy as np
 import pytest
 import jax
-import jax.numpy as jnp
 
 from softpeg_jax.envs import LEARNED, PRIMITIVES, default_params, make_peg_env, precondition
 from softpeg_jax.envs.scripted import SCRIPTED, jittered_params, run_scripted, run_sequential, scripted_cli

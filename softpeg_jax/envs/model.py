@@ -26,7 +26,6 @@ Static things (timestep, control rate, geometry that sets array shapes) live in
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp

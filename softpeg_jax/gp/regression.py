@@ -15,7 +15,7 @@ noise_var = init_noise_std² + noise_floor, y_mean 0), no error.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple, Optional, Tuple
+from typing import NamedTuple, Tuple
 
 import jax
 import jax.numpy as jnp

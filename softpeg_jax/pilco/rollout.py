@@ -39,7 +39,6 @@ class Trajectory(NamedTuple):
 
 
 def propagate_core(gp_model: GPModel, spec: PolicySpec, policy_params, m, s):
-    D = m.shape[0]
     s = symmetrise(s)
     mu, su, cu = policy_moments_core(spec, policy_params, m, s)
     scu = s @ cu  # (D, F) = cov[x, u]

@@ -16,7 +16,6 @@ from __future__ import annotations
 from typing import Tuple
 
 import jax.numpy as jnp
-import numpy as np
 
 from ..gp.kernels import symmetrise
 from ..gp.validation import check_gaussian, check_positive, check_shape

@@ -21,9 +21,6 @@ import os
 import threading
 import time
 from pathlib import Path
-from typing import Any
-
-import numpy as np
 
 from softpeg_jax.fileio import _jsonable, atomic_save_npz, atomic_write_bytes, atomic_write_json  # noqa: F401
 
