@@ -234,6 +234,7 @@ def run_sweep(
     progress: Callable[[str], None] = _log,
     stop_after_trials: int | None = None,
     parallel=None,
+    precompile: bool = False,
 ) -> dict:
     """Run (or resume) the sweep; write the run folder; return the results dict.
 
@@ -249,6 +250,12 @@ def run_sweep(
         one device, as before. In a multi-process run every process calls
         ``run_sweep`` with the same arguments; process 0 writes the run
         folder's files, all of them take part in the orbax checkpoints.
+      precompile: compile the later programs (every primitive's learn
+        program, the later primitives' random-trial programs) in a background
+        thread while the earlier ones run. They reach the training loop
+        through JAX's persistent compilation cache, which must be configured
+        (``jax_compilation_cache_dir``; the CLI's ``--precompile`` does it).
+        Never changes the results.
 
     Returns:
       ``{"results": {primitive: {variant: {...}}}, "evaluation": ..., "timing": ...}``.
@@ -258,6 +265,9 @@ def run_sweep(
         raise ValueError(
             f"SweepConfig.float64={config.float64} but jax_enable_x64={jax.config.jax_enable_x64}; "
             "set jax.config.update('jax_enable_x64', True) before running a float64 sweep")
+    if precompile and not jax.config.jax_compilation_cache_dir:
+        raise ValueError("precompile needs JAX's persistent compilation cache: set "
+                         "jax_compilation_cache_dir (env JAX_COMPILATION_CACHE_DIR) first")
     from softpeg_jax import distributed as dist
 
     mesh = None if parallel is None else parallel.resolved_mesh()
@@ -289,6 +299,9 @@ def run_sweep(
     trials_this_call = 0
 
     start_pi = 0 if state is None else int(state["progress"]["primitive"])
+    compiled = (_BackgroundCompiler(config, parallel, mesh, layout, env_params_in, policies, start_pi,
+                                    skip_first_init=True, progress=progress)
+                if precompile else None)
     for pi, primitive in enumerate(config.primitives):
         if pi < start_pi:
             continue  # finished before the interruption
@@ -305,6 +318,8 @@ def run_sweep(
         else:
             t0 = time.perf_counter()
             keys = layout.put(_session_keys(config.seed, pi, config.variants, config.n_seeds))
+            if compiled is not None:
+                compiled.wait(primitive, "init")
             out = progs.init(keys, env_params_in, prev_in)
             sessions = {v: o[0] for v, o in out.items()}
             host = layout.get({v: o[1] for v, o in out.items()})
@@ -315,6 +330,8 @@ def run_sweep(
             timing[f"{primitive}/init_s"] = time.perf_counter() - t0
             done = config.n_random_trials
             progress(f"[{primitive}] random trials done ({done}) in {timing[f'{primitive}/init_s']:.1f}s")
+        if compiled is not None:
+            compiled.wait(primitive, "learn")
         t_learn = time.perf_counter()
         while done < n_trials:
             if stop_after_trials is not None and trials_this_call >= stop_after_trials:
@@ -348,6 +365,8 @@ def run_sweep(
         run.save(_state(pi + 1, 0, {}, metrics, policies, timing, trained_on))
         state = None
 
+    if compiled is not None:
+        compiled.close()
     evaluation = evaluate_policies(config, env, env_params, policies, progress, parallel=parallel)
     results = assemble_results(config, metrics, evaluation, timing, trained_on)
     stats = getattr(jax.local_devices()[0], "memory_stats", lambda: None)() or {}
@@ -406,6 +425,81 @@ def report_interrupted(out_dir: str, progress: Callable[[str], None] = _log,
     run.write_outputs(results)
     run.close()
     return results
+
+
+class _BackgroundCompiler:
+    """Compiles the sweep's later programs in one background thread (``run_sweep(precompile=True)``).
+
+    For each primitive from ``start_pi`` on, in order: its random-trial program
+    (``init``; not the first one when ``skip_first_init``: the loop needs it at
+    once) and its ``learn`` program, lowered for the shapes the loop will pass
+    (``jax.eval_shape``; under the sequential protocol the earlier primitives'
+    policies too). The executables land in JAX's persistent compilation cache,
+    where the loop's own calls find them. XLA compiles without the GIL, so this
+    overlaps the programs that are running. A failed compilation is logged
+    and left to the loop.
+    """
+
+    def __init__(self, config, parallel, mesh, layout, env_params_in, policies, start_pi,
+                 skip_first_init, progress):
+        import concurrent.futures
+
+        self._args = (config, parallel, mesh, layout, env_params_in)
+        self._progress = progress
+        self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="softpeg-compile")
+        self._futures = {}
+        prev_shapes = {p: {v: jax.eval_shape(lambda x: x, policies[p][v]) for v in config.variants}
+                       for p in policies}
+        for pi, primitive in enumerate(config.primitives[start_pi:], start_pi):
+            if not (skip_first_init and pi == start_pi):
+                self._futures[primitive, "init"] = self._pool.submit(self._compile, pi, "init", prev_shapes)
+            self._futures[primitive, "learn"] = self._pool.submit(self._compile, pi, "learn", prev_shapes)
+            # the later primitives' `prev` (sequential protocol): this primitive's policies
+            self._futures[primitive, "shapes"] = self._pool.submit(self._policy_shapes, pi, prev_shapes)
+
+    def _inputs(self, pi, prev_shapes):
+        config, parallel, mesh, layout, env_params_in = self._args
+        primitive = config.primitives[pi]
+        prev = _previous_policies(config, primitive, prev_shapes)
+        spread = lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=layout.sharding)  # noqa: E731
+        prev_in = jax.tree_util.tree_map(spread, prev)
+        progs = _programs_for(config, primitive, parallel, mesh, layout, env_params_in, prev_in)
+        keys = layout.put(_session_keys(config.seed, pi, config.variants, config.n_seeds))
+        sess = jax.eval_shape(lambda k: {v: o[0] for v, o in progs.init(k, env_params_in, prev_in).items()},
+                              keys)
+        return progs, keys, jax.tree_util.tree_map(spread, sess), prev_in
+
+    def _compile(self, pi, kind, prev_shapes):
+        primitive = self._args[0].primitives[pi]
+        try:
+            t0 = time.perf_counter()
+            progs, keys, sess, prev_in = self._inputs(pi, prev_shapes)
+            fn, first = (progs.init, keys) if kind == "init" else (progs.learn, sess)
+            fn.lower(first, self._args[4], prev_in).compile()
+            self._progress(f"[{primitive}] {kind} program compiled in the background "
+                           f"({time.perf_counter() - t0:.1f}s)")
+        except Exception as e:  # the loop compiles it itself
+            self._progress(f"[{primitive}] background compilation of {kind} failed: {type(e).__name__}: {e}")
+
+    def _policy_shapes(self, pi, prev_shapes):
+        config = self._args[0]
+        primitive = config.primitives[pi]
+        try:
+            sess = self._inputs(pi, prev_shapes)[2]
+            prev_shapes[primitive] = {
+                v: jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), sess[v].policy)
+                for v in config.variants}
+        except Exception as e:
+            self._progress(f"[{primitive}] background shapes failed: {type(e).__name__}: {e}")
+
+    def wait(self, primitive, kind):
+        """Block until the background compilation of ``(primitive, kind)`` (if any) is done."""
+        fut = self._futures.get((primitive, kind))
+        if fut is not None:
+            fut.result()
+
+    def close(self):
+        self._pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _programs_for(config, primitive, parallel, mesh, layout, env_params_in, prev_in):
