@@ -251,11 +251,9 @@ def run_sweep(
         ``run_sweep`` with the same arguments; process 0 writes the run
         folder's files, all of them take part in the orbax checkpoints.
       precompile: compile the later programs (every primitive's learn
-        program, the later primitives' random-trial programs) in a background
-        thread while the earlier ones run. They reach the training loop
-        through JAX's persistent compilation cache, which must be configured
-        (``jax_compilation_cache_dir``; the CLI's ``--precompile`` does it).
-        Never changes the results.
+        program, the later primitives' random-trial programs) ahead of time in
+        a background thread while the earlier ones run; the loop then calls
+        those executables. Never changes the results.
 
     Returns:
       ``{"results": {primitive: {variant: {...}}}, "evaluation": ..., "timing": ...}``.
@@ -265,9 +263,6 @@ def run_sweep(
         raise ValueError(
             f"SweepConfig.float64={config.float64} but jax_enable_x64={jax.config.jax_enable_x64}; "
             "set jax.config.update('jax_enable_x64', True) before running a float64 sweep")
-    if precompile and not jax.config.jax_compilation_cache_dir:
-        raise ValueError("precompile needs JAX's persistent compilation cache: set "
-                         "jax_compilation_cache_dir (env JAX_COMPILATION_CACHE_DIR) first")
     from softpeg_jax import distributed as dist
 
     mesh = None if parallel is None else parallel.resolved_mesh()
@@ -318,9 +313,8 @@ def run_sweep(
         else:
             t0 = time.perf_counter()
             keys = layout.put(_session_keys(config.seed, pi, config.variants, config.n_seeds))
-            if compiled is not None:
-                compiled.wait(primitive, "init")
-            out = progs.init(keys, env_params_in, prev_in)
+            init = progs.init if compiled is None else compiled.program(primitive, "init", progs.init)
+            out = init(keys, env_params_in, prev_in)
             sessions = {v: o[0] for v, o in out.items()}
             host = layout.get({v: o[1] for v, o in out.items()})
             metrics[primitive] = {
@@ -330,8 +324,7 @@ def run_sweep(
             timing[f"{primitive}/init_s"] = time.perf_counter() - t0
             done = config.n_random_trials
             progress(f"[{primitive}] random trials done ({done}) in {timing[f'{primitive}/init_s']:.1f}s")
-        if compiled is not None:
-            compiled.wait(primitive, "learn")
+        learn = progs.learn if compiled is None else compiled.program(primitive, "learn", progs.learn)
         t_learn = time.perf_counter()
         while done < n_trials:
             if stop_after_trials is not None and trials_this_call >= stop_after_trials:
@@ -340,7 +333,7 @@ def run_sweep(
                 run.close()
                 return {}
             t0 = time.perf_counter()
-            out = progs.learn(sessions, env_params_in, prev_in)
+            out = learn(sessions, env_params_in, prev_in)
             sessions = {v: o[0] for v, o in out.items()}
             host = layout.get({v: o[1] for v, o in out.items()})
             for v, hm in host.items():
@@ -432,12 +425,13 @@ class _BackgroundCompiler:
 
     For each primitive from ``start_pi`` on, in order: its random-trial program
     (``init``; not the first one when ``skip_first_init``: the loop needs it at
-    once) and its ``learn`` program, lowered for the shapes the loop will pass
-    (``jax.eval_shape``; under the sequential protocol the earlier primitives'
-    policies too). The executables land in JAX's persistent compilation cache,
-    where the loop's own calls find them. XLA compiles without the GIL, so this
-    overlaps the programs that are running. A failed compilation is logged
-    and left to the loop.
+    once) and its ``learn`` program, lowered ahead of time for the shapes and
+    shardings the loop will pass (``jax.eval_shape``; under the sequential
+    protocol the earlier primitives' policies too). XLA compiles without the
+    GIL, so this overlaps the programs that are running. :meth:`program` hands
+    the loop the executable, which checks its arguments on every call; a
+    failed compilation or a mismatch is logged and the loop's own ``jit``
+    takes over.
     """
 
     def __init__(self, config, parallel, mesh, layout, env_params_in, policies, start_pi,
@@ -475,11 +469,13 @@ class _BackgroundCompiler:
             t0 = time.perf_counter()
             progs, keys, sess, prev_in = self._inputs(pi, prev_shapes)
             fn, first = (progs.init, keys) if kind == "init" else (progs.learn, sess)
-            fn.lower(first, self._args[4], prev_in).compile()
+            exe = fn.lower(first, self._args[4], prev_in).compile()
             self._progress(f"[{primitive}] {kind} program compiled in the background "
                            f"({time.perf_counter() - t0:.1f}s)")
+            return exe
         except Exception as e:  # the loop compiles it itself
             self._progress(f"[{primitive}] background compilation of {kind} failed: {type(e).__name__}: {e}")
+            return None
 
     def _policy_shapes(self, pi, prev_shapes):
         config = self._args[0]
@@ -492,11 +488,27 @@ class _BackgroundCompiler:
         except Exception as e:
             self._progress(f"[{primitive}] background shapes failed: {type(e).__name__}: {e}")
 
-    def wait(self, primitive, kind):
-        """Block until the background compilation of ``(primitive, kind)`` (if any) is done."""
+    def program(self, primitive, kind, fallback):
+        """The callable for ``(primitive, kind)``: the background executable (waiting for
+        it) or ``fallback`` (the ``jit``) if there is none or it refuses the arguments."""
         fut = self._futures.get((primitive, kind))
-        if fut is not None:
-            fut.result()
+        exe = None if fut is None else fut.result()
+        if exe is None:
+            return fallback
+        progress = self._progress
+
+        def call(*args):
+            nonlocal exe
+            if exe is not None:
+                try:
+                    return exe(*args)
+                except (TypeError, ValueError) as e:  # argument check, before running
+                    progress(f"[{primitive}] background {kind} program refused the arguments "
+                             f"({type(e).__name__}: {str(e)[:200]}); compiling it in the loop")
+                    exe = None
+            return fallback(*args)
+
+        return call
 
     def close(self):
         self._pool.shutdown(wait=True, cancel_futures=True)

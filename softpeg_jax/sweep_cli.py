@@ -50,9 +50,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--remat", action="store_true",
                    help="rematerialise the rollout in the policy gradient (less memory)")
     g.add_argument("--precompile", action="store_true",
-                   help="compile the later programs in a background thread while the earlier ones "
-                   "run (through JAX's persistent compilation cache: $JAX_COMPILATION_CACHE_DIR, "
-                   "else ~/.cache/softpeg_jax/xla)")
+                   help="compile the later programs ahead of time in a background thread while "
+                   "the earlier ones run")
     g.add_argument("--single-device", action="store_true",
                    help="do not shard sessions over devices (the pre-mesh code path)")
 
@@ -115,13 +114,8 @@ def run(args: argparse.Namespace) -> int:
         parallel = None if getattr(args, "single_device", False) else dist.Parallel(
             session_chunk=getattr(args, "session_chunk", "auto"), remat=getattr(args, "remat", False))
         cfg = config_from_args(args)
-        precompile = getattr(args, "precompile", False)
-        if precompile and not jax.config.jax_compilation_cache_dir:
-            import os
-
-            jax.config.update("jax_compilation_cache_dir",
-                              os.path.join(os.path.expanduser("~"), ".cache", "softpeg_jax", "xla"))
-        results = run_sweep(cfg, args.out, resume=args.resume, parallel=parallel, precompile=precompile)
+        results = run_sweep(cfg, args.out, resume=args.resume, parallel=parallel,
+                            precompile=getattr(args, "precompile", False))
     except (ValueError, CheckpointError) as e:
         print(f"softpeg sweep: error: {e}", file=sys.stderr)
         return 2

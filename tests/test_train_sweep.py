@@ -204,26 +204,13 @@ def test_corrupt_checkpoint_gives_a_clear_error(uninterrupted, tmp_path):
 
 
 def test_precompiled_sweep_gives_the_same_results(uninterrupted, tmp_path):
-    """``precompile=True`` compiles the learn program in a background thread, into the
-    persistent compilation cache, and changes nothing else."""
-    from jax.experimental.compilation_cache import compilation_cache as cc
-
+    """``precompile=True`` compiles the learn program ahead of time in a background thread;
+    the loop runs that executable, with the same results."""
     out, results = uninterrupted
-    assert not jax.config.jax_compilation_cache_dir
-    with pytest.raises(ValueError, match="persistent compilation cache"):
-        run_sweep(TINY, str(tmp_path / "nocache"), progress=lambda s: None, precompile=True)
-    assert not (tmp_path / "nocache").exists()  # refused before the run folder is created
     lines = []
-    jax.config.update("jax_compilation_cache_dir", str(tmp_path / "xla"))
-    cc.reset_cache()  # the cache re-reads its directory on the next compilation
-    try:
-        pre = run_sweep(TINY, str(tmp_path / "pre"), progress=lines.append, precompile=True)
-    finally:
-        jax.config.update("jax_compilation_cache_dir", None)
-        cc.reset_cache()
-    # (in this process the executables are already in JAX's in-memory caches, from
-    # `uninterrupted`; README "Benchmarks" measures the hand-over in a fresh process)
+    pre = run_sweep(TINY, str(tmp_path / "pre"), progress=lines.append, precompile=True)
     assert any("[fit] learn program compiled in the background" in line for line in lines), lines
+    assert not any("refused" in line or "failed" in line for line in lines), lines
     for key in ("results", "evaluation"):  # (json: NaN equals NaN)
         assert json.dumps(pre[key], sort_keys=True) == json.dumps(results[key], sort_keys=True)
 
