@@ -331,6 +331,8 @@ def run_sweep(
                 run.save(_state(pi, done, layout.get(sessions), metrics, policies, timing, trained_on))
                 progress(f"stopped after {trials_this_call} trials (checkpoint at trial {done})")
                 run.close()
+                if compiled is not None:
+                    compiled.close()
                 return {}
             t0 = time.perf_counter()
             out = learn(sessions, env_params_in, prev_in)
@@ -442,6 +444,7 @@ class _BackgroundCompiler:
         self._progress = progress
         self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="softpeg-compile")
         self._futures = {}
+        self._inputs_of = {}  # pi -> _inputs(pi): `_programs_for` may compile a memory probe
         prev_shapes = {p: {v: jax.eval_shape(lambda x: x, policies[p][v]) for v in config.variants}
                        for p in policies}
         for pi, primitive in enumerate(config.primitives[start_pi:], start_pi):
@@ -452,6 +455,12 @@ class _BackgroundCompiler:
             self._futures[primitive, "shapes"] = self._pool.submit(self._policy_shapes, pi, prev_shapes)
 
     def _inputs(self, pi, prev_shapes):
+        """(programs, keys, abstract sessions, abstract prev) of primitive ``pi``, once."""
+        if pi not in self._inputs_of:  # one worker thread: no race
+            self._inputs_of[pi] = self._make_inputs(pi, prev_shapes)
+        return self._inputs_of[pi]
+
+    def _make_inputs(self, pi, prev_shapes):
         config, parallel, mesh, layout, env_params_in = self._args
         primitive = config.primitives[pi]
         prev = _previous_policies(config, primitive, prev_shapes)
@@ -496,6 +505,7 @@ class _BackgroundCompiler:
         if exe is None:
             return fallback
         progress = self._progress
+        progress(f"[{primitive}] {kind}: running the background-compiled program")
 
         def call(*args):
             nonlocal exe

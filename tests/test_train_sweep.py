@@ -210,6 +210,7 @@ def test_precompiled_sweep_gives_the_same_results(uninterrupted, tmp_path):
     lines = []
     pre = run_sweep(TINY, str(tmp_path / "pre"), progress=lines.append, precompile=True)
     assert any("[fit] learn program compiled in the background" in line for line in lines), lines
+    assert "[fit] learn: running the background-compiled program" in lines, lines
     assert not any("refused" in line or "failed" in line for line in lines), lines
     for key in ("results", "evaluation"):  # (json: NaN equals NaN)
         assert json.dumps(pre[key], sort_keys=True) == json.dumps(results[key], sort_keys=True)
