@@ -12,15 +12,15 @@ for the code of this checkout ("current") and, with ``--baseline REV``, for
 the package as of git revision REV ("before" optimisation: ``e19e028`` is the
 last commit before the issue-8 changes), run right after in a subprocess from
 a ``git worktree`` of REV with the same arguments, so that both sets of rows
-come from one run on one machine. ``--no-unroll`` times the current code with
-the small D×D factorisations through LAPACK/cuSOLVER instead of unrolled
-(``kernels.UNROLL_MAX = 0``). It prints one table with the
+come from one run on one machine. ``--unroll 8`` times the current code with
+the small D×D factorisations unrolled into elementwise code
+(``kernels.UNROLL_MAX = 8``) instead of LAPACK/cuSOLVER calls. It prints one table with the
 FLOP count of the trial as implemented (fixed-capacity buffer: every trial
 works on the full capacity N), the achieved rate and its fraction of a float64
 peak, the sweep time the trial times imply, and the peak device memory.
 
     python -m sweeps.benchmark_stages --preset paper [--baseline e19e028]
-        [--primitives fit,align,insertion] [--stages] [--no-unroll] [--out stages.json]
+        [--primitives fit,align,insertion] [--stages] [--unroll N] [--out stages.json]
 """
 
 from __future__ import annotations
@@ -105,8 +105,8 @@ def main(argv=None) -> int:
                     help="also time the package at git revision REV, or in directory REV holding an old "
                          "softpeg_jax/ (subprocess, same arguments)")
     ap.add_argument("--label", default="current", help=argparse.SUPPRESS)
-    ap.add_argument("--no-unroll", action="store_true",
-                    help="small factorisations through the linear-algebra library (UNROLL_MAX=0)")
+    ap.add_argument("--unroll", type=int, default=None, metavar="N",
+                    help="kernels.UNROLL_MAX: unroll factorisations of order <= N (default: the package's, 0)")
     ap.add_argument("--stages", action="store_true", help="also time each stage alone")
     ap.add_argument("--reps", type=int, default=2)
     ap.add_argument("--peak-tflops", type=float, default=67.0, help="float64 peak for the fraction")
@@ -119,9 +119,9 @@ def main(argv=None) -> int:
     for p in prims:
         if p not in sweep.primitives:
             ap.error(f"unknown primitive {p!r}; expected some of {','.join(sweep.primitives)}")
-    if a.no_unroll:
-        kernels.UNROLL_MAX = 0
-        a.label += " no-unroll"
+    if a.unroll is not None:
+        kernels.UNROLL_MAX = a.unroll
+        a.label += f" unroll {a.unroll}"
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, python "
           f"{platform.python_version()}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}; preset "

@@ -60,3 +60,56 @@ def test_run_chain_returns_the_end_of_every_primitive():
     np.testing.assert_allclose(out[0, :, 0, 0], -0.010, atol=0.002)
     # align's start is fit's end: align (zero commands too) moves y by well under a millimetre
     np.testing.assert_allclose(out[0, :, 1, 0], out[0, :, 0, 0], atol=1e-3)
+
+
+def _per_stage_reference(env, params, tc_prev, pol_prev, tc, pol, key):
+    """``run_chain`` written the plain way: a settled reset, then one scan per
+    primitive (the key use ``Trainer.run_chain`` documents)."""
+    from softpeg_jax.pilco.train import policy_controller
+
+    def stage(state, ctrl, k_stage, T, split):
+        def body(carry, _):
+            s, k = carry
+            ks = jax.random.split(k, split)
+            obs = env.observe(s, params, ks[1])
+            return (env.step(s, ctrl(obs)[0], params), ks[0]), obs
+
+        (state, k_last), obs = jax.lax.scan(body, (state, k_stage), None, length=T)
+        return state, k_last
+
+    def ctrl_of(c, p):
+        return policy_controller(c.policy_spec, c.dims, jnp.asarray(c.spec.default_action), p)
+
+    k_start, k_ep = jax.random.split(key)
+    k_reset, k = jax.random.split(k_start)
+    state = env.reset_to(k_reset, params, "fit")
+    k, k_stage = jax.random.split(k)
+    state, _ = stage(state, ctrl_of(tc_prev, pol_prev), k_stage, tc_prev.T, 2)
+    end_fit = env.observe(state, params, jax.random.fold_in(k_stage, 1))
+    state, k_last = stage(state, ctrl_of(tc, pol), k_ep, tc.T, 3)
+    return jnp.stack([end_fit, env.observe(state, params, jax.random.fold_in(k_last, 1))])
+
+
+def test_one_scan_episode_matches_the_per_stage_loops():
+    """The trainer runs settling, fit and align as one scan with one MJX step in
+    it; a per-stage reference (settled reset, a scan per primitive) must agree."""
+    env = _env()
+    params = default_params().replace(obs_noise=jnp.full(6, 2e-4))  # every observation key matters
+    tc_fit, tc = SEQ.train_config("fit", "low"), SEQ.train_config("align", "low")
+    assert env.settle_steps == 1  # settling is one zero-action control step here
+
+    def moving(c, seed):  # an RBF policy that commands non-zero actions
+        D = c.policy_spec.state_dim
+        p = init_policy(jax.random.PRNGKey(seed), c.policy_spec, jnp.zeros(D), jnp.eye(D))
+        return TrainedPolicy(p._replace(targets=0.8 * jnp.ones_like(p.targets)), jnp.zeros(D),
+                             0.01 * jnp.ones(D))
+
+    pol_fit, pol = moving(tc_fit, 1), moving(tc, 2)
+    keys = jax.random.split(jax.random.PRNGKey(9), SEQ.eval_runs)
+    ref = jax.jit(jax.vmap(lambda k: _per_stage_reference(env, params, tc_fit, pol_fit, tc, pol, k)))(keys)
+    progs = primitive_programs(SEQ, "align")
+    batch = lambda t: jax.tree_util.tree_map(lambda x: x[None], t)  # noqa: E731 (one session)
+    out = progs.evaluate({"low": batch(pol)}, params, {"low": keys[None]},
+                         {"low": (batch(pol_fit),)})["low"][0]
+    assert float(jnp.max(jnp.abs(ref[:, 1, :2] - ref[:, 0, :2]))) > 1e-4  # align's policy moved the peg
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref), rtol=0, atol=1e-9)

@@ -111,16 +111,42 @@ class PegEnv:
 
     # ----------------------------------------------------------------- state
     def _make_state(self, params: PegParams, qpos: jax.Array, mode) -> EnvState:
+        return self.settle(self.place(qpos, mode), params)
+
+    def place(self, qpos: jax.Array, mode) -> EnvState:
+        """Unsettled state at rest at ``qpos`` (5,) in wrist ``mode``: what ``reset`` /
+        ``reset_to`` settle (see :meth:`settle`)."""
         d = mjx.make_data(self.base_model())
         qpos = qpos.astype(d.qpos.dtype)
-        d = d.replace(qpos=qpos)
-        st = EnvState(data=d, mode=jnp.asarray(mode, jnp.int32), arm_target=qpos[:2],
-                      step=jnp.zeros((), jnp.int32))
-        m = self.model(params, st.mode)
-        st = st.replace(data=mjx.forward(m, d))
-        st = self._physics(st, jnp.zeros(2, qpos.dtype), params, self.config.settle_substeps)
-        d = st.data
-        return st.replace(data=d.replace(qvel=jnp.zeros_like(d.qvel)), step=jnp.zeros((), jnp.int32))
+        return EnvState(data=d.replace(qpos=qpos), mode=jnp.asarray(mode, jnp.int32),
+                        arm_target=qpos[:2], step=jnp.zeros((), jnp.int32))
+
+    def settle(self, state: EnvState, params: PegParams) -> EnvState:
+        """``config.settle_substeps`` physics steps with the arm holding still, then
+        :meth:`end_settle`. The same physics as :attr:`settle_steps` calls of
+        ``step(state, 0)`` (when that is an integer), which callers that want one
+        physics call site in their program use instead."""
+        m = self.model(params, state.mode)
+        state = state.replace(data=mjx.forward(m, state.data))
+        state = self._physics(state, jnp.zeros(2, state.arm_target.dtype), params,
+                              self.config.settle_substeps)
+        return self.end_settle(state)
+
+    def end_settle(self, state: EnvState, done=True) -> EnvState:
+        """Zero the velocities and the step counter (where ``done``): the last act of
+        settling."""
+        d = state.data
+        return state.replace(data=d.replace(qvel=jnp.where(done, jnp.zeros_like(d.qvel), d.qvel)),
+                             step=jnp.where(done, jnp.zeros((), jnp.int32), state.step))
+
+    @property
+    def settle_steps(self) -> int | None:
+        """Settling as a number of zero-action control steps, or ``None`` where
+        ``settle_substeps`` is not a positive multiple of the control period's
+        substeps."""
+        c = self.config
+        n, r = divmod(c.settle_substeps, c.substeps)
+        return n if n > 0 and r == 0 else None
 
     def qpos_for_tip(self, params: PegParams, tip_yz: jax.Array, wrist: jax.Array) -> jax.Array:
         """qpos (5,) putting the peg tip centre at ``tip_yz`` (hole frame, m) for
@@ -151,6 +177,10 @@ class PegEnv:
         holding still in soft mode. The resulting start observation follows
         ``PrimitiveSpec.init_mean/init_std``.
         """
+        return self.settle(self.place_to(key, params, primitive), params)
+
+    def place_to(self, key: jax.Array, params: PegParams, primitive: str) -> EnvState:
+        """The unsettled state of :meth:`reset_to` (same key use)."""
         from softpeg_jax.envs.primitives import PRIMITIVES, LEARNED
 
         if primitive not in LEARNED:
@@ -161,8 +191,7 @@ class PegEnv:
         std = jnp.asarray(spec.place_std, dt)
         z = jnp.clip(jax.random.normal(key, (5,), dt), -2.0, 2.0)
         x = mean + std * z  # (tip_y, tip_z, wrist_dy, wrist_dz, alpha)
-        q = self.qpos_for_tip(params, x[:2], x[2:])
-        return self._make_state(params, q, pm.MODE_SOFT)
+        return self.place(self.qpos_for_tip(params, x[:2], x[2:]), pm.MODE_SOFT)
 
     # ----------------------------------------------------------------- obs
     def tip_state(self, state: EnvState, params: PegParams) -> jax.Array:

@@ -6,7 +6,6 @@ for a single output; lift them with ``vmap`` over outputs / sessions.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
 
@@ -25,23 +24,21 @@ __all__ = [
 ]
 
 # Largest matrix order factorised by the unrolled, fusible code below instead of
-# the LAPACK / cuSOLVER call. The D x D systems of moment matching (D <= 8 GP
-# inputs), the policy and the reward are tiny: on a GPU each library call costs
-# more in launch latency than its arithmetic, and a rollout makes dozens of
-# them per step; unrolled, XLA fuses them into a few elementwise kernels.
-# On XLA:CPU the library call is as fast and the unrolled graph compiles 3-4x
-# slower (full-dim rollout: 37 s vs 10 s), so ``None`` (the default) means 8 on
-# GPU and 0 elsewhere. Read at trace time; sweeps/benchmark_stages.py sets it
-# to 0 to time the library path ("before") in the same run (call
+# the LAPACK / cuSOLVER call (the D x D systems of moment matching, the policy
+# and the reward have D <= 8). Unrolling was meant to save GPU launch latency,
+# but measured on an H100 (full-dim rollout value-and-gradient, N = 330,
+# batch 60) it runs no faster (169 vs 168 ms) and compiles 4.8x slower (76 vs
+# 16 s); on XLA:CPU it compiles 3-4x slower too. So ``None`` (the default)
+# means 0 everywhere; set an int to unroll. Read at trace time (call
 # ``jax.clear_caches()`` after changing it).
 UNROLL_MAX = None
 
 
 def unroll_max() -> int:
-    """The effective ``UNROLL_MAX`` (resolves ``None`` by the default backend)."""
+    """The effective ``UNROLL_MAX`` (``None`` means 0)."""
     if UNROLL_MAX is not None:
         return int(UNROLL_MAX)
-    return 8 if jax.default_backend() == "gpu" else 0
+    return 0
 
 
 def default_jitter(dtype) -> float:

@@ -34,6 +34,7 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from softpeg_jax.dims import DimSelection
 from softpeg_jax.envs import PRIMITIVES, PegConfig, make_peg_env
@@ -298,52 +299,95 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
     prev_cfgs = tuple(dataclasses.replace(config, primitive=p, start="direct") for p in prev_names)
 
     # -- episodes -----------------------------------------------------------------
+    #
+    # A trial's whole episode — settling at the reset, the earlier learned
+    # primitives (start='sequential') and this primitive's T steps — is one
+    # ``lax.scan`` with one ``env.step`` in its body: the MJX step is the
+    # program's most expensive thing to compile, and a scan per stage would
+    # compile it once per stage. Each step's controller is picked by
+    # ``lax.switch`` on a static stage index; every PRNG key is derived exactly
+    # as a per-stage loop would (``_episode_keys``).
 
-    def run_episode(state, env_params, controller, key):
-        """T control steps; controller(obs, key) -> (full action, selected action)."""
+    def stage_controller(pcfg):
+        """obs, policy of earlier primitive ``pcfg`` -> full action."""
+        default = jnp.asarray(pcfg.spec.default_action, dtype)
+        return lambda obs, policy: policy_controller(pcfg.policy_spec, pcfg.dims, default, policy)(obs)[0]
 
-        def body(carry, _):
-            state, key = carry
-            key, k_obs, k_act = jax.random.split(key, 3)
-            obs = env.observe(state, env_params, k_obs)
-            action_full, action_sel = controller(obs, k_act)
-            state = env.step(state, action_full, env_params)
-            return (state, key), (obs, action_sel)
+    stage_ctrls = tuple(stage_controller(pc) for pc in prev_cfgs)
+    settle_steps = env.settle_steps  # None: settle with env.reset_to (a second physics site)
+    n_settle = settle_steps or 0
+    stage_T = tuple(pc.T for pc in prev_cfgs)
+    n_steps = n_settle + sum(stage_T) + T
+    # per step: 0 settling, 1 + s earlier primitive s, 1 + len(prev) this primitive
+    stage_of_step = np.concatenate([np.zeros(n_settle, np.int32)]
+                                   + [np.full(t, 1 + s, np.int32) for s, t in enumerate(stage_T)]
+                                   + [np.full(T, 1 + len(stage_T), np.int32)])
+    settle_end = np.zeros(n_steps, bool)
+    if n_settle:
+        settle_end[n_settle - 1] = True
+    # the step after which each earlier primitive ends (its observation is kept)
+    stage_ends = np.cumsum((n_settle,) + stage_T)[1:] - 1
 
-        (state, key), (obs, actions) = jax.lax.scan(body, (state, key), None, length=T)
-        obs_T = env.observe(state, env_params, jax.random.fold_in(key, 1))
-        return state, jnp.concatenate([obs, obs_T[None]], axis=0), actions
+    def _key_chain(key, n, parts):
+        """(n, ...) keys: n times ``key, *sub = split(key, parts)``; returns (sub..., last key)."""
+        def body(k, _):
+            ks = jax.random.split(k, parts)
+            return ks[0], tuple(ks[1:])
+        last, subs = jax.lax.scan(body, key, None, length=n)
+        return subs, last
 
-    def start_state(key, env_params, prev):
-        """Primitive start: direct reset, or the earlier learned primitives run first.
+    def _episode_keys(k_start, k_ep):
+        """(reset key, per-step observation / action / end-of-step observation keys)."""
+        if prev_names:
+            k_reset, key = jax.random.split(k_start)
+        else:
+            k_reset, key = k_start, None
+        filler = lambda n: jnp.broadcast_to(k_reset, (n,) + k_reset.shape)  # noqa: E731 (unused keys)
+        k_obs, k_act, k_end = [filler(n_settle)], [filler(n_settle)], [filler(n_settle)]
+        for t in stage_T:
+            key, k_stage = jax.random.split(key)
+            (obs_keys,), _ = _key_chain(k_stage, t, 2)
+            k_obs.append(obs_keys)
+            k_act.append(filler(t))
+            k_end.append(jnp.concatenate([filler(t - 1), jax.random.fold_in(k_stage, 1)[None]]))
+        (obs_keys, act_keys), last = _key_chain(k_ep, T, 3)
+        k_obs.append(obs_keys)
+        k_act.append(act_keys)
+        k_end.append(jnp.concatenate([filler(T - 1), jax.random.fold_in(last, 1)[None]]))
+        return k_reset, tuple(jnp.concatenate(k) for k in (k_obs, k_act, k_end))
 
-        Returns ``(state, ends)``: the start EnvState and the (noisy) observation
-        at the end of each earlier primitive, ``(len(prev), 6)`` (empty when direct).
+    def rollout(k_start, k_ep, env_params, prev, controller):
+        """Reset (direct, or the earlier primitives' policies ``prev`` run first),
+        then T steps of ``controller(obs, key) -> (full action, selected action (F,))``.
+
+        Returns ``(final EnvState, obs (T+1, 6), actions (T, F), ends (len(prev), 6))``:
+        this primitive's (noisy) observations and selected actions, and the
+        observation at the end of each earlier primitive.
         """
-        if not prev_names:
-            return env.reset_to(key, env_params, config.primitive), jnp.zeros((0, 6), dtype)
-        k_reset, key = jax.random.split(key)
-        state = env.reset_to(k_reset, env_params, prev_names[0])
-        ends = []
-        for pcfg, params in zip(prev_cfgs, prev):
-            ctrl = policy_controller(
-                pcfg.policy_spec, pcfg.dims, jnp.asarray(pcfg.spec.default_action, dtype), params
-            )
-            key, k_ep = jax.random.split(key)
-            state, _, _ = _run_fixed(state, env_params, ctrl, k_ep, pcfg.T)
-            ends.append(env.observe(state, env_params, jax.random.fold_in(k_ep, 1)))
-        return state, jnp.stack(ends)
+        k_reset, (k_obs, k_act, k_end) = _episode_keys(k_start, k_ep)
+        reset_to = prev_names[0] if prev_names else config.primitive
+        if settle_steps:
+            state = env.place_to(k_reset, env_params, reset_to)
+        else:
+            state = env.reset_to(k_reset, env_params, reset_to)
+        zero_sel = jnp.zeros((F,), dtype)
+        branches = [lambda obs, k, ps: (jnp.zeros((2,), dtype), zero_sel)]  # settling: arm still
+        for s, ctrl in enumerate(stage_ctrls):
+            branches.append(lambda obs, k, ps, s=s, ctrl=ctrl: (ctrl(obs, ps[s]), zero_sel))
+        branches.append(lambda obs, k, ps: controller(obs, k))
 
-    def _run_fixed(state, env_params, ctrl, key, horizon):
-        def body(carry, _):
-            state, key = carry
-            key, k_obs = jax.random.split(key)
-            obs = env.observe(state, env_params, k_obs)
-            state = env.step(state, ctrl(obs)[0], env_params)
-            return (state, key), obs
+        def body(state, xs):
+            stage, last_settle, ko, ka, ke = xs
+            obs = env.observe(state, env_params, ko)
+            action_full, action_sel = jax.lax.switch(stage, branches, obs, ka, tuple(prev))
+            state = env.step(state, action_full, env_params)
+            state = env.end_settle(state, last_settle)
+            return state, (obs, action_sel, env.observe(state, env_params, ke))
 
-        (state, _), obs = jax.lax.scan(body, (state, key), None, length=horizon)
-        return state, obs, None
+        xs = (jnp.asarray(stage_of_step), jnp.asarray(settle_end), k_obs, k_act, k_end)
+        state, (obs, actions, obs_after) = jax.lax.scan(body, state, xs)
+        obs = jnp.concatenate([obs[-T:], obs_after[-1:]], axis=0)
+        return state, obs, actions[-T:], obs_after[stage_ends]
 
     def record(session, obs, actions, learned, predicted, gp_info, nan):
         """Append a trial's T transitions to the buffer; compute its metrics."""
@@ -385,13 +429,12 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
 
     def random_trial(session, env_params, prev):
         key, k_start, k_ep = jax.random.split(session.key, 3)
-        state, _ = start_state(k_start, env_params, prev)
 
         def controller(obs, k):
             u = jax.random.uniform(k, (F,), dtype, act_low, act_high)
             return dims.embed_action(u, default_action), u
 
-        _, obs, actions = run_episode(state, env_params, controller, k_ep)
+        _, obs, actions, _ = rollout(k_start, k_ep, env_params, prev, controller)
         nan_pred = jnp.asarray(jnp.nan, dtype)
         return record(session._replace(key=key), obs, actions, False, nan_pred, no_gp_info(),
                       jnp.asarray(False))
@@ -467,9 +510,8 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         key, k_gp, k_opt, k_start, k_ep = jax.random.split(session.key, 5)
         gp_model = fit_dynamics(session, k_gp)
         params, predicted, ok = improve_policy(session, gp_model, k_opt)
-        state, _ = start_state(k_start, env_params, prev)
         ctrl = policy_controller(pspec, dims, default_action, params)
-        _, obs, actions = run_episode(state, env_params, lambda o, k: ctrl(o), k_ep)
+        _, obs, actions, _ = rollout(k_start, k_ep, env_params, prev, lambda o, k: ctrl(o))
         gp_info = (gp_model.lengthscales, gp_model.signal_var, gp_model.noise_var)
         return record(session._replace(key=key, policy=params), obs, actions, True,
                       predicted, gp_info, ~ok)
@@ -487,9 +529,8 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
     def run_policy(params, env_params, key, prev=()):
         """Evaluate ``params`` for one trial (no learning): (final EnvState, obs, actions)."""
         k_start, k_ep = jax.random.split(key)
-        state, _ = start_state(k_start, env_params, prev)
         ctrl = policy_controller(pspec, dims, default_action, params)
-        return run_episode(state, env_params, lambda o, k: ctrl(o), k_ep)
+        return rollout(k_start, k_ep, env_params, prev, lambda o, k: ctrl(o))[:3]
 
     def run_chain(params, env_params, key, prev=()):
         """One run of the chain of primitives that ends with this one (no learning).
@@ -499,9 +540,8 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         ``(len(prev) + 1, 6)``: the earlier ones (``prev``), then this one.
         """
         k_start, k_ep = jax.random.split(key)
-        state, ends = start_state(k_start, env_params, prev)
         ctrl = policy_controller(pspec, dims, default_action, params)
-        _, obs, _ = run_episode(state, env_params, lambda o, k: ctrl(o), k_ep)
+        _, obs, _, ends = rollout(k_start, k_ep, env_params, prev, lambda o, k: ctrl(o))
         return jnp.concatenate([ends, obs[-1:]], axis=0)
 
     return Trainer(init=init, learn_trial=learn_trial, train=train, run_policy=run_policy,
