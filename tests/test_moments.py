@@ -198,7 +198,7 @@ def test_predict_moments_rejects_bad_input(field, value, msg):
 
 
 def test_unrolled_small_factorisations_match_lapack():
-    """The unrolled D x D Cholesky/solves (GPU default) equal the library path."""
+    """The unrolled D x D Cholesky/solves (the GPU default for orders <= 4) equal the library path."""
     from softpeg_jax.gp import kernels
 
     rng = np.random.default_rng(3)

@@ -6,6 +6,7 @@ for a single output; lift them with ``vmap`` over outputs / sessions.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
 
@@ -25,20 +26,21 @@ __all__ = [
 
 # Largest matrix order factorised by the unrolled, fusible code below instead of
 # the LAPACK / cuSOLVER call (the D x D systems of moment matching, the policy
-# and the reward have D <= 8). Unrolling was meant to save GPU launch latency,
-# but measured on an H100 (full-dim rollout value-and-gradient, N = 330,
-# batch 60) it runs no faster (169 vs 168 ms) and compiles 4.8x slower (76 vs
-# 16 s); on XLA:CPU it compiles 3-4x slower too. So ``None`` (the default)
-# means 0 everywhere; set an int to unroll. Read at trace time (call
-# ``jax.clear_caches()`` after changing it).
+# and the reward have D <= 8). Measured on an H100 (rollout value-and-gradient,
+# N = 330, batch 60): the low-dim rollout (orders <= 3) runs 1.56x faster
+# unrolled (30.4 vs 47.3 ms; compile 12.4 vs 9.6 s), the full-dim one (orders
+# 6 and 8) no faster (169 vs 168 ms) but compiles 4.8x slower (76 vs 16 s).
+# On XLA:CPU the library call is as fast and the unrolled graph compiles 3-4x
+# slower. So ``None`` (the default) means 4 on GPU and 0 elsewhere. Read at
+# trace time (call ``jax.clear_caches()`` after changing it).
 UNROLL_MAX = None
 
 
 def unroll_max() -> int:
-    """The effective ``UNROLL_MAX`` (``None`` means 0)."""
+    """The effective ``UNROLL_MAX`` (resolves ``None`` by the default backend)."""
     if UNROLL_MAX is not None:
         return int(UNROLL_MAX)
-    return 0
+    return 4 if jax.default_backend() == "gpu" else 0
 
 
 def default_jitter(dtype) -> float:
