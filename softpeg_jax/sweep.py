@@ -17,12 +17,14 @@ import time
 from typing import Any, Callable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from softpeg_jax import checkpoint as ckpt
 from softpeg_jax.envs import PRIMITIVES, default_params, make_peg_env
 from softpeg_jax.envs import primitives as P
 from softpeg_jax.gp import GPFitConfig
+from softpeg_jax.pilco.episodes import run_episodes
 from softpeg_jax.pilco.optimise import PolicyOptConfig
 from softpeg_jax.pilco.train import (
     LEARNED_PRIMITIVES,
@@ -168,28 +170,57 @@ class PrimitivePrograms:
             c = sweep.train_config(primitive, v)
             return dataclasses.replace(c, opt=dataclasses.replace(c.opt, remat=True)) if remat else c
 
+        if env is None:
+            env = make_peg_env(sweep.train_config(primitive, sweep.variants[0]).env)
         self.trainers = {v: make_train(tcfg(v), env) for v in sweep.variants}
         per = lambda f, axes: dist.batch_sessions(f, axes, session_chunk)  # noqa: E731
 
+        trainers = self.trainers
+        n_random = next(iter(self.trainers.values())).config.n_random_trials
+
         def init(keys, env_params, prev):
-            return {
-                v: per(t.init, (0, None, 0))(keys[v], env_params, prev[v])
-                for v, t in self.trainers.items()
-            }
+            # Trainer.init with every variant's random trials on one MJX step
+            started = {v: jax.vmap(t.new_session)(keys[v]) for v, t in trainers.items()}
+
+            def random_trial(sessions, _):
+                splits = {v: jax.vmap(t.random_split)(sessions[v]) for v, t in trainers.items()}
+                groups = [t.random_group(splits[v][1], splits[v][2], prev[v]) for v, t in trainers.items()]
+                episodes = run_episodes(env, env_params, groups)
+                out = {v: jax.vmap(t.finish_random)(sessions[v], splits[v][0], ep[1], ep[2])
+                       for (v, t), ep in zip(trainers.items(), episodes)}
+                return {v: o[0] for v, o in out.items()}, {v: o[1] for v, o in out.items()}
+
+            sessions, metrics = jax.lax.scan(random_trial, {v: s for v, (s, _) in started.items()},
+                                             None, length=n_random)
+            return {v: (jax.vmap(t.start_policy)(sessions[v], started[v][1]),
+                        jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), metrics[v]))
+                    for v, t in trainers.items()}
 
         def learn(sessions, env_params, prev):
+            # GP fit + policy optimisation per variant (chunked: the memory is
+            # there), then every variant's episodes on one MJX step
+            plans = {v: per(t.plan_trial, (0,))(sessions[v]) for v, t in self.trainers.items()}
+            groups = [t.episode_group(plans[v].k_start, plans[v].k_ep, prev[v], plans[v].policy)
+                      for v, t in self.trainers.items()]
+            episodes = run_episodes(env, env_params, groups)
             return {
-                v: per(t.learn_trial, (0, None, 0))(sessions[v], env_params, prev[v])
-                for v, t in self.trainers.items()
+                v: jax.vmap(t.finish_trial)(sessions[v], plans[v], ep[1], ep[2])
+                for (v, t), ep in zip(self.trainers.items(), episodes)
             }
 
         def evaluate(policies, env_params, keys, prev):
-            def one(t):
-                run = lambda p, k, pr: t.run_chain(p, env_params, k, pr)  # (stages, 6) final obs
-                per_run = jax.vmap(run, in_axes=(None, 0, None))  # runs
-                return per(per_run, (0, 0, 0))  # sessions
-
-            return {v: one(t)(policies[v], keys[v], prev[v]) for v, t in self.trainers.items()}
+            # every variant's sessions x runs on one MJX step (Trainer.run_chain's key use)
+            groups, shapes = [], []
+            for v, t in self.trainers.items():
+                S, R = keys[v].shape[:2]
+                k_start, k_ep = jax.vmap(jax.random.split, out_axes=1)(keys[v].reshape((S * R,) + keys[v].shape[2:]))
+                rep = lambda tree: jax.tree_util.tree_map(lambda a: jnp.repeat(a, R, axis=0), tree)  # noqa: E731
+                groups.append(t.episode_group(k_start, k_ep, rep(tuple(prev[v])), rep(policies[v])))
+                shapes.append((S, R))
+            return {
+                v: jnp.concatenate([ends, obs[:, -1:]], axis=1).reshape(S, R, -1, 6)
+                for v, (S, R), (_, obs, _, ends) in zip(self.trainers, shapes, run_episodes(env, env_params, groups))
+            }
 
         self.init = dist.shard_sessions(init, mesh, replicated_args=(1,), n_args=3)
         self.learn = dist.shard_sessions(learn, mesh, replicated_args=(1,), n_args=3)

@@ -39,6 +39,7 @@ import numpy as np
 from softpeg_jax.dims import DimSelection
 from softpeg_jax.envs import PRIMITIVES, PegConfig, make_peg_env
 from softpeg_jax.gp import GPFitConfig, fit_gp, masked_mean_std
+from softpeg_jax.pilco.episodes import EpisodeGroup, EpisodePlan, run_episodes
 from softpeg_jax.pilco.optimise import PolicyOptConfig, optimise_policy
 from softpeg_jax.policy import PolicySpec, init_policy, policy_action
 from softpeg_jax.reward import expected_reward
@@ -216,6 +217,12 @@ class Trainer(NamedTuple):
     ``fit_dynamics`` and ``improve_policy`` are the first two stages of
     ``learn_trial`` on their own (for profiling and for users who drive the
     loop themselves); ``learn_trial`` is exactly them, then an episode.
+    ``learn_trial`` is also ``plan_trial`` (GP fit + policy optimisation) →
+    the episode of ``episode_group(k_start, k_ep, prev, policy)`` (batched; see
+    :func:`~softpeg_jax.pilco.episodes.run_episodes`, which runs several
+    variants' groups on one MJX step) → ``finish_trial``; ``init`` is
+    ``new_session`` → random trials (``random_split`` → the episode of
+    ``random_group`` → ``finish_random``) → ``start_policy``.
     """
 
     init: Callable[..., tuple[Session, TrialMetrics]]
@@ -225,7 +232,27 @@ class Trainer(NamedTuple):
     run_chain: Callable[..., jax.Array]
     fit_dynamics: Callable[..., Any]
     improve_policy: Callable[..., tuple[TrainedPolicy, jax.Array, jax.Array]]
+    plan_trial: Callable[..., "TrialPlan"]
+    episode_group: Callable[..., EpisodeGroup]
+    finish_trial: Callable[..., tuple[Session, TrialMetrics]]
+    new_session: Callable[..., tuple[Session, jax.Array]]
+    random_split: Callable[..., tuple[jax.Array, jax.Array, jax.Array]]
+    random_group: Callable[..., EpisodeGroup]
+    finish_random: Callable[..., tuple[Session, TrialMetrics]]
+    start_policy: Callable[..., Session]
     config: TrainConfig
+
+
+class TrialPlan(NamedTuple):
+    """What ``plan_trial`` decides before a learning trial's episode (one session)."""
+
+    key: jax.Array  # the session's next key
+    k_start: jax.Array  # episode start key
+    k_ep: jax.Array  # episode key
+    policy: TrainedPolicy  # the policy to run (the old one where the optimisation failed)
+    predicted: jax.Array  # () J(θ) the optimiser predicted
+    ok: jax.Array  # () bool, the optimisation stayed finite
+    gp_info: tuple  # (lengthscales (D, D+F), signal_var (D,), noise_var (D,))
 
 
 # --------------------------------------------------------------------------- helpers
@@ -356,38 +383,43 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         k_end.append(jnp.concatenate([filler(T - 1), jax.random.fold_in(last, 1)[None]]))
         return k_reset, tuple(jnp.concatenate(k) for k in (k_obs, k_act, k_end))
 
-    def rollout(k_start, k_ep, env_params, prev, controller):
-        """Reset (direct, or the earlier primitives' policies ``prev`` run first),
-        then T steps of ``controller(obs, key) -> (full action, selected action (F,))``.
+    reset_to = prev_names[0] if prev_names else config.primitive
 
-        Returns ``(final EnvState, obs (T+1, 6), actions (T, F), ends (len(prev), 6))``:
-        this primitive's (noisy) observations and selected actions, and the
-        observation at the end of each earlier primitive.
-        """
-        k_reset, (k_obs, k_act, k_end) = _episode_keys(k_start, k_ep)
-        reset_to = prev_names[0] if prev_names else config.primitive
+    def episode_start(k_start, k_ep, env_params):
+        k_reset, keys = _episode_keys(k_start, k_ep)
         if settle_steps:
-            state = env.place_to(k_reset, env_params, reset_to)
-        else:
-            state = env.reset_to(k_reset, env_params, reset_to)
-        zero_sel = jnp.zeros((F,), dtype)
-        branches = [lambda obs, k, ps: (jnp.zeros((2,), dtype), zero_sel)]  # settling: arm still
+            return env.place_to(k_reset, env_params, reset_to), keys
+        return env.reset_to(k_reset, env_params, reset_to), keys
+
+    zero_sel = jnp.zeros((F,), dtype)
+
+    def episode_act(stage, obs, k, prev, ctrl_args, final):
+        branches = [lambda: (jnp.zeros((2,), dtype), zero_sel)]  # settling: arm still
         for s, ctrl in enumerate(stage_ctrls):
-            branches.append(lambda obs, k, ps, s=s, ctrl=ctrl: (ctrl(obs, ps[s]), zero_sel))
-        branches.append(lambda obs, k, ps: controller(obs, k))
+            branches.append(lambda s=s, ctrl=ctrl: (ctrl(obs, prev[s]), zero_sel))
+        branches.append(lambda: final(obs, k, ctrl_args))
+        return jax.lax.switch(stage, branches)
 
-        def body(state, xs):
-            stage, last_settle, ko, ka, ke = xs
-            obs = env.observe(state, env_params, ko)
-            action_full, action_sel = jax.lax.switch(stage, branches, obs, ka, tuple(prev))
-            state = env.step(state, action_full, env_params)
-            state = env.end_settle(state, last_settle)
-            return state, (obs, action_sel, env.observe(state, env_params, ke))
+    episode = EpisodePlan(stage_of_step, settle_end, stage_ends, T, episode_start, episode_act)
 
-        xs = (jnp.asarray(stage_of_step), jnp.asarray(settle_end), k_obs, k_act, k_end)
-        state, (obs, actions, obs_after) = jax.lax.scan(body, state, xs)
-        obs = jnp.concatenate([obs[-T:], obs_after[-1:]], axis=0)
-        return state, obs, actions[-T:], obs_after[stage_ends]
+    def random_controller(obs, k, _):
+        u = jax.random.uniform(k, (F,), dtype, act_low, act_high)
+        return dims.embed_action(u, default_action), u
+
+    def policy_final(obs, k, policy):
+        return policy_controller(pspec, dims, default_action, policy)(obs)
+
+    def rollout(k_start, k_ep, env_params, prev, final, ctrl_args=None):
+        """One session's episode: reset (direct, or the earlier primitives'
+        policies ``prev`` run first), then T steps of ``final(obs, key, ctrl_args)
+        -> (full action, selected action (F,))``.
+
+        Returns ``(final EnvState, obs (T+1, 6), actions (T, F), ends (len(prev), 6))``
+        (see :func:`~softpeg_jax.pilco.episodes.run_episodes`).
+        """
+        one = lambda t: jax.tree_util.tree_map(lambda a: a[None], t)  # noqa: E731
+        group = EpisodeGroup(episode, final, k_start[None], k_ep[None], one(tuple(prev)), one(ctrl_args))
+        return jax.tree_util.tree_map(lambda a: a[0], run_episodes(env, env_params, [group])[0])
 
     def record(session, obs, actions, learned, predicted, gp_info, nan):
         """Append a trial's T transitions to the buffer; compute its metrics."""
@@ -427,25 +459,27 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
 
     # -- public functions -----------------------------------------------------------
 
-    def random_trial(session, env_params, prev):
-        key, k_start, k_ep = jax.random.split(session.key, 3)
+    def random_split(session):
+        """(next session key, episode start key, episode key) of a random trial."""
+        return tuple(jax.random.split(session.key, 3))
 
-        def controller(obs, k):
-            u = jax.random.uniform(k, (F,), dtype, act_low, act_high)
-            return dims.embed_action(u, default_action), u
+    def random_group(k_start, k_ep, prev):
+        """The :class:`EpisodeGroup` of B random trials (keys (B, ...), batched ``prev``)."""
+        return EpisodeGroup(episode, random_controller, k_start, k_ep, tuple(prev), None)
 
-        _, obs, actions, _ = rollout(k_start, k_ep, env_params, prev, controller)
+    def finish_random(session, key, obs, actions):
+        """Append a random trial's episode -> (Session, TrialMetrics)."""
         nan_pred = jnp.asarray(jnp.nan, dtype)
         return record(session._replace(key=key), obs, actions, False, nan_pred, no_gp_info(),
                       jnp.asarray(False))
 
-    def init(key, env_params, prev=()):
-        """New session: the random trials, then the state normalisation and initial policy.
+    def random_trial(session, env_params, prev):
+        key, k_start, k_ep = random_split(session)
+        _, obs, actions, _ = rollout(k_start, k_ep, env_params, prev, random_controller)
+        return finish_random(session, key, obs, actions)
 
-        The policy's centres are drawn from the initial-state Gaussian (in
-        normalised coordinates) and its lengthscales start at 1, i.e. at the
-        spread of the states the random trials visited.
-        """
+    def new_session(key):
+        """An empty session -> (Session, policy key for :func:`start_policy`)."""
         key, k_pol = jax.random.split(key)
         placeholder = TrainedPolicy(
             init_policy(k_pol, pspec, jnp.zeros(D, dtype), jnp.eye(D, dtype=dtype)),
@@ -458,16 +492,31 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
             policy=placeholder,
             trial=jnp.zeros((), jnp.int32),
         )
-        session, metrics = jax.lax.scan(
-            lambda s, _: random_trial(s, env_params, prev), session, None,
-            length=config.n_random_trials,
-        )
+        return session, k_pol
+
+    def start_policy(session, k_pol):
+        """After the random trials: the state normalisation and the initial policy.
+
+        The policy's centres are drawn from the initial-state Gaussian (in
+        normalised coordinates) and its lengthscales start at 1, i.e. at the
+        spread of the states the random trials visited.
+        """
         _, std = masked_mean_std(session.inputs[:, :D], session.mask)
         scale = jnp.where(jnp.isfinite(std) & (std > 0), std, 1.0)
         nm0, ns0, _, _ = normalised_problem(m0, scale)
         policy = TrainedPolicy(init_policy(k_pol, pspec, nm0, ns0 + jnp.eye(D, dtype=dtype)),
                                m0, scale)
-        return session._replace(policy=policy), metrics
+        return session._replace(policy=policy)
+
+    def init(key, env_params, prev=()):
+        """New session: the random trials, then the state normalisation and initial policy
+        (:func:`new_session` → ``n_random_trials`` × :func:`random_trial` → :func:`start_policy`)."""
+        session, k_pol = new_session(key)
+        session, metrics = jax.lax.scan(
+            lambda s, _: random_trial(s, env_params, prev), session, None,
+            length=config.n_random_trials,
+        )
+        return start_policy(session, k_pol), metrics
 
     def normalised_problem(shift, scale):
         """m0, S0, target, W in x̃ = (x - shift)/scale coordinates."""
@@ -505,16 +554,30 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         policy = session.policy._replace(params=_tree_where(ok, params, session.policy.params))
         return policy, predicted, ok
 
-    def learn_trial(session, env_params, prev=()):
-        """Fit GP → optimise policy → run it → append data → metrics."""
+    def plan_trial(session):
+        """The learning half of a trial: fit the GP, optimise the policy -> :class:`TrialPlan`."""
         key, k_gp, k_opt, k_start, k_ep = jax.random.split(session.key, 5)
         gp_model = fit_dynamics(session, k_gp)
         params, predicted, ok = improve_policy(session, gp_model, k_opt)
-        ctrl = policy_controller(pspec, dims, default_action, params)
-        _, obs, actions, _ = rollout(k_start, k_ep, env_params, prev, lambda o, k: ctrl(o))
         gp_info = (gp_model.lengthscales, gp_model.signal_var, gp_model.noise_var)
-        return record(session._replace(key=key, policy=params), obs, actions, True,
-                      predicted, gp_info, ~ok)
+        return TrialPlan(key, k_start, k_ep, params, predicted, ok, gp_info)
+
+    def finish_trial(session, plan, obs, actions):
+        """Append the episode of ``plan`` (obs (T+1, 6), actions (T, F)) -> (Session, TrialMetrics)."""
+        return record(session._replace(key=plan.key, policy=plan.policy), obs, actions, True,
+                      plan.predicted, plan.gp_info, ~plan.ok)
+
+    def episode_group(k_start, k_ep, prev, policy):
+        """The :class:`EpisodeGroup` of B sessions running ``policy`` (batched
+        :class:`TrainedPolicy`) from keys ``k_start``, ``k_ep`` (B, ...) after the
+        earlier primitives' policies ``prev`` (tuple of batched policies)."""
+        return EpisodeGroup(episode, policy_final, k_start, k_ep, tuple(prev), policy)
+
+    def learn_trial(session, env_params, prev=()):
+        """Fit GP → optimise policy → run it → append data → metrics."""
+        plan = plan_trial(session)
+        _, obs, actions, _ = rollout(plan.k_start, plan.k_ep, env_params, prev, policy_final, plan.policy)
+        return finish_trial(session, plan, obs, actions)
 
     def train(key, env_params, prev=()):
         """The whole session as one program: random trials, then the learning trials."""
@@ -529,8 +592,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
     def run_policy(params, env_params, key, prev=()):
         """Evaluate ``params`` for one trial (no learning): (final EnvState, obs, actions)."""
         k_start, k_ep = jax.random.split(key)
-        ctrl = policy_controller(pspec, dims, default_action, params)
-        return rollout(k_start, k_ep, env_params, prev, lambda o, k: ctrl(o))[:3]
+        return rollout(k_start, k_ep, env_params, prev, policy_final, params)[:3]
 
     def run_chain(params, env_params, key, prev=()):
         """One run of the chain of primitives that ends with this one (no learning).
@@ -540,9 +602,11 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         ``(len(prev) + 1, 6)``: the earlier ones (``prev``), then this one.
         """
         k_start, k_ep = jax.random.split(key)
-        ctrl = policy_controller(pspec, dims, default_action, params)
-        _, obs, _, ends = rollout(k_start, k_ep, env_params, prev, lambda o, k: ctrl(o))
+        _, obs, _, ends = rollout(k_start, k_ep, env_params, prev, policy_final, params)
         return jnp.concatenate([ends, obs[-1:]], axis=0)
 
     return Trainer(init=init, learn_trial=learn_trial, train=train, run_policy=run_policy,
-                   run_chain=run_chain, fit_dynamics=fit_dynamics, improve_policy=improve_policy, config=config)
+                   run_chain=run_chain, fit_dynamics=fit_dynamics, improve_policy=improve_policy,
+                   plan_trial=plan_trial, episode_group=episode_group, finish_trial=finish_trial,
+                   new_session=new_session, random_split=random_split, random_group=random_group,
+                   finish_random=finish_random, start_policy=start_policy, config=config)

@@ -1,0 +1,119 @@
+"""Episodes of several session groups in one scan with one MJX step.
+
+A trial's episode — settling at the reset, the earlier learned primitives
+(start='sequential') and the primitive itself — is one ``lax.scan`` over
+control steps. The MJX step is the most expensive thing in a program to
+compile, and XLA compiles it once per call site: a scan per stage, or per
+dimensional variant, would compile it again each time. So
+:func:`run_episodes` takes any number of *groups* (e.g. the low- and the
+full-dim sessions of one primitive, whose policies have different shapes),
+computes each group's actions with its own controllers and steps all their
+environments with a single batched ``env.step``.
+
+Each group's controllers are picked per step by ``lax.switch`` on a static
+stage index, so the groups must share the step schedule (same primitive,
+same protocol: :attr:`EpisodePlan.schedule`).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+class EpisodePlan(NamedTuple):
+    """How one session's episode runs (static; built by ``make_train``).
+
+    Attributes:
+      stage_of_step: (n_steps,) int32, the stage of each control step: 0
+        settling (zero action), 1 + s earlier primitive s, the last this primitive.
+      settle_end: (n_steps,) bool, True at the last settling step (velocities
+        and step counter are zeroed after it).
+      stage_ends: (n_prev,) int, the step after which each earlier primitive ends.
+      T: this primitive's control steps (the last T steps).
+      start: ``(k_start, k_ep, env_params) -> (EnvState, (k_obs, k_act, k_end))``
+        for one session: the (unsettled) start state and the per-step keys
+        (each (n_steps, ...)) for the observation before the step, the
+        controller and the observation after it.
+      act: ``(stage, obs (6,), key, prev, ctrl_args, final) -> (full action (2,),
+        selected action (F,))`` for one session; ``final(obs, key, ctrl_args)``
+        is this primitive's controller, ``prev`` the earlier primitives' policies.
+    """
+
+    stage_of_step: np.ndarray
+    settle_end: np.ndarray
+    stage_ends: np.ndarray
+    T: int
+    start: Callable[..., Any]
+    act: Callable[..., Any]
+
+    @property
+    def schedule(self) -> tuple:
+        """What groups run together must share."""
+        return (tuple(self.stage_of_step), tuple(self.settle_end), self.T)
+
+
+class EpisodeGroup(NamedTuple):
+    """B sessions sharing an :class:`EpisodePlan` and a final controller.
+
+    ``k_start``, ``k_ep`` (B, ...) keys; ``prev`` a tuple of batched (B, ...)
+    policy pytrees; ``ctrl_args`` a batched pytree passed to ``final`` (or ``None``).
+    """
+
+    plan: EpisodePlan
+    final: Callable[..., Any]
+    k_start: jax.Array
+    k_ep: jax.Array
+    prev: tuple
+    ctrl_args: Any
+
+
+def _concat(trees):
+    return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a, axis=0), *trees)
+
+
+def run_episodes(env, env_params, groups: Sequence[EpisodeGroup]):
+    """Run every group's episodes in one scan (one batched ``env.step`` per step).
+
+    Returns, per group, ``(final EnvState (B, ...), obs (B, T+1, 6), actions
+    (B, T, F), ends (B, n_prev, 6))``: this primitive's observations (the last
+    one after its final step) and selected actions, and the observation at
+    the end of each earlier primitive.
+    """
+    plan0 = groups[0].plan
+    for g in groups[1:]:
+        if g.plan.schedule != plan0.schedule:
+            raise ValueError("run_episodes: groups must share the step schedule (same primitive and protocol)")
+    sizes = [int(g.k_start.shape[0]) for g in groups]
+    offsets = np.cumsum([0] + sizes)
+    starts = [jax.vmap(g.plan.start, in_axes=(0, 0, None))(g.k_start, g.k_ep, env_params) for g in groups]
+    state = _concat([s for s, _ in starts])
+    k_obs, k_act, k_end = (jnp.swapaxes(k, 0, 1) for k in _concat([ks for _, ks in starts]))
+    observe = jax.vmap(env.observe, in_axes=(0, None, 0))
+
+    def body(state, xs):
+        stage, last_settle, ko, ka, ke = xs
+        obs = observe(state, env_params, ko)
+        fulls, sels = [], []
+        for g, lo, hi in zip(groups, offsets[:-1], offsets[1:]):
+            act = lambda o, k, pr, c, g=g: g.plan.act(stage, o, k, pr, c, g.final)  # noqa: E731
+            full, sel = jax.vmap(act)(obs[lo:hi], ka[lo:hi], tuple(g.prev), g.ctrl_args)
+            fulls.append(full)
+            sels.append(sel)
+        state = jax.vmap(env.step, in_axes=(0, 0, None))(state, jnp.concatenate(fulls), env_params)
+        state = jax.vmap(env.end_settle, in_axes=(0, None))(state, last_settle)
+        return state, (obs, tuple(sels), observe(state, env_params, ke))
+
+    xs = (jnp.asarray(plan0.stage_of_step), jnp.asarray(plan0.settle_end), k_obs, k_act, k_end)
+    state, (obs, sels, after) = jax.lax.scan(body, state, xs)
+    obs, after = jnp.swapaxes(obs, 0, 1), jnp.swapaxes(after, 0, 1)  # (B_all, n_steps, 6)
+    T = plan0.T
+    out = []
+    for i, (lo, hi) in enumerate(zip(offsets[:-1], offsets[1:])):
+        st = jax.tree_util.tree_map(lambda a: a[lo:hi], state)
+        o = jnp.concatenate([obs[lo:hi, -T:], after[lo:hi, -1:]], axis=1)
+        out.append((st, o, jnp.swapaxes(sels[i], 0, 1)[:, -T:], after[lo:hi][:, plan0.stage_ends]))
+    return out
