@@ -18,7 +18,8 @@ every process (through the coordination service) so that all of them call orbax'
 
 Memory: :class:`Parallel` carries ``remat`` (rematerialise the rollout in the
 policy gradient, see ``PolicyOptConfig.remat``) and ``session_chunk`` (each
-device runs its sessions ``C`` at a time with ``lax.map(batch_size=C)``;
+device runs its sessions' GP fits and policy optimisations ``C`` at a time with
+``lax.map(batch_size=C)``, the episodes on all of them together;
 ``"auto"`` picks ``C`` from ``device.memory_stats()`` and the compiled
 program's ``memory_analysis()`` where the backend reports a memory limit).
 """

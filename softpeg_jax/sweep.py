@@ -2,8 +2,9 @@
 
 ``run_sweep(config, out_dir)`` trains, for each primitive in turn, all
 ``n_seeds`` sessions of every variant with ONE jitted call per trial (one
-``vmap`` per variant inside one program; the low-dim variant is not padded to
-full size), checkpoints after every ``checkpoint_every`` trials with orbax,
+``vmap`` per variant for the GP fit and the policy optimisation, and one
+batched MJX step for every variant's episodes; the low-dim variant is not
+padded to full size), checkpoints after every ``checkpoint_every`` trials with orbax,
 and writes ``config.json``, ``results.json``, ``fig4.png`` and ``table.md``
 into ``out_dir``. ``resume=True`` continues from the latest checkpoint.
 """
@@ -150,14 +151,17 @@ class PrimitivePrograms:
 
     ``init(keys, env_params, prev)`` and ``learn(sessions, env_params, prev)``
     take dicts variant -> batched (leading axis = sessions) pytrees and return
-    dicts of the same: one program, one ``vmap`` per variant.
+    dicts of the same: one program; the learning (GP fit, policy optimisation)
+    is one ``vmap`` per variant, the episodes of every variant share one
+    batched MJX step (:func:`~softpeg_jax.pilco.episodes.run_episodes`).
 
     With a ``mesh`` (see :mod:`softpeg_jax.distributed`) the program is a
     ``shard_map`` over the mesh's session axis: inputs must be global arrays
     whose session axis is a multiple of the mesh size (``SessionLayout.put``)
-    and env_params replicated. ``session_chunk`` runs each device's sessions
-    that many at a time (``lax.map``); ``remat`` rematerialises the rollout in
-    the policy gradient. Neither changes the results.
+    and env_params replicated. ``session_chunk`` runs each device's sessions'
+    learning that many at a time (``lax.map``; the episodes, whose memory is
+    small, always run on all of them together); ``remat`` rematerialises the
+    rollout in the policy gradient. Neither changes the results.
     """
 
     def __init__(self, sweep: SweepConfig, primitive: str, env=None, *, mesh=None,

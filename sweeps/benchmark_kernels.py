@@ -132,7 +132,7 @@ def main(argv=None):
     ap.add_argument("--skip-fit", action="store_true")
     ap.add_argument("--skip-rollout", action="store_true")
     ap.add_argument("--unroll", type=int, default=None, metavar="N",
-                    help="kernels.UNROLL_MAX: unroll factorisations of order <= N (default: the package's, 0)")
+                    help="kernels.UNROLL_MAX: unroll factorisations of order <= N (default: the package's, 4 on GPU, 0 on CPU)")
     ap.add_argument("--eigen-threads", action="store_true",
                     help="keep XLA:CPU multi-threaded Eigen (default off on CPU-only hosts: it can deadlock)")
     a = ap.parse_args(argv)

@@ -106,7 +106,7 @@ def main(argv=None) -> int:
                          "softpeg_jax/ (subprocess, same arguments)")
     ap.add_argument("--label", default="current", help=argparse.SUPPRESS)
     ap.add_argument("--unroll", type=int, default=None, metavar="N",
-                    help="kernels.UNROLL_MAX: unroll factorisations of order <= N (default: the package's, 0)")
+                    help="kernels.UNROLL_MAX: unroll factorisations of order <= N (default: the package's, 4 on GPU, 0 on CPU)")
     ap.add_argument("--stages", action="store_true", help="also time each stage alone")
     ap.add_argument("--reps", type=int, default=2)
     ap.add_argument("--peak-tflops", type=float, default=67.0, help="float64 peak for the fraction")

@@ -10,8 +10,8 @@ full-dim sessions of one primitive, whose policies have different shapes),
 computes each group's actions with its own controllers and steps all their
 environments with a single batched ``env.step``.
 
-Each group's controllers are picked per step by ``lax.switch`` on a static
-stage index, so the groups must share the step schedule (same primitive,
+Each group's controllers are picked per step by ``lax.switch`` on the step's
+stage index (a static schedule, scanned over), so the groups must share the step schedule (same primitive,
 same protocol: :attr:`EpisodePlan.schedule`).
 """
 
@@ -35,7 +35,8 @@ class EpisodePlan(NamedTuple):
       stage_ends: (n_prev,) int, the step after which each earlier primitive ends.
       T: this primitive's control steps (the last T steps).
       start: ``(k_start, k_ep, env_params) -> (EnvState, (k_obs, k_act, k_end))``
-        for one session: the (unsettled) start state and the per-step keys
+        for one session: the start state (unsettled: settling is the first
+        steps; already settled where ``env.settle_steps`` is None) and the per-step keys
         (each (n_steps, ...)) for the observation before the step, the
         controller and the observation after it.
       act: ``(stage, obs (6,), key, prev, ctrl_args, final) -> (full action (2,),

@@ -14,7 +14,7 @@ only, the paper's real-robot setting). A session is
 Everything is pure: the data buffer has a static capacity
 ``(n_random_trials + n_learning_trials) * T`` rows with a validity mask, the
 trials are ``lax.scan`` s, seeds and environment parameters are ``vmap`` ped by
-the caller. ``make_train`` returns a :class:`Trainer` of three functions:
+the caller. ``make_train`` returns a :class:`Trainer`; its main functions:
 
 * ``init(key, env_params, prev) -> (Session, TrialMetrics[n_random])``
 * ``learn_trial(session, env_params, prev) -> (Session, TrialMetrics)``
@@ -22,9 +22,11 @@ the caller. ``make_train`` returns a :class:`Trainer` of three functions:
 
 ``prev`` carries the learned policy parameters of the earlier primitives (the
 paper's sequential protocol: align starts where the learned fit ends); it is
-``()`` for direct resets. The sweep driver calls ``init`` once and
-``learn_trial`` per trial so that it can checkpoint in between; ``train`` is the
-same computation as one program.
+``()`` for direct resets. ``train`` is ``init`` then ``learn_trial`` per trial
+as one program. The sweep driver runs the same computation as one program per
+trial (so that it can checkpoint in between), built from the Trainer's pieces
+(``new_session`` … ``start_policy``, ``plan_trial`` … ``finish_trial``) so that
+every variant's episodes share one MJX step.
 """
 
 from __future__ import annotations
@@ -332,7 +334,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
     # ``lax.scan`` with one ``env.step`` in its body: the MJX step is the
     # program's most expensive thing to compile, and a scan per stage would
     # compile it once per stage. Each step's controller is picked by
-    # ``lax.switch`` on a static stage index; every PRNG key is derived exactly
+    # ``lax.switch`` on the step's stage index (a static schedule, scanned); every PRNG key is derived exactly
     # as a per-stage loop would (``_episode_keys``).
 
     def stage_controller(pcfg):
