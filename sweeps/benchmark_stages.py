@@ -47,7 +47,7 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 
-from softpeg_jax.gp import kernels  # noqa: E402
+from softpeg_jax.gp import kernels, pair_sums  # noqa: E402
 from softpeg_jax.sweep import PRESETS, PrimitivePrograms, _env, _session_keys  # noqa: E402
 from softpeg_jax.envs import default_params  # noqa: E402
 from sweeps.flop_floor import gp_fit_flops, rollout_vg_flops  # noqa: E402
@@ -107,6 +107,8 @@ def main(argv=None) -> int:
     ap.add_argument("--label", default="current", help=argparse.SUPPRESS)
     ap.add_argument("--unroll", type=int, default=None, metavar="N",
                     help="kernels.UNROLL_MAX: unroll factorisations of order <= N (default: the package's, 4 on GPU, 0 on CPU)")
+    ap.add_argument("--pair-impl", choices=("xla", "pallas", "interpret"), default=None,
+                    help="pair_sums.PAIR_IMPL: the N×N pair sums of moment matching (default: pallas on GPU, xla on CPU)")
     ap.add_argument("--stages", action="store_true", help="also time each stage alone")
     ap.add_argument("--reps", type=int, default=2)
     ap.add_argument("--peak-tflops", type=float, default=67.0, help="float64 peak for the fraction")
@@ -122,6 +124,9 @@ def main(argv=None) -> int:
     if a.unroll is not None:
         kernels.UNROLL_MAX = a.unroll
         a.label += f" unroll {a.unroll}"
+    if a.pair_impl is not None:
+        pair_sums.PAIR_IMPL = a.pair_impl
+        a.label += f" pairs {a.pair_impl}"
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, python "
           f"{platform.python_version()}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}; preset "

@@ -1,6 +1,7 @@
 """Gaussian-process kernels, masked regression and exact moment matching."""
 
 from .kernels import default_jitter, masked_gram, scaled_sq_dist, se_kernel, symmetrise
+from . import pair_sums
 from .moments import gp_moments, moment_match, predict_moments
 from .regression import (
     GPFitConfig,

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .kernels import small_chol_solve, small_cholesky, symmetrise
+from .pair_sums import MASKED, pair_sums
 from .regression import GPModel, make_gp_model, validate_gp_data
 from .validation import check_gaussian
 
@@ -93,11 +94,11 @@ def moment_match(
     log_k = jnp.log(signal_var)[:, None] - 0.5 * jnp.sum(
         (nu[None, :, :] / lengthscales[:, None, :]) ** 2, axis=-1
     )  # (E, N): log k_a(x̃_i, μ)
-    mask2 = fmask[:, None] * fmask[None, :]
     with_var = iK is not None
 
-    def q_matrix(ell_a, ell_b, lk_a, lk_b):
-        """Q_ij = k_a(x_i, μ) k_b(x_j, μ) |R|^-½ exp(½ z_ijᵀ R⁻¹Σ z_ij) (N, N)."""
+    def pair_factors(ell_a, ell_b, lk_a, lk_b):
+        """(c, d, U, V) with Q_ij = exp(c_i + d_j + U_i·V_j)
+        = k_a(x_i, μ) k_b(x_j, μ) |R|^-½ exp(½ z_ijᵀ R⁻¹Σ z_ij) (masked rows: 0)."""
         ia = ell_a ** -2
         ib = ell_b ** -2
         dh = jnp.sqrt(ia + ib)
@@ -106,30 +107,20 @@ def moment_match(
         v = nu * (ib / dh)
         Pu = u - small_chol_solve(L, u.T).T  # (I − B⁻¹) u
         Pv = v - small_chol_solve(L, v.T).T
-        qa = jnp.sum(u * Pu, axis=1)
-        qb = jnp.sum(v * Pv, axis=1)
         half_logdet = jnp.sum(jnp.log(jnp.diagonal(L)))
-        expo = (
-            lk_a[:, None]
-            + lk_b[None, :]
-            + 0.5 * (qa[:, None] + qb[None, :] + 2.0 * (u @ Pv.T))
-            - half_logdet
-        )
-        return jnp.exp(expo) * mask2
+        c = lk_a + 0.5 * jnp.sum(u * Pu, axis=1) - half_logdet
+        d = lk_b + 0.5 * jnp.sum(v * Pv, axis=1)
+        return jnp.where(mask, c, MASKED), jnp.where(mask, d, MASKED), u, Pv
 
     # Diagonal pairs a = b carry the posterior-variance term tr(iK_a Q_aa); the
     # off-diagonal ones need only β_aᵀ Q_ab β_b, so iK (E, N, N) is read E times,
-    # not E(E+1)/2 (and never gathered per pair). Each pair's N×N Q is
-    # rematerialised in the backward pass rather than stored.
-    @jax.checkpoint
+    # not E(E+1)/2 (and never gathered per pair). Q itself is never stored for
+    # the backward pass (see pair_sums).
     def same_pair(ell, lk, b, iKa):
-        Q = q_matrix(ell, ell, lk, lk)
-        tr = jnp.sum(iKa * Q) if with_var else jnp.zeros((), dtype)  # tr(iK_a Q), iK symmetric
-        return b @ Q @ b, tr
+        return pair_sums(*pair_factors(ell, ell, lk, lk), b, b, iKa if with_var else None)
 
-    @jax.checkpoint
     def cross_pair(ell_a, ell_b, lk_a, lk_b, b_a, b_b):
-        return b_a @ q_matrix(ell_a, ell_b, lk_a, lk_b) @ b_b
+        return pair_sums(*pair_factors(ell_a, ell_b, lk_a, lk_b), b_a, b_b)[0]
 
     iK_arg = iK.astype(dtype) if with_var else jnp.zeros((), dtype)
     diag_vals, trs = jax.vmap(same_pair, in_axes=(0, 0, 0, 0 if with_var else None))(

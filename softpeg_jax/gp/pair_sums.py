@@ -1,0 +1,248 @@
+"""The N×N pair sums of moment matching, dense (XLA) or fused (Pallas/Triton).
+
+For one pair of outputs (a, b), moment matching needs sums over the N×N
+matrix ``Q_ij = exp(c_i + d_j + U_i·V_j)`` (rank-D exponent; masked rows carry
+``c_i`` or ``d_j`` = :data:`MASKED`, so their entries are exactly 0):
+
+* ``s = Σ_ij wa_i Q_ij wb_j`` (``β_aᵀ Q_ab β_b``) and
+* ``tr = Σ_ij W_ij Q_ij`` (``tr(iK_a Q_aa)`` for a symmetric ``W = iK_a``).
+
+:func:`pair_sums` evaluates them in one of three ways (``impl``):
+
+* ``"xla"``: forms Q densely and lets XLA fuse what it can; Q is rematerialised
+  in the backward pass (``jax.checkpoint``). The reference, and the CPU path.
+* ``"pallas"``: a Triton kernel (GPU) that visits Q tile by tile and never
+  writes it to memory. One *row pass* gives, per row i,
+  ``R1_i = Σ_j Q_ij [wb_j V_j, wb_j]`` and ``R2_i = Σ_j W_ij Q_ij [V_j, 1]``
+  (two small matrix products per tile on the fp64 tensor cores, plus the
+  exponentials). The primal needs only ``R1_i[D]`` and ``R2_i[D]``; the
+  gradient w.r.t. the row-side inputs (c, U, wa) is made of R1 and R2, and a
+  second row pass on the transposed problem (roles of i and j swapped) gives
+  the column side (d, V, wb). So the value-and-gradient costs two sweeps over
+  the N² exponentials, and nothing N²-sized is stored.
+* ``"interpret"``: the same kernel run by Pallas's interpreter (any backend;
+  slow, for tests on the CPU).
+
+The gradient w.r.t. W (``gt·Q``) is formed densely, and only if something
+differentiates W: in the policy optimisation W = iK is a constant, and XLA
+drops that branch.
+
+``PAIR_IMPL`` selects the default (``None``: ``"pallas"`` on a GPU, ``"xla"``
+elsewhere); it is read at trace time (``jax.clear_caches()`` after changing it).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Optional, Tuple
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as plt
+
+__all__ = ["pair_sums", "pair_matrix", "PAIR_IMPL", "pair_impl", "MASKED", "BLOCK"]
+
+PAIR_IMPL: Optional[str] = None
+_IMPLS = ("xla", "pallas", "interpret")
+
+# Exponent offset of masked rows: exp(MASKED + anything finite) == 0 exactly,
+# and MASKED + MASKED stays finite in float64.
+MASKED = -1e300
+
+# Tile edge (rows and columns) of the fused kernel. N is padded to a multiple.
+BLOCK = 32
+_NUM_WARPS = 4
+_NUM_STAGES = 2
+
+
+def pair_impl() -> str:
+    """The effective ``PAIR_IMPL`` (resolves ``None`` by the default backend)."""
+    if PAIR_IMPL is not None:
+        if PAIR_IMPL not in _IMPLS:
+            raise ValueError(f"PAIR_IMPL must be one of {_IMPLS} or None, got {PAIR_IMPL!r}")
+        return PAIR_IMPL
+    return "pallas" if jax.default_backend() == "gpu" else "xla"
+
+
+def pair_matrix(c, d, U, V) -> jnp.ndarray:
+    """Dense ``Q_ij = exp(c_i + d_j + U_i·V_j)``: (N,), (N,), (N, D), (N, D) -> (N, N)."""
+    return jnp.exp(c[:, None] + d[None, :] + U @ V.T)
+
+
+def pair_sums(c, d, U, V, wa, wb, W=None, *, impl: Optional[str] = None) -> Tuple[jnp.ndarray, jnp.ndarray]:
+    """``(Σ_ij wa_i Q_ij wb_j, Σ_ij W_ij Q_ij)`` for ``Q = pair_matrix(c, d, U, V)``.
+
+    Args:
+      c, d: (N,) row / column exponent offsets (:data:`MASKED` on masked rows).
+      U, V: (N, D) row / column factors of the rank-D exponent.
+      wa, wb: (N,) row / column weights. W: (N, N) or ``None`` (then tr = 0).
+      impl: ``"xla"``, ``"pallas"``, ``"interpret"`` or ``None`` (:func:`pair_impl`).
+    Returns:
+      s (), tr () in the inputs' dtype. Differentiable in every argument.
+    """
+    impl = pair_impl() if impl is None else impl
+    if impl not in _IMPLS:
+        raise ValueError(f"impl must be one of {_IMPLS}, got {impl!r}")
+    if U.ndim != 2 or V.shape != U.shape or c.shape != (U.shape[0],) or d.shape != c.shape:
+        raise ValueError(f"pair_sums: need c, d (N,) and U, V (N, D); got {c.shape}, {d.shape}, {U.shape}, {V.shape}")
+    if impl == "xla":
+        return _dense_sums(c, d, U, V, wa, wb, W)
+    if W is None:
+        s, _ = _fused(impl == "interpret", False, c, d, U, V, wa, wb, jnp.zeros((), c.dtype))
+        return s, jnp.zeros((), s.dtype)
+    return _fused(impl == "interpret", True, c, d, U, V, wa, wb, W)
+
+
+@jax.checkpoint
+def _dense_sums(c, d, U, V, wa, wb, W):
+    Q = pair_matrix(c, d, U, V)
+    tr = jnp.zeros((), Q.dtype) if W is None else jnp.sum(W * Q)
+    return wa @ Q @ wb, tr
+
+
+# ---- the fused kernel ------------------------------------------------------
+
+
+def _row_pass_kernel(x_ref, y_ref, z_ref, *refs, n_cols: int, with_w: bool, w_transposed: bool):
+    """One row block: R1 = Σ_j exp(x yᵀ)_ij z_j, R2 = Σ_j W_ij exp(x yᵀ)_ij z2_j."""
+    if with_w:
+        w_ref, z2_ref, r1_ref, r2_ref = refs
+    else:
+        (r1_ref,) = refs
+    bm = x_ref.shape[0]
+    i0 = pl.multiple_of(pl.program_id(0) * bm, bm)
+    x = x_ref[...]
+    k = z_ref.shape[1]
+
+    def body(j, acc):
+        j0 = pl.multiple_of(j * BLOCK, BLOCK)
+        cols = pl.ds(j0, BLOCK)
+        y = y_ref[cols, :]
+        q = jnp.exp(jax.lax.dot_general(x, y, (((1,), (1,)), ((), ()))))  # (bm, BLOCK)
+        acc1 = acc[0] + jnp.dot(q, z_ref[cols, :])
+        if not with_w:
+            return (acc1,)
+        if w_transposed:
+            w = w_ref[cols, pl.ds(i0, bm)].T
+        else:
+            w = w_ref[pl.ds(i0, bm), cols]
+        return acc1, acc[1] + jnp.dot(w * q, z2_ref[cols, :])
+
+    zero = jnp.zeros((bm, k), x.dtype)
+    acc = jax.lax.fori_loop(0, n_cols // BLOCK, body, (zero, zero) if with_w else (zero,))
+    r1_ref[...] = acc[0]
+    if with_w:
+        r2_ref[...] = acc[1]
+
+
+def _row_pass(interpret: bool, with_w: bool, w_transposed: bool, x, y, z, w=None, z2=None):
+    """R1, R2 (Np, K) of the row pass; all row counts Np are multiples of BLOCK."""
+    n, k = x.shape
+    row_block = pl.BlockSpec((BLOCK, k), lambda i: (i, 0))
+    kernel = functools.partial(_row_pass_kernel, n_cols=n, with_w=with_w, w_transposed=w_transposed)
+    out = jax.ShapeDtypeStruct((n, k), x.dtype)
+    n_in = 5 if with_w else 3
+    in_specs = [row_block] + [_full_spec(a.shape) for a in ((y, z, w, z2) if with_w else (y, z))]
+    assert len(in_specs) == n_in
+    call = pl.pallas_call(
+        kernel,
+        out_shape=(out, out) if with_w else (out,),
+        grid=(n // BLOCK,),
+        in_specs=in_specs,
+        out_specs=(row_block, row_block) if with_w else (row_block,),
+        interpret=interpret,
+        compiler_params=None if interpret else plt.CompilerParams(num_warps=_NUM_WARPS, num_stages=_NUM_STAGES),
+    )
+    return call(x, y, z, w, z2) if with_w else call(x, y, z)
+
+
+def _full_spec(shape):
+    return pl.BlockSpec(shape, lambda i: (0,) * len(shape))
+
+
+def _augment(c, d, U, V, wa, wb):
+    """Padded (Np, K) operands: the exponent ``x yᵀ`` and the weights of each side."""
+    n, dim = U.shape
+    k = -(-(dim + 2) // 16) * 16  # fp64 dot tiles need K >= 16
+    pad = (-n) % BLOCK
+    one = jnp.ones((n, 1), U.dtype)
+
+    def cols(*blocks, fill=None):
+        a = jnp.concatenate([b if b.ndim == 2 else b[:, None] for b in blocks], axis=1)
+        a = jnp.pad(a, ((0, 0), (0, k - a.shape[1])))
+        rows = jnp.zeros((pad, k), a.dtype)
+        if fill is not None:
+            rows = rows.at[:, fill].set(MASKED)
+        return jnp.concatenate([a, rows], axis=0)
+
+    x = cols(U, c, one, fill=dim)  # x_i·y_j = U_i·V_j + c_i + d_j
+    y = cols(V, one, d, fill=dim + 1)
+    zb = cols(wb[:, None] * V, wb)  # row pass: Σ_j Q_ij [wb_j V_j, wb_j]
+    za = cols(wa[:, None] * U, wa)  # column pass: Σ_i Q_ij [wa_i U_i, wa_i]
+    zv = cols(V, one)
+    zu = cols(U, one)
+    return x, y, zb, za, zv, zu
+
+
+def _pad_w(W, n):
+    pad = (-n) % BLOCK
+    return jnp.pad(W, ((0, pad), (0, pad))) if pad else W
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def _fused(interpret, with_w, c, d, U, V, wa, wb, W):
+    s, tr, _ = _fused_fwd_parts(interpret, with_w, c, d, U, V, wa, wb, W)
+    return s, tr
+
+
+def _fused_fwd_parts(interpret, with_w, c, d, U, V, wa, wb, W):
+    n, dim = U.shape
+    x, y, zb, za, zv, zu = _augment(c, d, U, V, wa, wb)
+    if with_w:
+        r1, r2 = _row_pass(interpret, True, False, x, y, zb, _pad_w(W, n), zv)
+        tr = jnp.sum(r2[:n, dim])
+    else:
+        (r1,) = _row_pass(interpret, False, False, x, y, zb)
+        r2 = None
+        tr = jnp.zeros((), r1.dtype)
+    s = jnp.dot(wa, r1[:n, dim])
+    return s, tr, (r1, r2)
+
+
+def _fused_fwd(interpret, with_w, c, d, U, V, wa, wb, W):
+    s, tr, (r1, r2) = _fused_fwd_parts(interpret, with_w, c, d, U, V, wa, wb, W)
+    return (s, tr), (c, d, U, V, wa, wb, W, r1, r2)
+
+
+def _fused_bwd(interpret, with_w, res, cts):
+    c, d, U, V, wa, wb, W, r1, r2 = res
+    gs, gt = cts
+    n, dim = U.shape
+    x, y, zb, za, zv, zu = _augment(c, d, U, V, wa, wb)
+    # Column pass: the row pass of the transposed problem (i <-> j).
+    if with_w:
+        c1, c2 = _row_pass(interpret, True, True, y, x, za, _pad_w(W, n), zu)
+    else:
+        (c1,) = _row_pass(interpret, False, False, y, x, za)
+    r1, c1 = r1[:n], c1[:n]
+    d_wa = gs * r1[:, dim]
+    d_c = gs * wa * r1[:, dim]
+    d_U = gs * wa[:, None] * r1[:, :dim]
+    d_wb = gs * c1[:, dim]
+    d_d = gs * wb * c1[:, dim]
+    d_V = gs * wb[:, None] * c1[:, :dim]
+    if with_w:
+        r2, c2 = r2[:n], c2[:n]
+        d_c = d_c + gt * r2[:, dim]
+        d_U = d_U + gt * r2[:, :dim]
+        d_d = d_d + gt * c2[:, dim]
+        d_V = d_V + gt * c2[:, :dim]
+        d_W = gt * pair_matrix(c, d, U, V)  # dense; dead code unless W is differentiated
+    else:
+        d_W = jnp.zeros_like(W)
+    return d_c, d_d, d_U, d_V, d_wa, d_wb, d_W
+
+
+_fused.defvjp(_fused_fwd, _fused_bwd)
+

@@ -1,0 +1,83 @@
+"""The fused pair sums (Pallas kernel, run by its interpreter here) against the dense reference."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from softpeg_jax.gp import gp_moments, make_gp_model, pair_sums
+from softpeg_jax.gp.pair_sums import MASKED
+
+from test_moments import random_problem
+
+
+def _pair_problem(seed, N, D, n_masked):
+    rng = np.random.default_rng(seed)
+    mask = np.arange(N) < N - n_masked
+    c = jnp.where(mask, rng.normal(size=N) * 0.5, MASKED)
+    d = jnp.where(mask, rng.normal(size=N) * 0.5, MASKED)
+    U = jnp.asarray(rng.normal(size=(N, D)) * 0.4)
+    V = jnp.asarray(rng.normal(size=(N, D)) * 0.4)
+    wa = jnp.asarray(rng.normal(size=N) * mask)
+    wb = jnp.asarray(rng.normal(size=N) * mask)
+    W = jnp.asarray(rng.normal(size=(N, N)))  # not symmetric: the column pass reads it transposed
+    return c, d, U, V, wa, wb, W
+
+
+@pytest.mark.parametrize("with_w", [False, True])
+def test_fused_pair_sums_match_the_dense_reference(with_w):
+    args = _pair_problem(0, 45, 8, 6)  # N = 45 is not a multiple of the tile: padding is exercised
+
+    def loss(impl):
+        def f(c, d, U, V, wa, wb, W):
+            s, tr = pair_sums.pair_sums(c, d, U, V, wa, wb, W if with_w else None, impl=impl)
+            return s + 0.7 * tr
+        return jax.jit(jax.value_and_grad(f, argnums=tuple(range(7))))
+
+    v_ref, g_ref = loss("xla")(*args)
+    v, g = loss("interpret")(*args)
+    np.testing.assert_allclose(v, v_ref, rtol=1e-12)
+    names = ("c", "d", "U", "V", "wa", "wb", "W")
+    for name, a, b in zip(names, g, g_ref):
+        np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-11 * float(jnp.max(jnp.abs(b)) + 1), err_msg=name)
+    # masked rows contribute nothing and get no gradient
+    assert float(jnp.max(jnp.abs(g[0][-6:]))) == 0.0 and float(jnp.max(jnp.abs(g[2][-6:]))) == 0.0
+
+
+def test_fused_pair_sums_batch_under_vmap():
+    probs = [_pair_problem(s, 20, 3, 2) for s in range(3)]
+    batch = [jnp.stack(a) for a in zip(*probs)]
+
+    def f(impl):
+        return jax.vmap(jax.grad(lambda *a: sum(pair_sums.pair_sums(*a, impl=impl)), argnums=(0, 2, 5)))
+    for a, b in zip(f("interpret")(*batch), f("xla")(*batch)):
+        np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-12)
+
+
+def test_moment_match_is_the_same_with_the_fused_kernel(monkeypatch):
+    X, Y, mask, ell, sf2, sn2, m, s, y_mean = random_problem(3, 37, 8, 3, mask_frac=0.2)
+    model = make_gp_model(X, Y, mask, ell, sf2, sn2, y_mean)
+
+    def run(impl):
+        monkeypatch.setattr(pair_sums, "PAIR_IMPL", impl)
+        jax.clear_caches()
+        f = lambda m, s: gp_moments(model, m, s)  # noqa: E731
+        out = f(jnp.asarray(m), jnp.asarray(s))
+        grads = jax.grad(lambda m, s: jnp.sum(f(m, s)[1] * jnp.arange(9.0).reshape(3, 3)), argnums=(0, 1))(
+            jnp.asarray(m), jnp.asarray(s))
+        return out + grads
+
+    for a, b in zip(run("interpret"), run("xla")):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
+    jax.clear_caches()
+
+
+def test_pair_sums_rejects_bad_input(monkeypatch):
+    c, d, U, V, wa, wb, W = _pair_problem(0, 8, 2, 0)
+    with pytest.raises(ValueError, match="impl"):
+        pair_sums.pair_sums(c, d, U, V, wa, wb, impl="cuda")
+    with pytest.raises(ValueError, match=r"\(N, D\)"):
+        pair_sums.pair_sums(c, d, U, V[:, :1], wa, wb)
+    monkeypatch.setattr(pair_sums, "PAIR_IMPL", "triton")
+    with pytest.raises(ValueError, match="PAIR_IMPL"):
+        pair_sums.pair_impl()
