@@ -76,6 +76,9 @@ def _problem(seed, N, D, F, batch, n_basis):
     return spec, m0, s0, jnp.stack(Xs), jnp.stack(Ys), stack(models), stack(params)
 
 
+PROFILE_DIR = None  # --profile: trace the timed calls and print the top device ops
+
+
 def _time(fn, args, reps):
     t0 = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
@@ -86,7 +89,37 @@ def _time(fn, args, reps):
         t0 = time.perf_counter()
         jax.block_until_ready(compiled(*args))
         ts.append(time.perf_counter() - t0)
+    if PROFILE_DIR:
+        _profile(compiled, args, reps)
     return statistics.median(ts), compile_s
+
+
+def _profile(compiled, args, reps, top=25):
+    """Trace ``reps`` calls; print the ops (GPU kernels, or CPU thunks) by total time."""
+    import collections
+    import glob
+    import gzip
+    import tempfile
+
+    out = tempfile.mkdtemp(dir=PROFILE_DIR)
+    with jax.profiler.trace(out, create_perfetto_trace=True):
+        for _ in range(reps):
+            jax.block_until_ready(compiled(*args))
+    (path,) = glob.glob(os.path.join(out, "**", "perfetto_trace.json.gz"), recursive=True)
+    with gzip.open(path) as fh:
+        data = json.load(fh)
+    events = data["traceEvents"] if isinstance(data, dict) else data
+    procs = {e["pid"]: e["args"]["name"] for e in events if e.get("ph") == "M" and e.get("name") == "process_name"}
+    gpu = {pid for pid, name in procs.items() if "GPU" in name or "gpu" in name}
+    total, count = collections.Counter(), collections.Counter()
+    for e in events:
+        if e.get("ph") == "X" and (e["pid"] in gpu if gpu else True):
+            total[e["name"]] += e.get("dur", 0.0)
+            count[e["name"]] += 1
+    busy = sum(total.values())
+    print(f"  profile ({'device' if gpu else 'host'} ops, {reps} calls, {busy / 1e3 / reps:.1f} ms busy per call; {path}):")
+    for name, us in total.most_common(top):
+        print(f"    {us / 1e3 / reps:9.2f} ms/call {count[name] // reps:6d}x  {name[:110]}")
 
 
 def bench_rollout(spec, m0, s0, models, params, batch, horizon, reps):
@@ -135,11 +168,17 @@ def main(argv=None):
                     help="kernels.UNROLL_MAX: unroll factorisations of order <= N (default: the package's, 4 on GPU, 0 on CPU)")
     ap.add_argument("--pair-impl", choices=("xla", "pallas", "interpret"), default=None,
                     help="pair_sums.PAIR_IMPL: the N×N pair sums of moment matching (default: pallas on GPU, xla on CPU)")
+    ap.add_argument("--profile", default=None, metavar="DIR",
+                    help="also trace the timed calls (jax.profiler, perfetto) into DIR and print the top ops")
     ap.add_argument("--eigen-threads", action="store_true",
                     help="keep XLA:CPU multi-threaded Eigen (default off on CPU-only hosts: it can deadlock)")
     a = ap.parse_args(argv)
     if a.unroll is not None:
         kernels.UNROLL_MAX = a.unroll
+    global PROFILE_DIR
+    if a.profile:
+        os.makedirs(a.profile, exist_ok=True)
+        PROFILE_DIR = a.profile
     if a.pair_impl is not None:
         pair_sums.PAIR_IMPL = a.pair_impl
     sizes = [int(s) for s in (a.sizes or ("60" if a.quick else "60,180,330")).split(",")]
@@ -149,7 +188,7 @@ def main(argv=None):
     cfg = GPFitConfig(n_restarts=a.fit_restarts, n_steps=fit_steps)
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, python {platform.python_version()}, "
-          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, unroll {kernels.unroll_max()}, pairs {pair_sums.pair_impl()}, float64, horizon {a.horizon}, H={a.n_basis}, fit: adam {fit_steps} steps x {a.fit_restarts} restarts")
+          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, unroll {kernels.unroll_max()}, pairs {pair_sums.pair_impl()} (N >= {pair_sums.FUSED_MIN_N}), float64, horizon {a.horizon}, H={a.n_basis}, fit: adam {fit_steps} steps x {a.fit_restarts} restarts")
     hdr = f"{'dims':<5} {'N':>4} {'batch':>5} | {'rollout v&g ms':>14} {'compile s':>9} | {'GP fit ms':>10} {'compile s':>9}"
     print(hdr)
     print("-" * len(hdr))

@@ -27,8 +27,10 @@ The gradient w.r.t. W (``gt·Q``) is formed densely, and only if something
 differentiates W: in the policy optimisation W = iK is a constant, and XLA
 drops that branch.
 
-``PAIR_IMPL`` selects the default (``None``: ``"pallas"`` on a GPU, ``"xla"``
-elsewhere); it is read at trace time (``jax.clear_caches()`` after changing it).
+``PAIR_IMPL`` selects the default (``None``: ``"pallas"`` on a GPU for N ≥
+:data:`FUSED_MIN_N`, ``"xla"`` otherwise: the RBF policy's H = 10 basis
+functions are not worth a kernel); it is read at trace time
+(``jax.clear_caches()`` after changing it).
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plt
 
-__all__ = ["pair_sums", "pair_matrix", "PAIR_IMPL", "pair_impl", "MASKED", "BLOCK"]
+__all__ = ["pair_sums", "pair_matrix", "PAIR_IMPL", "pair_impl", "MASKED", "BLOCK", "FUSED_MIN_N"]
 
 PAIR_IMPL: Optional[str] = None
 _IMPLS = ("xla", "pallas", "interpret")
@@ -50,19 +52,23 @@ _IMPLS = ("xla", "pallas", "interpret")
 # and MASKED + MASKED stays finite in float64.
 MASKED = -1e300
 
+# Smallest N for which the default (PAIR_IMPL = None) uses the fused kernel on a GPU.
+FUSED_MIN_N = 64
+
 # Tile edge (rows and columns) of the fused kernel. N is padded to a multiple.
 BLOCK = 32
 _NUM_WARPS = 4
 _NUM_STAGES = 2
 
 
-def pair_impl() -> str:
-    """The effective ``PAIR_IMPL`` (resolves ``None`` by the default backend)."""
+def pair_impl(n: Optional[int] = None) -> str:
+    """The effective ``PAIR_IMPL`` for N = ``n`` rows (``None`` resolved by the default backend)."""
     if PAIR_IMPL is not None:
         if PAIR_IMPL not in _IMPLS:
             raise ValueError(f"PAIR_IMPL must be one of {_IMPLS} or None, got {PAIR_IMPL!r}")
         return PAIR_IMPL
-    return "pallas" if jax.default_backend() == "gpu" else "xla"
+    fused = jax.default_backend() == "gpu" and (n is None or n >= FUSED_MIN_N)
+    return "pallas" if fused else "xla"
 
 
 def pair_matrix(c, d, U, V) -> jnp.ndarray:
@@ -77,11 +83,11 @@ def pair_sums(c, d, U, V, wa, wb, W=None, *, impl: Optional[str] = None) -> Tupl
       c, d: (N,) row / column exponent offsets (:data:`MASKED` on masked rows).
       U, V: (N, D) row / column factors of the rank-D exponent.
       wa, wb: (N,) row / column weights. W: (N, N) or ``None`` (then tr = 0).
-      impl: ``"xla"``, ``"pallas"``, ``"interpret"`` or ``None`` (:func:`pair_impl`).
+      impl: ``"xla"``, ``"pallas"``, ``"interpret"`` or ``None`` (:func:`pair_impl` of N).
     Returns:
       s (), tr () in the inputs' dtype. Differentiable in every argument.
     """
-    impl = pair_impl() if impl is None else impl
+    impl = pair_impl(U.shape[0]) if impl is None else impl
     if impl not in _IMPLS:
         raise ValueError(f"impl must be one of {_IMPLS}, got {impl!r}")
     if U.ndim != 2 or V.shape != U.shape or c.shape != (U.shape[0],) or d.shape != c.shape:
