@@ -33,6 +33,8 @@ from softpeg_jax.pilco.train import (
     VARIANTS,
     TrainConfig,
     TrialMetrics,
+    init_groups,
+    learn_groups,
     make_train,
 )
 
@@ -179,38 +181,18 @@ class PrimitivePrograms:
         self.trainers = {v: make_train(tcfg(v), env) for v in sweep.variants}
         per = lambda f, axes: dist.batch_sessions(f, axes, session_chunk)  # noqa: E731
 
-        trainers = self.trainers
-        n_random = next(iter(self.trainers.values())).config.n_random_trials
+        trainers = list(self.trainers.values())
+        names = list(self.trainers)
+        planners = [per(t.plan_trial, (0,)) for t in trainers]  # chunked: the memory is there
 
         def init(keys, env_params, prev):
-            # Trainer.init with every variant's random trials on one MJX step
-            started = {v: jax.vmap(t.new_session)(keys[v]) for v, t in trainers.items()}
-
-            def random_trial(sessions, _):
-                splits = {v: jax.vmap(t.random_split)(sessions[v]) for v, t in trainers.items()}
-                groups = [t.random_group(splits[v][1], splits[v][2], prev[v]) for v, t in trainers.items()]
-                episodes = run_episodes(env, env_params, groups)
-                out = {v: jax.vmap(t.finish_random)(sessions[v], splits[v][0], ep[1], ep[2])
-                       for (v, t), ep in zip(trainers.items(), episodes)}
-                return {v: o[0] for v, o in out.items()}, {v: o[1] for v, o in out.items()}
-
-            sessions, metrics = jax.lax.scan(random_trial, {v: s for v, (s, _) in started.items()},
-                                             None, length=n_random)
-            return {v: (jax.vmap(t.start_policy)(sessions[v], started[v][1]),
-                        jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), metrics[v]))
-                    for v, t in trainers.items()}
+            out = init_groups(trainers, [keys[v] for v in names], env_params, [prev[v] for v in names])
+            return dict(zip(names, out))
 
         def learn(sessions, env_params, prev):
-            # GP fit + policy optimisation per variant (chunked: the memory is
-            # there), then every variant's episodes on one MJX step
-            plans = {v: per(t.plan_trial, (0,))(sessions[v]) for v, t in self.trainers.items()}
-            groups = [t.episode_group(plans[v].k_start, plans[v].k_ep, prev[v], plans[v].policy)
-                      for v, t in self.trainers.items()]
-            episodes = run_episodes(env, env_params, groups)
-            return {
-                v: jax.vmap(t.finish_trial)(sessions[v], plans[v], ep[1], ep[2])
-                for (v, t), ep in zip(self.trainers.items(), episodes)
-            }
+            out = learn_groups(trainers, [sessions[v] for v in names], env_params, [prev[v] for v in names],
+                               plan_trial=lambda g, t, s: planners[g](s))
+            return dict(zip(names, out))
 
         def evaluate(policies, env_params, keys, prev):
             # every variant's sessions x runs on one MJX step (Trainer.run_chain's key use)

@@ -23,16 +23,17 @@ the caller. ``make_train`` returns a :class:`Trainer`; its main functions:
 ``prev`` carries the learned policy parameters of the earlier primitives (the
 paper's sequential protocol: align starts where the learned fit ends); it is
 ``()`` for direct resets. ``train`` is ``init`` then ``learn_trial`` per trial
-as one program. The sweep driver runs the same computation as one program per
-trial (so that it can checkpoint in between), built from the Trainer's pieces
-(``new_session`` … ``start_policy``, ``plan_trial`` … ``finish_trial``) so that
-every variant's episodes share one MJX step.
+as one program. The order of a trial's steps is written once, for several
+groups of sessions at a time: :func:`init_groups` and :func:`learn_groups`
+(every group's episodes on one MJX step). ``Trainer.init`` / ``learn_trial``
+are them on one session; the sweep driver calls them on every variant's
+sessions, one program per trial (so that it can checkpoint in between).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -243,6 +244,7 @@ class Trainer(NamedTuple):
     finish_random: Callable[..., tuple[Session, TrialMetrics]]
     start_policy: Callable[..., Session]
     config: TrainConfig
+    env: Any  # the PegEnv its episodes run in
 
 
 class TrialPlan(NamedTuple):
@@ -475,11 +477,6 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         return record(session._replace(key=key), obs, actions, False, nan_pred, no_gp_info(),
                       jnp.asarray(False))
 
-    def random_trial(session, env_params, prev):
-        key, k_start, k_ep = random_split(session)
-        _, obs, actions, _ = rollout(k_start, k_ep, env_params, prev, random_controller)
-        return finish_random(session, key, obs, actions)
-
     def new_session(key):
         """An empty session -> (Session, policy key for :func:`start_policy`)."""
         key, k_pol = jax.random.split(key)
@@ -512,13 +509,9 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
 
     def init(key, env_params, prev=()):
         """New session: the random trials, then the state normalisation and initial policy
-        (:func:`new_session` → ``n_random_trials`` × :func:`random_trial` → :func:`start_policy`)."""
-        session, k_pol = new_session(key)
-        session, metrics = jax.lax.scan(
-            lambda s, _: random_trial(s, env_params, prev), session, None,
-            length=config.n_random_trials,
-        )
-        return start_policy(session, k_pol), metrics
+        (:func:`init_groups` on a batch of one)."""
+        (out,) = init_groups([trainer[0]], [_one(key)], env_params, [_one(tuple(prev))])
+        return _unone(out)
 
     def normalised_problem(shift, scale):
         """m0, S0, target, W in x̃ = (x - shift)/scale coordinates."""
@@ -576,10 +569,10 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         return EpisodeGroup(episode, policy_final, k_start, k_ep, tuple(prev), policy)
 
     def learn_trial(session, env_params, prev=()):
-        """Fit GP → optimise policy → run it → append data → metrics."""
-        plan = plan_trial(session)
-        _, obs, actions, _ = rollout(plan.k_start, plan.k_ep, env_params, prev, policy_final, plan.policy)
-        return finish_trial(session, plan, obs, actions)
+        """Fit GP → optimise policy → run it → append data → metrics
+        (:func:`learn_groups` on a batch of one)."""
+        (out,) = learn_groups([trainer[0]], [_one(session)], env_params, [_one(tuple(prev))])
+        return _unone(out)
 
     def train(key, env_params, prev=()):
         """The whole session as one program: random trials, then the learning trials."""
@@ -607,8 +600,80 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         _, obs, _, ends = rollout(k_start, k_ep, env_params, prev, policy_final, params)
         return jnp.concatenate([ends, obs[-1:]], axis=0)
 
-    return Trainer(init=init, learn_trial=learn_trial, train=train, run_policy=run_policy,
-                   run_chain=run_chain, fit_dynamics=fit_dynamics, improve_policy=improve_policy,
-                   plan_trial=plan_trial, episode_group=episode_group, finish_trial=finish_trial,
-                   new_session=new_session, random_split=random_split, random_group=random_group,
-                   finish_random=finish_random, start_policy=start_policy, config=config)
+    trainer = [Trainer(init=init, learn_trial=learn_trial, train=train, run_policy=run_policy,
+                       run_chain=run_chain, fit_dynamics=fit_dynamics, improve_policy=improve_policy,
+                       plan_trial=plan_trial, episode_group=episode_group, finish_trial=finish_trial,
+                       new_session=new_session, random_split=random_split, random_group=random_group,
+                       finish_random=finish_random, start_policy=start_policy, config=config, env=env)]
+    return trainer[0]
+
+
+# --------------------------------------------------------------------------- trial phases of several groups
+
+def _one(tree):
+    return jax.tree_util.tree_map(lambda a: a[None], tree)
+
+
+def _unone(tree):
+    return jax.tree_util.tree_map(lambda a: a[0], tree)
+
+
+def _shared_env(trainers: Sequence[Trainer]):
+    env = trainers[0].env
+    if any(t.env is not env for t in trainers):
+        raise ValueError("the trainers of one program must share one PegEnv (make_train(config, env))")
+    return env
+
+
+def init_groups(trainers: Sequence[Trainer], keys, env_params, prevs):
+    """New sessions of several groups (e.g. variants) and their random trials.
+
+    Every group's episodes of a random trial run on one batched MJX step
+    (:func:`~softpeg_jax.pilco.episodes.run_episodes`). ``Trainer.init`` is this
+    on one group of one session.
+
+    Args:
+      trainers: one :class:`Trainer` per group (same primitive and protocol,
+        one shared env). keys: per group, (B_g, ...) session keys.
+      env_params: the env parameters (shared). prevs: per group, the tuple of
+        the earlier primitives' batched policies (leading axis B_g).
+    Returns:
+      per group, ``(Session, TrialMetrics)`` batched over B_g (metrics
+      (B_g, n_random_trials, ...)): ``new_session`` → ``n_random_trials`` ×
+      (``random_split`` → episode of ``random_group`` → ``finish_random``) →
+      ``start_policy``.
+    """
+    env = _shared_env(trainers)
+    started = [jax.vmap(t.new_session)(k) for t, k in zip(trainers, keys)]
+
+    def random_trial(sessions, _):
+        splits = [jax.vmap(t.random_split)(s) for t, s in zip(trainers, sessions)]
+        groups = [t.random_group(sp[1], sp[2], tuple(p)) for t, sp, p in zip(trainers, splits, prevs)]
+        episodes = run_episodes(env, env_params, groups)
+        out = [jax.vmap(t.finish_random)(s, sp[0], ep[1], ep[2])
+               for t, s, sp, ep in zip(trainers, sessions, splits, episodes)]
+        return [o[0] for o in out], [o[1] for o in out]
+
+    sessions, metrics = jax.lax.scan(random_trial, [s for s, _ in started], None,
+                                     length=trainers[0].config.n_random_trials)
+    return [(jax.vmap(t.start_policy)(s, st[1]), jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), m))
+            for t, s, st, m in zip(trainers, sessions, started, metrics)]
+
+
+def learn_groups(trainers: Sequence[Trainer], sessions, env_params, prevs, plan_trial=None):
+    """One learning trial of several groups' sessions; every group's episodes on one MJX step.
+
+    ``plan_trial(g, trainer, sessions)`` makes group g's batched
+    :class:`TrialPlan` (GP fit + policy optimisation; default
+    ``vmap(trainer.plan_trial)``; the sweep passes a chunked, sharded one).
+    ``Trainer.learn_trial`` is this on one group of one session.
+
+    Returns per group ``(Session, TrialMetrics)`` batched over the group's sessions.
+    """
+    env = _shared_env(trainers)
+    if plan_trial is None:
+        plan_trial = lambda g, t, s: jax.vmap(t.plan_trial)(s)  # noqa: E731
+    plans = [plan_trial(g, t, s) for g, (t, s) in enumerate(zip(trainers, sessions))]
+    groups = [t.episode_group(p.k_start, p.k_ep, tuple(pr), p.policy) for t, p, pr in zip(trainers, plans, prevs)]
+    episodes = run_episodes(env, env_params, groups)
+    return [jax.vmap(t.finish_trial)(s, p, ep[1], ep[2]) for t, s, p, ep in zip(trainers, sessions, plans, episodes)]
