@@ -47,7 +47,12 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 
-from softpeg_jax.gp import kernels, pair_sums  # noqa: E402
+from softpeg_jax.gp import kernels  # noqa: E402
+
+try:  # absent from the packages a --baseline run may time
+    from softpeg_jax.gp import pair_sums  # noqa: E402
+except ImportError:
+    pair_sums = None
 from softpeg_jax.sweep import PRESETS, PrimitivePrograms, _env, _session_keys  # noqa: E402
 from softpeg_jax.envs import default_params  # noqa: E402
 from sweeps.flop_floor import gp_fit_flops, rollout_vg_flops  # noqa: E402

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from softpeg_jax.gp import gp_moments, make_gp_model, pair_sums
-from softpeg_jax.gp.pair_sums import MASKED
+from softpeg_jax.gp.pair_sums import masked_offset
 
 from test_moments import random_problem
 
@@ -14,8 +14,8 @@ from test_moments import random_problem
 def _pair_problem(seed, N, D, n_masked):
     rng = np.random.default_rng(seed)
     mask = np.arange(N) < N - n_masked
-    c = jnp.where(mask, rng.normal(size=N) * 0.5, MASKED)
-    d = jnp.where(mask, rng.normal(size=N) * 0.5, MASKED)
+    c = jnp.where(mask, rng.normal(size=N) * 0.5, masked_offset(jnp.float64))
+    d = jnp.where(mask, rng.normal(size=N) * 0.5, masked_offset(jnp.float64))
     U = jnp.asarray(rng.normal(size=(N, D)) * 0.4)
     V = jnp.asarray(rng.normal(size=(N, D)) * 0.4)
     wa = jnp.asarray(rng.normal(size=N) * mask)
@@ -52,6 +52,17 @@ def test_fused_pair_sums_batch_under_vmap():
         return jax.vmap(jax.grad(lambda *a: sum(pair_sums.pair_sums(*a, impl=impl)), argnums=(0, 2, 5)))
     for a, b in zip(f("interpret")(*batch), f("xla")(*batch)):
         np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-12)
+
+
+def test_fused_pair_sums_in_float32_stay_finite_with_masked_rows():
+    args = [jnp.asarray(a, jnp.float32) for a in _pair_problem(2, 20, 3, 4)]
+    c, d = (jnp.where(jnp.arange(20) < 16, a, masked_offset(jnp.float32)) for a in args[:2])
+    args = [c, d, *args[2:]]
+    g = {impl: jax.grad(lambda *a: sum(pair_sums.pair_sums(*a, impl=impl)), argnums=(0, 2, 3))(*args)
+         for impl in ("interpret", "xla")}
+    for a, b in zip(g["interpret"], g["xla"]):
+        assert a.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(a)))
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
 def test_moment_match_is_the_same_with_the_fused_kernel(monkeypatch):

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .kernels import small_chol_solve, small_cholesky, symmetrise
-from .pair_sums import MASKED, pair_sums
+from .pair_sums import masked_offset, pair_sums
 from .regression import GPModel, make_gp_model, validate_gp_data
 from .validation import check_gaussian
 
@@ -110,7 +110,8 @@ def moment_match(
         half_logdet = jnp.sum(jnp.log(jnp.diagonal(L)))
         c = lk_a + 0.5 * jnp.sum(u * Pu, axis=1) - half_logdet
         d = lk_b + 0.5 * jnp.sum(v * Pv, axis=1)
-        return jnp.where(mask, c, MASKED), jnp.where(mask, d, MASKED), u, Pv
+        off = masked_offset(c.dtype)
+        return jnp.where(mask, c, off), jnp.where(mask, d, off), u, Pv
 
     # Diagonal pairs a = b carry the posterior-variance term tr(iK_a Q_aa); the
     # off-diagonal ones need only β_aᵀ Q_ab β_b, so iK (E, N, N) is read E times,

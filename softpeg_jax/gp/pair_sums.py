@@ -2,7 +2,7 @@
 
 For one pair of outputs (a, b), moment matching needs sums over the N×N
 matrix ``Q_ij = exp(c_i + d_j + U_i·V_j)`` (rank-D exponent; masked rows carry
-``c_i`` or ``d_j`` = :data:`MASKED`, so their entries are exactly 0):
+``c_i`` or ``d_j`` = :func:`masked_offset`, so their entries are exactly 0):
 
 * ``s = Σ_ij wa_i Q_ij wb_j`` (``β_aᵀ Q_ab β_b``) and
 * ``tr = Σ_ij W_ij Q_ij`` (``tr(iK_a Q_aa)`` for a symmetric ``W = iK_a``).
@@ -43,14 +43,17 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plt
 
-__all__ = ["pair_sums", "pair_matrix", "PAIR_IMPL", "pair_impl", "MASKED", "BLOCK", "FUSED_MIN_N"]
+__all__ = ["pair_sums", "pair_matrix", "PAIR_IMPL", "pair_impl", "masked_offset", "BLOCK", "FUSED_MIN_N"]
 
 PAIR_IMPL: Optional[str] = None
 _IMPLS = ("xla", "pallas", "interpret")
 
-# Exponent offset of masked rows: exp(MASKED + anything finite) == 0 exactly,
-# and MASKED + MASKED stays finite in float64.
-MASKED = -1e300
+
+def masked_offset(dtype) -> float:
+    """Exponent offset of masked rows: ``finfo.min / 4``. exp of it plus anything
+    finite is exactly 0; twice it stays finite, and times 0 it is 0 (no inf·0)."""
+    return float(jnp.finfo(dtype).min) / 4
+
 
 # Smallest N for which the default (PAIR_IMPL = None) uses the fused kernel on a GPU.
 FUSED_MIN_N = 64
@@ -80,7 +83,7 @@ def pair_sums(c, d, U, V, wa, wb, W=None, *, impl: Optional[str] = None) -> Tupl
     """``(Σ_ij wa_i Q_ij wb_j, Σ_ij W_ij Q_ij)`` for ``Q = pair_matrix(c, d, U, V)``.
 
     Args:
-      c, d: (N,) row / column exponent offsets (:data:`MASKED` on masked rows).
+      c, d: (N,) row / column exponent offsets (:func:`masked_offset` on masked rows).
       U, V: (N, D) row / column factors of the rank-D exponent.
       wa, wb: (N,) row / column weights. W: (N, N) or ``None`` (then tr = 0).
       impl: ``"xla"``, ``"pallas"``, ``"interpret"`` or ``None`` (:func:`pair_impl` of N).
@@ -179,7 +182,7 @@ def _augment(c, d, U, V, wa, wb):
         a = jnp.pad(a, ((0, 0), (0, k - a.shape[1])))
         rows = jnp.zeros((pad, k), a.dtype)
         if fill is not None:
-            rows = rows.at[:, fill].set(MASKED)
+            rows = rows.at[:, fill].set(masked_offset(a.dtype))
         return jnp.concatenate([a, rows], axis=0)
 
     x = cols(U, c, one, fill=dim)  # x_i·y_j = U_i·V_j + c_i + d_j
