@@ -59,6 +59,7 @@ def masked_offset(dtype) -> float:
 FUSED_MIN_N = 64
 
 # Tile edge (rows and columns) of the fused kernel. N is padded to a multiple.
+# Not tuned yet: session 6's attempt to compare 16/32/64 was void (see README).
 BLOCK = 32
 _NUM_WARPS = 4
 _NUM_STAGES = 2
@@ -146,24 +147,27 @@ def _row_pass_kernel(x_ref, y_ref, z_ref, *refs, n_cols: int, with_w: bool, w_tr
 
 
 def _row_pass(interpret: bool, with_w: bool, w_transposed: bool, x, y, z, w=None, z2=None):
-    """R1, R2 (Np, K) of the row pass; all row counts Np are multiples of BLOCK."""
+    """The row pass over all row blocks.
+
+    Args: x, y, z, z2 (Np, K); w (Np, Np) (read transposed if ``w_transposed``);
+    Np a multiple of :data:`BLOCK`. Returns ``(R1,)`` or ``(R1, R2)``, each (Np, K):
+    ``R1_i = Σ_j exp(x_i·y_j) z_j`` and ``R2_i = Σ_j w_ij exp(x_i·y_j) z2_j``.
+    """
     n, k = x.shape
     row_block = pl.BlockSpec((BLOCK, k), lambda i: (i, 0))
     kernel = functools.partial(_row_pass_kernel, n_cols=n, with_w=with_w, w_transposed=w_transposed)
     out = jax.ShapeDtypeStruct((n, k), x.dtype)
-    n_in = 5 if with_w else 3
-    in_specs = [row_block] + [_full_spec(a.shape) for a in ((y, z, w, z2) if with_w else (y, z))]
-    assert len(in_specs) == n_in
+    operands = (x, y, z, w, z2) if with_w else (x, y, z)
     call = pl.pallas_call(
         kernel,
         out_shape=(out, out) if with_w else (out,),
         grid=(n // BLOCK,),
-        in_specs=in_specs,
+        in_specs=[row_block] + [_full_spec(a.shape) for a in operands[1:]],
         out_specs=(row_block, row_block) if with_w else (row_block,),
         interpret=interpret,
         compiler_params=None if interpret else plt.CompilerParams(num_warps=_NUM_WARPS, num_stages=_NUM_STAGES),
     )
-    return call(x, y, z, w, z2) if with_w else call(x, y, z)
+    return call(*operands)
 
 
 def _full_spec(shape):
