@@ -19,7 +19,7 @@ import pytest
 from softpeg_jax import cli
 from softpeg_jax.checkpoint import CheckpointError, RunFolder, restore_policy
 from softpeg_jax.envs import default_params
-from softpeg_jax.pilco.train import TrainConfig, variant_dims
+from softpeg_jax.pilco.train import TrainConfig, init_groups, learn_groups, make_train, variant_dims
 from softpeg_jax.policy import policy_action
 from softpeg_jax.sweep import SweepConfig, primitive_programs, report_interrupted, run_sweep
 
@@ -98,6 +98,17 @@ def test_one_jitted_call_trains_seeds_by_variants_and_matches_unbatched():
                                rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(np.asarray(single[0].inputs), np.asarray(sessions["low"].inputs[1]),
                                rtol=1e-9, atol=1e-12)
+
+
+def test_groups_of_one_program_must_share_env_and_trial_shape():
+    low = primitive_programs(TINY, "fit").trainers["low"]
+    longer = make_train(dataclasses.replace(low.config, n_random_trials=2), low.env)
+    other_env = make_train(low.config)
+    key = jax.random.PRNGKey(0)[None]
+    with pytest.raises(ValueError, match="n_random_trials"):
+        init_groups([low, longer], [key, key], default_params(), [(), ()])
+    with pytest.raises(ValueError, match="PegEnv"):
+        learn_groups([low, other_env], [None, None], default_params(), [(), ()])
 
 
 def test_sweep_writes_the_run_folder(uninterrupted):

@@ -27,10 +27,16 @@ The gradient w.r.t. W (``gt·Q``) is formed densely, and only if something
 differentiates W: in the policy optimisation W = iK is a constant, and XLA
 drops that branch.
 
-``PAIR_IMPL`` selects the default (``None``: ``"pallas"`` on a GPU for N ≥
-:data:`FUSED_MIN_N`, ``"xla"`` otherwise: the RBF policy's H = 10 basis
-functions are not worth a kernel); it is read at trace time
-(``jax.clear_caches()`` after changing it).
+The fused path is differentiable in reverse mode, once (``grad``, ``vjp``):
+forward mode (``jvp``, ``jacfwd``) and second derivatives (``hessian``,
+grad of grad) raise an error there. Pass ``impl="xla"`` (or set
+``PAIR_IMPL = "xla"``) for those; nothing in this package needs them.
+
+``PAIR_IMPL`` selects the default (``None``: ``"pallas"`` when JAX's default
+backend is a GPU and N ≥ :data:`FUSED_MIN_N`, ``"xla"`` otherwise: the RBF
+policy's H = 10 basis functions are not worth a kernel); it is read at trace
+time (``jax.clear_caches()`` after changing it). A program placed on the CPU
+of a GPU host, or run on a non-NVIDIA GPU, must set ``PAIR_IMPL = "xla"``.
 """
 
 from __future__ import annotations
@@ -62,6 +68,10 @@ FUSED_MIN_N = 64
 # Not tuned yet: session 6's attempt to compare 16/32/64 was void (see README).
 BLOCK = 32
 _NUM_WARPS = 4
+# In-kernel dots in the operands' own precision: Pallas-Triton's default for
+# float32 is TF32, which would round the exponent c_i + d_j + U_i·V_j (folded
+# into the dot) to a 10-bit mantissa. float64 is unaffected either way.
+_EXACT = jax.lax.Precision.HIGHEST
 _NUM_STAGES = 2
 
 
@@ -129,15 +139,15 @@ def _row_pass_kernel(x_ref, y_ref, z_ref, *refs, n_cols: int, with_w: bool, w_tr
         j0 = pl.multiple_of(j * BLOCK, BLOCK)
         cols = pl.ds(j0, BLOCK)
         y = y_ref[cols, :]
-        q = jnp.exp(jax.lax.dot_general(x, y, (((1,), (1,)), ((), ()))))  # (bm, BLOCK)
-        acc1 = acc[0] + jnp.dot(q, z_ref[cols, :])
+        q = jnp.exp(jax.lax.dot_general(x, y, (((1,), (1,)), ((), ())), precision=_EXACT))  # (bm, BLOCK)
+        acc1 = acc[0] + jnp.dot(q, z_ref[cols, :], precision=_EXACT)
         if not with_w:
             return (acc1,)
         if w_transposed:
             w = w_ref[cols, pl.ds(i0, bm)].T
         else:
             w = w_ref[pl.ds(i0, bm), cols]
-        return acc1, acc[1] + jnp.dot(w * q, z2_ref[cols, :])
+        return acc1, acc[1] + jnp.dot(w * q, z2_ref[cols, :], precision=_EXACT)
 
     zero = jnp.zeros((bm, k), x.dtype)
     acc = jax.lax.fori_loop(0, n_cols // BLOCK, body, (zero, zero) if with_w else (zero,))
@@ -177,7 +187,7 @@ def _full_spec(shape):
 def _augment(c, d, U, V, wa, wb):
     """Padded (Np, K) operands: the exponent ``x yᵀ`` and the weights of each side."""
     n, dim = U.shape
-    k = -(-(dim + 2) // 16) * 16  # fp64 dot tiles need K >= 16
+    k = max(16, pl.next_power_of_2(dim + 2))  # Triton: power-of-two blocks; fp64 dots need K >= 16
     pad = (-n) % BLOCK
     one = jnp.ones((n, 1), U.dtype)
 

@@ -619,9 +619,14 @@ def _unone(tree):
 
 
 def _shared_env(trainers: Sequence[Trainer]):
+    """The groups' one env; their trials must also line up (same T and trial counts)."""
     env = trainers[0].env
     if any(t.env is not env for t in trainers):
         raise ValueError("the trainers of one program must share one PegEnv (make_train(config, env))")
+    shape = lambda c: (c.T, c.n_random_trials, c.n_learning_trials)  # noqa: E731
+    if any(shape(t.config) != shape(trainers[0].config) for t in trainers):
+        raise ValueError("the trainers of one program must have the same T, n_random_trials and "
+                         f"n_learning_trials; got {[shape(t.config) for t in trainers]}")
     return env
 
 
