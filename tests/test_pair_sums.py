@@ -92,3 +92,11 @@ def test_pair_sums_rejects_bad_input(monkeypatch):
     monkeypatch.setattr(pair_sums, "PAIR_IMPL", "triton")
     with pytest.raises(ValueError, match="PAIR_IMPL"):
         pair_sums.pair_impl()
+
+
+def test_the_gpu_check_script_passes_through_the_interpreter(capsys):
+    from sweeps import check_pair_kernel
+
+    assert check_pair_kernel.main(["--n", "40", "--masked", "5"]) == 0
+    assert "OK" in capsys.readouterr().out
+    assert pair_sums.PAIR_IMPL is None  # the script restores the default
