@@ -68,11 +68,11 @@ FUSED_MIN_N = 64
 # Not tuned yet: session 6's attempt to compare 16/32/64 was void (see README).
 BLOCK = 32
 _NUM_WARPS = 4
+_NUM_STAGES = 2
 # In-kernel dots in the operands' own precision: Pallas-Triton's default for
 # float32 is TF32, which would round the exponent c_i + d_j + U_i·V_j (folded
 # into the dot) to a 10-bit mantissa. float64 is unaffected either way.
 _EXACT = jax.lax.Precision.HIGHEST
-_NUM_STAGES = 2
 
 
 def pair_impl(n: Optional[int] = None) -> str:
@@ -184,28 +184,34 @@ def _full_spec(shape):
     return pl.BlockSpec(shape, lambda i: (0,) * len(shape))
 
 
-def _augment(c, d, U, V, wa, wb):
-    """Padded (Np, K) operands: the exponent ``x yᵀ`` and the weights of each side."""
+def _n_columns(dim: int) -> int:
+    """K of every pass operand: D + 2 columns, padded to a power of two ≥ 16
+    (Triton: power-of-two blocks; fp64 dots need K ≥ 16)."""
+    return max(16, pl.next_power_of_2(dim + 2))
+
+
+def _columns(k, *blocks, fill=None):
+    """(N, ·) blocks side by side, zero-padded to (Np, k), Np a multiple of BLOCK.
+    Padding rows are zero except column ``fill``, which holds the masked offset."""
+    a = jnp.concatenate([b if b.ndim == 2 else b[:, None] for b in blocks], axis=1)
+    rows = jnp.zeros(((-a.shape[0]) % BLOCK, k), a.dtype)
+    if fill is not None:
+        rows = rows.at[:, fill].set(masked_offset(a.dtype))
+    return jnp.concatenate([jnp.pad(a, ((0, 0), (0, k - a.shape[1]))), rows], axis=0)
+
+
+def _exponent_operands(c, d, U, V):
+    """x, y (Np, K) with ``x_i·y_j = U_i·V_j + c_i + d_j`` (padding rows: masked)."""
     n, dim = U.shape
-    k = max(16, pl.next_power_of_2(dim + 2))  # Triton: power-of-two blocks; fp64 dots need K >= 16
-    pad = (-n) % BLOCK
-    one = jnp.ones((n, 1), U.dtype)
+    one, k = jnp.ones((n, 1), U.dtype), _n_columns(dim)
+    return _columns(k, U, c, one, fill=dim), _columns(k, V, one, d, fill=dim + 1)
 
-    def cols(*blocks, fill=None):
-        a = jnp.concatenate([b if b.ndim == 2 else b[:, None] for b in blocks], axis=1)
-        a = jnp.pad(a, ((0, 0), (0, k - a.shape[1])))
-        rows = jnp.zeros((pad, k), a.dtype)
-        if fill is not None:
-            rows = rows.at[:, fill].set(masked_offset(a.dtype))
-        return jnp.concatenate([a, rows], axis=0)
 
-    x = cols(U, c, one, fill=dim)  # x_i·y_j = U_i·V_j + c_i + d_j
-    y = cols(V, one, d, fill=dim + 1)
-    zb = cols(wb[:, None] * V, wb)  # row pass: Σ_j Q_ij [wb_j V_j, wb_j]
-    za = cols(wa[:, None] * U, wa)  # column pass: Σ_i Q_ij [wa_i U_i, wa_i]
-    zv = cols(V, one)
-    zu = cols(U, one)
-    return x, y, zb, za, zv, zu
+def _weight_operands(w, F):
+    """The right-hand sides of a pass over F's side (Np, K): ``[w F, w]`` and ``[F, 1]``."""
+    n, dim = F.shape
+    one, k = jnp.ones((n, 1), F.dtype), _n_columns(dim)
+    return _columns(k, w[:, None] * F, w), _columns(k, F, one)
 
 
 def _pad_w(W, n):
@@ -221,7 +227,8 @@ def _fused(interpret, with_w, c, d, U, V, wa, wb, W):
 
 def _fused_fwd_parts(interpret, with_w, c, d, U, V, wa, wb, W):
     n, dim = U.shape
-    x, y, zb, za, zv, zu = _augment(c, d, U, V, wa, wb)
+    x, y = _exponent_operands(c, d, U, V)
+    zb, zv = _weight_operands(wb, V)  # row pass: Σ_j Q_ij [wb_j V_j, wb_j], Σ_j W_ij Q_ij [V_j, 1]
     if with_w:
         r1, r2 = _row_pass(interpret, True, False, x, y, zb, _pad_w(W, n), zv)
         tr = jnp.sum(r2[:n, dim])
@@ -242,7 +249,8 @@ def _fused_bwd(interpret, with_w, res, cts):
     c, d, U, V, wa, wb, W, r1, r2 = res
     gs, gt = cts
     n, dim = U.shape
-    x, y, zb, za, zv, zu = _augment(c, d, U, V, wa, wb)
+    x, y = _exponent_operands(c, d, U, V)
+    za, zu = _weight_operands(wa, U)
     # Column pass: the row pass of the transposed problem (i <-> j).
     if with_w:
         c1, c2 = _row_pass(interpret, True, True, y, x, za, _pad_w(W, n), zu)

@@ -421,9 +421,8 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         Returns ``(final EnvState, obs (T+1, 6), actions (T, F), ends (len(prev), 6))``
         (see :func:`~softpeg_jax.pilco.episodes.run_episodes`).
         """
-        one = lambda t: jax.tree_util.tree_map(lambda a: a[None], t)  # noqa: E731
-        group = EpisodeGroup(episode, final, k_start[None], k_ep[None], one(tuple(prev)), one(ctrl_args))
-        return jax.tree_util.tree_map(lambda a: a[0], run_episodes(env, env_params, [group])[0])
+        group = EpisodeGroup(episode, final, _one(k_start), _one(k_ep), _one(tuple(prev)), _one(ctrl_args))
+        return _unone(run_episodes(env, env_params, [group])[0])
 
     def record(session, obs, actions, learned, predicted, gp_info, nan):
         """Append a trial's T transitions to the buffer; compute its metrics."""
@@ -510,7 +509,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
     def init(key, env_params, prev=()):
         """New session: the random trials, then the state normalisation and initial policy
         (:func:`init_groups` on a batch of one)."""
-        (out,) = init_groups([trainer[0]], [_one(key)], env_params, [_one(tuple(prev))])
+        (out,) = init_groups([trainer], [_one(key)], env_params, [_one(tuple(prev))])
         return _unone(out)
 
     def normalised_problem(shift, scale):
@@ -571,7 +570,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
     def learn_trial(session, env_params, prev=()):
         """Fit GP → optimise policy → run it → append data → metrics
         (:func:`learn_groups` on a batch of one)."""
-        (out,) = learn_groups([trainer[0]], [_one(session)], env_params, [_one(tuple(prev))])
+        (out,) = learn_groups([trainer], [_one(session)], env_params, [_one(tuple(prev))])
         return _unone(out)
 
     def train(key, env_params, prev=()):
@@ -600,12 +599,13 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         _, obs, _, ends = rollout(k_start, k_ep, env_params, prev, policy_final, params)
         return jnp.concatenate([ends, obs[-1:]], axis=0)
 
-    trainer = [Trainer(init=init, learn_trial=learn_trial, train=train, run_policy=run_policy,
-                       run_chain=run_chain, fit_dynamics=fit_dynamics, improve_policy=improve_policy,
-                       plan_trial=plan_trial, episode_group=episode_group, finish_trial=finish_trial,
-                       new_session=new_session, random_split=random_split, random_group=random_group,
-                       finish_random=finish_random, start_policy=start_policy, config=config, env=env)]
-    return trainer[0]
+    # init and learn_trial refer to this name; the closures read it when called
+    trainer = Trainer(init=init, learn_trial=learn_trial, train=train, run_policy=run_policy,
+                      run_chain=run_chain, fit_dynamics=fit_dynamics, improve_policy=improve_policy,
+                      plan_trial=plan_trial, episode_group=episode_group, finish_trial=finish_trial,
+                      new_session=new_session, random_split=random_split, random_group=random_group,
+                      finish_random=finish_random, start_policy=start_policy, config=config, env=env)
+    return trainer
 
 
 # --------------------------------------------------------------------------- trial phases of several groups
