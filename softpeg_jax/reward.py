@@ -1,7 +1,7 @@
 """Expected saturating reward (paper Eq. 3): ``r(x) = exp(-½ (x_d − x)ᵀ W (x_d − x))``.
 
-Under x ~ N(μ, Σ), with the symmetric form B = I + W^½ Σ W^½ (Cholesky L):
-``E[r] = |B|^(-½) exp(-½ ‖L⁻¹ W^½ (μ − x_d)‖²)``; ``E[r²]`` is the same with
+Under x ~ N(μ, Σ), with the symmetric form B = I + W^½ Σ W^½ (≥ I) and
+y = W^½ (μ − x_d): ``E[r] = |B|^(-½) exp(-½ yᵀ B⁻¹ y)``; ``E[r²]`` is the same with
 W → 2W; ``var[r] = E[r²] − E[r]²`` (clipped at 0). W is PSD and may be
 singular (weights only on the important dimensions); W^½ is its symmetric
 square root (eigh, negative rounding eigenvalues clipped).
@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .gp.kernels import small_cholesky, small_solve_lower, symmetrise
+from .gp.kernels import spd_inverse, symmetrise
 from .gp.validation import check_gaussian, check_psd, check_shape, concrete
 
 __all__ = ["reward", "expected_reward", "weight_sqrt"]
@@ -43,9 +43,9 @@ def reward(x, target, weights) -> jnp.ndarray:
 def _moment(Wh, d, s):
     D = d.shape[0]
     B = jnp.eye(D, dtype=d.dtype) + Wh @ s @ Wh
-    L = small_cholesky(symmetrise(B) + _JITTER * jnp.eye(D, dtype=d.dtype))
-    y = small_solve_lower(L, Wh @ d)
-    return jnp.exp(-0.5 * y @ y - jnp.sum(jnp.log(jnp.diagonal(L))))
+    B_inv, half_logdet = spd_inverse(symmetrise(B) + _JITTER * jnp.eye(D, dtype=d.dtype))
+    y = Wh @ d
+    return jnp.exp(-0.5 * y @ B_inv @ y - half_logdet)
 
 
 @jax.jit

@@ -42,7 +42,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from softpeg_jax.gp import GPFitConfig, kernels, make_gp_model, pair_sums  # noqa: E402
+from softpeg_jax.gp import GPFitConfig, make_gp_model, pair_sums  # noqa: E402
 from softpeg_jax.gp.regression import _fit_gp_core  # noqa: E402
 from softpeg_jax.pilco.rollout import expected_return_core  # noqa: E402
 from softpeg_jax.policy import PolicySpec, init_policy  # noqa: E402
@@ -164,23 +164,25 @@ def main(argv=None):
     ap.add_argument("--reps", type=int, default=None)
     ap.add_argument("--skip-fit", action="store_true")
     ap.add_argument("--skip-rollout", action="store_true")
-    ap.add_argument("--unroll", type=int, default=None, metavar="N",
-                    help="kernels.UNROLL_MAX: unroll factorisations of order <= N (default: the package's, 4 on GPU, 0 on CPU)")
     ap.add_argument("--pair-impl", choices=("xla", "pallas", "interpret"), default=None,
                     help="pair_sums.PAIR_IMPL: the N×N pair sums of moment matching (default: pallas on GPU, xla on CPU)")
+    ap.add_argument("--block", type=int, default=None, metavar="B",
+                    help="pair_sums.BLOCK: tile edge of the fused pair kernel (power of two; default 32)")
     ap.add_argument("--profile", default=None, metavar="DIR",
                     help="also trace the timed calls (jax.profiler, perfetto) into DIR and print the top ops")
     ap.add_argument("--eigen-threads", action="store_true",
                     help="keep XLA:CPU multi-threaded Eigen (default off on CPU-only hosts: it can deadlock)")
     a = ap.parse_args(argv)
-    if a.unroll is not None:
-        kernels.UNROLL_MAX = a.unroll
     global PROFILE_DIR
     if a.profile:
         os.makedirs(a.profile, exist_ok=True)
         PROFILE_DIR = a.profile
     if a.pair_impl is not None:
         pair_sums.PAIR_IMPL = a.pair_impl
+    if a.block is not None:
+        if a.block < 16 or a.block & (a.block - 1):
+            ap.error(f"--block must be a power of two >= 16, got {a.block}")
+        pair_sums.BLOCK = a.block
     sizes = [int(s) for s in (a.sizes or ("60" if a.quick else "60,180,330")).split(",")]
     batches = [int(s) for s in (a.batches or ("1,4" if a.quick else "1,60")).split(",")]
     fit_steps = a.fit_steps if a.fit_steps is not None else (20 if a.quick else 100)
@@ -188,7 +190,7 @@ def main(argv=None):
     cfg = GPFitConfig(n_restarts=a.fit_restarts, n_steps=fit_steps)
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, python {platform.python_version()}, "
-          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, unroll {kernels.unroll_max()}, pairs {pair_sums.pair_impl()} (N >= {pair_sums.FUSED_MIN_N}), float64, horizon {a.horizon}, H={a.n_basis}, fit: adam {fit_steps} steps x {a.fit_restarts} restarts")
+          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, pairs {pair_sums.pair_impl()} (N >= {pair_sums.FUSED_MIN_N}, tile {pair_sums.BLOCK}), float64, horizon {a.horizon}, H={a.n_basis}, fit: adam {fit_steps} steps x {a.fit_restarts} restarts")
     hdr = f"{'dims':<5} {'N':>4} {'batch':>5} | {'rollout v&g ms':>14} {'compile s':>9} | {'GP fit ms':>10} {'compile s':>9}"
     print(hdr)
     print("-" * len(hdr))

@@ -12,15 +12,13 @@ for the code of this checkout ("current") and, with ``--baseline REV``, for
 the package as of git revision REV ("before" optimisation: ``e19e028`` is the
 last commit before the issue-8 changes), run right after in a subprocess from
 a ``git worktree`` of REV with the same arguments, so that both sets of rows
-come from one run on one machine. ``--unroll 8`` times the current code with
-the small D×D factorisations unrolled into elementwise code
-(``kernels.UNROLL_MAX = 8``) instead of LAPACK/cuSOLVER calls. It prints one table with the
+come from one run on one machine. It prints one table with the
 FLOP count of the trial as implemented (fixed-capacity buffer: every trial
 works on the full capacity N), the achieved rate and its fraction of a float64
 peak, the sweep time the trial times imply, and the peak device memory.
 
     python -m sweeps.benchmark_stages --preset paper [--baseline e19e028]
-        [--primitives fit,align,insertion] [--stages] [--unroll N] [--out stages.json]
+        [--primitives fit,align,insertion] [--stages] [--out stages.json]
 """
 
 from __future__ import annotations
@@ -46,8 +44,6 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
-
-from softpeg_jax.gp import kernels  # noqa: E402
 
 try:  # absent from the packages a --baseline run may time
     from softpeg_jax.gp import pair_sums  # noqa: E402
@@ -110,8 +106,6 @@ def main(argv=None) -> int:
                     help="also time the package at git revision REV, or in directory REV holding an old "
                          "softpeg_jax/ (subprocess, same arguments)")
     ap.add_argument("--label", default="current", help=argparse.SUPPRESS)
-    ap.add_argument("--unroll", type=int, default=None, metavar="N",
-                    help="kernels.UNROLL_MAX: unroll factorisations of order <= N (default: the package's, 4 on GPU, 0 on CPU)")
     ap.add_argument("--pair-impl", choices=("xla", "pallas", "interpret"), default=None,
                     help="pair_sums.PAIR_IMPL: the N×N pair sums of moment matching (default: pallas on GPU, xla on CPU)")
     ap.add_argument("--stages", action="store_true", help="also time each stage alone")
@@ -126,9 +120,6 @@ def main(argv=None) -> int:
     for p in prims:
         if p not in sweep.primitives:
             ap.error(f"unknown primitive {p!r}; expected some of {','.join(sweep.primitives)}")
-    if a.unroll is not None:
-        kernels.UNROLL_MAX = a.unroll
-        a.label += f" unroll {a.unroll}"
     if a.pair_impl is not None:
         pair_sums.PAIR_IMPL = a.pair_impl
         a.label += f" pairs {a.pair_impl}"

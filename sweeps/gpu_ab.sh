@@ -1,18 +1,31 @@
 #!/usr/bin/env bash
-# GPU measurements of issue 8: one paper-preset learn trial per primitive (stage
-# benchmark, fused pair sums vs XLA) and the A/Bs of the rollout value-and-gradient
-# that the session-6 profile points to (pair implementation; full-dim unrolling).
-# Usage: bash sweeps/gpu_ab.sh [PRIMITIVES]   (on the GPU machine, wheels installed)
+# GPU A/B measurements of issue 8 on one card: the kernel check, the rollout
+# value-and-gradient (full and low dims, batch 60, N = 330; current profiled)
+# and one paper-preset learn trial per primitive, for this checkout and, when
+# BASELINE is given, for an older package (a directory holding softpeg_jax/ and
+# sweeps/, e.g. from `git archive REV softpeg_jax sweeps`), on the same machine.
+# Usage: bash sweeps/gpu_ab.sh [PRIMITIVES] [BASELINE] [both|current|baseline]
+# (on the GPU machine, wheels installed)
 set -u
-prims=${1:-fit,insertion}
+prims=${1:-fit}
+base=${2:-}
+only=${3:-both}  # both | current | baseline
+here=$PWD
 run() { local tag=$1 lim=$2 t0; t0=$(date +%s); shift 2
   echo "=== $tag"; timeout "$lim" "$@" 2>&1 | grep -v -i -E "warn"
   echo "=== $tag wall $(( $(date +%s) - t0 )) s"; }
+old=(env -C "$base" PYTHONPATH="$here/$base:${PYTHONPATH:-}")  # the baseline's own package and scripts
 IFS=, read -ra P <<< "$prims"
-run "check pair kernel" 60 python3 -m sweeps.check_pair_kernel
-run "stages ${P[0]}" 300 python3 -m sweeps.benchmark_stages --preset paper --primitives "${P[0]}" --reps 1 --stages
-K="python3 -m sweeps.benchmark_kernels --dims full --sizes 330 --batches 60 --skip-fit --reps 3"
-run "full, fused pairs (profiled)" 120 $K --profile /tmp/prof
-run "full, pairs in XLA" 120 $K --pair-impl xla
-run "full, unrolled factorisations" 150 $K --unroll 8
-for p in "${P[@]:1}"; do run "stages $p" 300 python3 -m sweeps.benchmark_stages --preset paper --primitives "$p" --reps 1; done
+[ "$only" != baseline ] && run "check pair kernel" 60 python3 -m sweeps.check_pair_kernel
+K="python3 -m sweeps.benchmark_kernels --sizes 330 --batches 60 --skip-fit --reps 3"
+for dims in full low; do
+  prof=""; [ "$dims" = full ] && prof="--profile /tmp/prof"
+  [ "$only" != baseline ] && run "$dims, current" 150 $K --dims $dims $prof
+  [ -n "$base" ] && [ "$only" != current ] && run "$dims, baseline $base" 150 "${old[@]}" $K --dims $dims
+done
+S="python3 -m sweeps.benchmark_stages --preset paper --reps 1"
+for p in "${P[@]}"; do
+  [ "$only" != baseline ] && run "stages $p, current" 300 $S --primitives "$p"
+  [ -n "$base" ] && [ "$only" != current ] && run "stages $p, baseline $base" 300 "${old[@]}" $S --primitives "$p" --label "baseline"
+done
+cd "$here"

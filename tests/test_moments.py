@@ -197,34 +197,62 @@ def test_predict_moments_rejects_bad_input(field, value, msg):
         predict_moments(**kw)
 
 
-def test_unrolled_small_factorisations_match_lapack():
-    """The unrolled D x D Cholesky/solves (the GPU default for orders <= 4) equal the library path."""
-    from softpeg_jax.gp import kernels
+def _spd(rng, n, cond, batch=()):
+    Q, _ = np.linalg.qr(rng.normal(size=batch + (n, n)))
+    lam = np.geomspace(1.0, cond, n)
+    return (Q * lam[..., None, :]) @ np.swapaxes(Q, -1, -2)
 
-    rng = np.random.default_rng(3)
-    A = rng.normal(size=(7, 7))
-    A = A @ A.T + 7 * np.eye(7)
-    b = rng.normal(size=(7, 5))
-    old = kernels.UNROLL_MAX
-    try:
-        kernels.UNROLL_MAX = 8
-        L = kernels.small_cholesky(jnp.asarray(A))
-        x = kernels.small_chol_solve(L, jnp.asarray(b))
-        y = kernels.small_solve_lower(L, jnp.asarray(b[:, 0]))
-    finally:
-        kernels.UNROLL_MAX = old
-    np.testing.assert_allclose(L, np.linalg.cholesky(A), rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(y, np.linalg.solve(np.linalg.cholesky(A), b[:, 0]), rtol=1e-10)
-    # gradients through the unrolled factorisation equal those through LAPACK
-    # (on symmetric inputs, as used: the two read different triangles)
-    f = lambda a: jnp.sum(kernels.small_chol_solve(  # noqa: E731
-        kernels.small_cholesky(kernels.symmetrise(a)), jnp.asarray(b)))
-    try:
-        kernels.UNROLL_MAX = 8
-        g_unrolled = jax.grad(f)(jnp.asarray(A))
-        kernels.UNROLL_MAX = 0
-        g_lapack = jax.grad(f)(jnp.asarray(A))
-    finally:
-        kernels.UNROLL_MAX = old
-    np.testing.assert_allclose(g_unrolled, g_lapack, rtol=1e-9, atol=1e-12)
+
+@pytest.mark.parametrize("n", [1, 2, 3, 8, 20])
+def test_spd_inverse_matches_numpy_and_its_derivative_finite_differences(n):
+    """The sweep inverse (n <= 16) and the Cholesky fallback (n = 20): values
+    against NumPy to the conditioning's accuracy, batched, and the analytic JVP /
+    VJP against central differences."""
+    from jax.test_util import check_grads
+
+    from softpeg_jax.gp.kernels import spd_inverse
+
+    rng = np.random.default_rng(n)
+    for cond in (1.0, 1e3, 1e8):
+        A = _spd(rng, n, cond, batch=(4,))
+        inv, hl = spd_inverse(jnp.asarray(A))
+        ref = np.linalg.inv(A)
+        assert np.max(np.abs(inv - ref)) <= 1e-14 * cond * np.max(np.abs(ref)) * n
+        np.testing.assert_allclose(hl, 0.5 * np.linalg.slogdet(A)[1], rtol=0, atol=1e-14 * cond * n)
+        np.testing.assert_array_equal(inv, np.swapaxes(inv, -1, -2))
+    A = jnp.asarray(_spd(rng, n, 10.0))
+    check_grads(lambda a: spd_inverse(kernels_symmetrise(a)), (A,), order=1, modes=("fwd", "rev"),
+                atol=1e-7, rtol=1e-7)
+
+
+def kernels_symmetrise(a):
+    from softpeg_jax.gp.kernels import symmetrise
+
+    return symmetrise(a)
+
+
+def test_spd_inverse_flags_non_positive_definite_input():
+    from softpeg_jax.gp.kernels import spd_inverse
+
+    inv, hl = spd_inverse(jnp.asarray([[1.0, 2.0], [2.0, 1.0]]))  # eigenvalues 3, -1
+    assert not np.isfinite(hl)
+
+
+def test_rollout_gradient_has_no_factorisation_calls():
+    """Moment matching, the policy and the reward invert their D x D systems by
+    sweeps: the rollout's value-and-gradient holds no Cholesky or triangular
+    solve (each was a cuSOLVER / cuBLAS launch per step on a GPU)."""
+    from softpeg_jax.pilco.rollout import expected_return_core
+    from softpeg_jax.policy import PolicySpec, init_policy
+
+    rng = np.random.default_rng(0)
+    D, F, N = 3, 1, 12
+    X = jnp.asarray(rng.normal(size=(N, D + F)))
+    model = make_gp_model(X, jnp.asarray(rng.normal(size=(N, D))), jnp.ones(N, bool),
+                          jnp.ones((D, D + F)), jnp.ones(D), 0.01 * jnp.ones(D))
+    spec = PolicySpec(state_dim=D, action_dim=F, n_basis=4, u_max=(1.0,))
+    params = init_policy(jax.random.PRNGKey(0), spec, jnp.zeros(D), jnp.eye(D))
+    f = lambda p: expected_return_core(model, spec, p, jnp.zeros(D), 0.1 * jnp.eye(D), 3,  # noqa: E731
+                                       jnp.ones(D), jnp.ones(D))
+    text = str(jax.make_jaxpr(jax.value_and_grad(f))(params))
+    assert "cholesky" not in text and "triangular_solve" not in text

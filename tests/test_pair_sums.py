@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from softpeg_jax.gp import gp_moments, make_gp_model, pair_sums
+from softpeg_jax.gp.moments import pad_for_pair_sums
 from softpeg_jax.gp.pair_sums import masked_offset
 
 from test_moments import random_problem
@@ -69,17 +70,27 @@ def test_moment_match_is_the_same_with_the_fused_kernel(monkeypatch):
     X, Y, mask, ell, sf2, sn2, m, s, y_mean = random_problem(3, 37, 8, 3, mask_frac=0.2)
     model = make_gp_model(X, Y, mask, ell, sf2, sn2, y_mean)
 
-    def run(impl):
+    def run(impl, pad=False):
         monkeypatch.setattr(pair_sums, "PAIR_IMPL", impl)
         jax.clear_caches()
-        f = lambda m, s: gp_moments(model, m, s)  # noqa: E731
+        used = pad_for_pair_sums(model) if pad else model
+        f = lambda m, s: gp_moments(used, m, s)  # noqa: E731
         out = f(jnp.asarray(m), jnp.asarray(s))
         grads = jax.grad(lambda m, s: jnp.sum(f(m, s)[1] * jnp.arange(9.0).reshape(3, 3)), argnums=(0, 1))(
             jnp.asarray(m), jnp.asarray(s))
         return out + grads
 
-    for a, b in zip(run("interpret"), run("xla")):
+    reference = run("xla")
+    for a, b in zip(run("interpret"), reference):
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
+    # The model padded once with masked rows (37 -> 64) gives the same moments.
+    monkeypatch.setattr(pair_sums, "PAIR_IMPL", "interpret")
+    padded = pad_for_pair_sums(model)
+    assert padded.X.shape == (64, 8) and padded.iK.shape == (3, 64, 64) and int(padded.mask.sum()) == int(mask.sum())
+    for a, b in zip(run("interpret", pad=True), reference):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
+    monkeypatch.setattr(pair_sums, "PAIR_IMPL", "xla")
+    assert pad_for_pair_sums(model) is model  # the dense path needs no tile alignment
     jax.clear_caches()
 
 

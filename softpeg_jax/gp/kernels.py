@@ -17,31 +17,9 @@ __all__ = [
     "masked_gram",
     "symmetrise",
     "chol_solve",
-    "small_cholesky",
-    "small_chol_solve",
-    "small_solve_lower",
-    "UNROLL_MAX",
-    "unroll_max",
+    "spd_inverse",
+    "SWEEP_MAX",
 ]
-
-# Largest matrix order factorised by the unrolled, fusible code below instead of
-# the LAPACK / cuSOLVER call (the D x D systems of moment matching, the policy
-# and the reward have D <= 8). Measured on an H100 (rollout value-and-gradient,
-# N = 330, batch 60): the low-dim rollout (orders <= 3) runs 1.56x faster
-# unrolled (30.4 vs 47.3 ms; compile 12.4 vs 9.6 s), the full-dim one (orders
-# 6 and 8) no faster (169 vs 168 ms) but compiles 4.8x slower (76 vs 16 s).
-# On XLA:CPU the library call is as fast and the unrolled graph compiles 3-4x
-# slower. So ``None`` (the default) means 4 on GPU and 0 elsewhere. Read at
-# trace time (call ``jax.clear_caches()`` after changing it).
-UNROLL_MAX = None
-
-
-def unroll_max() -> int:
-    """The effective ``UNROLL_MAX`` (resolves ``None`` by the default backend)."""
-    if UNROLL_MAX is not None:
-        return int(UNROLL_MAX)
-    return 4 if jax.default_backend() == "gpu" else 0
-
 
 def default_jitter(dtype) -> float:
     """Relative diagonal jitter for Cholesky factorisations of Gram matrices.
@@ -104,64 +82,63 @@ def masked_gram(X, mask, lengthscales, signal_var, noise_var, jitter=None) -> jn
     return K + jnp.diag(diag)
 
 
-def small_cholesky(A: jnp.ndarray) -> jnp.ndarray:
-    """Lower Cholesky factor of SPD ``A`` (..., n, n).
+# Largest order inverted by symmetric sweeps (below); larger orders use a
+# Cholesky factorisation and triangular solves. Moment matching, the policy and
+# the reward invert only D x D systems with D <= 8.
+SWEEP_MAX = 16
 
-    For n <= ``UNROLL_MAX`` the column algorithm is unrolled into elementwise
-    ops over the batch axes (fusible, exact same arithmetic as the textbook
-    algorithm; a non-PD input gives NaN like ``jnp.linalg.cholesky``); larger n
-    use ``jnp.linalg.cholesky``. Reads only the lower triangle.
+
+@jax.custom_jvp
+def spd_inverse(A: jnp.ndarray):
+    """Inverse and half log-determinant of symmetric positive-definite ``A``.
+
+    Args:
+      A: (..., n, n) SPD (read in full: pass a symmetric matrix).
+    Returns:
+      ``(A⁻¹ (..., n, n), ½ log|A| (...))``.
+
+    For n <= :data:`SWEEP_MAX` the inverse is n symmetric sweeps (Gauss–Jordan
+    elimination of an SPD matrix, no pivoting: the pivots are the Schur
+    complements' leading entries, ``L_kk²`` of the Cholesky factor, so the
+    accuracy is Cholesky's). Each sweep is a handful of elementwise ops on the
+    whole (..., n, n) batch, which XLA fuses: no LAPACK / cuSOLVER / cuBLAS call
+    and no small-matrix kernel launches (on a GPU those were a third of the
+    rollout's time, see README "Benchmarks"). Larger n: Cholesky and two
+    triangular solves. A non-PD input gives NaN or inf, as a failed Cholesky.
+    The derivative is analytic (``d A⁻¹ = −A⁻¹ dA A⁻¹``, ``d ½log|A| =
+    ½ tr(A⁻¹ dA)``), so reverse mode stores only ``A⁻¹``.
     """
     n = A.shape[-1]
-    if n > unroll_max():
-        return jnp.linalg.cholesky(A)
-    L = [[None] * n for _ in range(n)]
-    for j in range(n):
-        d = A[..., j, j]
-        for k in range(j):
-            d = d - L[j][k] * L[j][k]
-        d = jnp.sqrt(d)
-        L[j][j] = d
-        for i in range(j + 1, n):
-            v = A[..., i, j]
-            for k in range(j):
-                v = v - L[i][k] * L[j][k]
-            L[i][j] = v / d
-    zero = jnp.zeros_like(A[..., 0, 0])
-    rows = [jnp.stack([L[i][j] if j <= i else zero for j in range(n)], axis=-1) for i in range(n)]
-    return jnp.stack(rows, axis=-2)
+    if n > SWEEP_MAX:
+        L = jnp.linalg.cholesky(A)
+        eye = jnp.broadcast_to(jnp.eye(n, dtype=A.dtype), A.shape)
+        inv = symmetrise(chol_solve(L, eye))
+        return inv, jnp.sum(jnp.log(jnp.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
+    idx = jnp.arange(n)
+    half_logdet = jnp.zeros(A.shape[:-2], A.dtype)
+    S = A
+    for k in range(n):
+        # Sweep on pivot k: S ← S − a aᵀ/d off row/column k; row and column k ← a/d;
+        # S_kk ← −1/d. After all n sweeps, S = −A⁻¹.
+        a = S[..., :, k]
+        d = a[..., k]
+        half_logdet = half_logdet + 0.5 * jnp.log(d)
+        ad = a / d[..., None]
+        on_row = (idx == k)[:, None]
+        on_col = (idx == k)[None, :]
+        S = jnp.where(on_row | on_col, 0.0, S - a[..., :, None] * ad[..., None, :])
+        S = S + jnp.where(on_row, ad[..., None, :], 0.0) + jnp.where(on_col, ad[..., :, None], 0.0)
+        S = jnp.where(on_row & on_col, -1.0 / d[..., None, None], S)
+    return symmetrise(-S), half_logdet
 
 
-def small_solve_lower(L: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
-    """``L⁻¹ b`` for lower-triangular L (n, n), b (n,) or (n, K): unrolled forward
-    substitution for n <= :func:`unroll_max`, else ``solve_triangular``."""
-    n = L.shape[-1]
-    if n > unroll_max():
-        return solve_triangular(L, b, lower=True)
-    y = []
-    for i in range(n):
-        v = b[i]
-        for k in range(i):
-            v = v - L[i, k] * y[k]
-        y.append(v / L[i, i])
-    return jnp.stack(y, axis=0)
-
-
-def small_chol_solve(L: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
-    """``chol_solve`` for a factor from :func:`small_cholesky`: unrolled forward
-    and back substitution for n <= :func:`unroll_max` (L (n, n); b (n,) or (n, K)),
-    else :func:`chol_solve`."""
-    n = L.shape[-1]
-    if n > unroll_max():
-        return chol_solve(L, b)
-    y = small_solve_lower(L, b)
-    x = [None] * n
-    for i in reversed(range(n)):  # Lᵀ x = y
-        v = y[i]
-        for k in range(i + 1, n):
-            v = v - L[k, i] * x[k]
-        x[i] = v / L[i, i]
-    return jnp.stack(x, axis=0)
+@spd_inverse.defjvp
+def _spd_inverse_jvp(primals, tangents):
+    (A,), (dA,) = primals, tangents
+    inv, half_logdet = spd_inverse(A)
+    d_inv = -inv @ dA @ inv
+    d_half_logdet = 0.5 * jnp.sum(inv * jnp.swapaxes(dA, -1, -2), axis=(-2, -1))
+    return (inv, half_logdet), (d_inv, d_half_logdet)
 
 
 def chol_solve(L: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:

@@ -10,7 +10,8 @@ x̃ ~ N(μ, Σ), ν_i = x̃_i − μ and per output a:
   a *probabilistic* GP, ``iK`` given; a deterministic function — the RBF
   policy — passes ``iK=None``).
 
-Everything is evaluated in symmetric, Cholesky-friendly forms:
+Everything is evaluated in symmetric forms whose matrices are ≥ I
+(inverted by :func:`~softpeg_jax.gp.kernels.spd_inverse`):
 ``|ΣΛ⁻¹+I| = |Λ^-½ Σ Λ^-½ + I|`` and, with ``D_ab = Λ_a⁻¹+Λ_b⁻¹``,
 ``R⁻¹Σ = D^-½ (I − B_ab⁻¹) D^-½`` with ``B_ab = D^½ Σ D^½ + I`` (never inverts Σ,
 so singular input covariances are fine).
@@ -24,20 +25,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .kernels import small_chol_solve, small_cholesky, symmetrise
-from .pair_sums import masked_offset, pair_sums
+from .kernels import spd_inverse, symmetrise
+from . import pair_sums as _pair_sums_module
+from .pair_sums import masked_offset, pair_impl, pair_sums
 from .regression import GPModel, make_gp_model, validate_gp_data
 from .validation import check_gaussian
 
-__all__ = ["moment_match", "gp_moments", "predict_moments"]
+__all__ = ["moment_match", "gp_moments", "predict_moments", "pad_for_pair_sums"]
 
 # Absolute jitter on the (≥ I) matrices B and B_ab.
 _B_JITTER = 1e-12
 
 
-def _chol_psd_plus_identity(B):
+def _inverse_psd_plus_identity(B):
+    """(B⁻¹, ½ log|B|) of a matrix B ≥ I (plus a tiny absolute jitter)."""
     eye = jnp.eye(B.shape[-1], dtype=B.dtype)
-    return small_cholesky(symmetrise(B) + _B_JITTER * eye)
+    return spd_inverse(symmetrise(B) + _B_JITTER * eye)
 
 
 @jax.jit
@@ -81,9 +84,8 @@ def moment_match(
     def first(ell, sf2, b):
         il = 1.0 / ell
         inn = nu * il  # Λ^-½ ν
-        L = _chol_psd_plus_identity(il[:, None] * s * il[None, :] + eye)
-        t = small_chol_solve(L, inn.T).T  # B⁻¹ Λ^-½ ν
-        half_logdet = jnp.sum(jnp.log(jnp.diagonal(L)))
+        B_inv, half_logdet = _inverse_psd_plus_identity(il[:, None] * s * il[None, :] + eye)
+        t = inn @ B_inv  # B⁻¹ Λ^-½ ν (B symmetric)
         q = sf2 * jnp.exp(-0.5 * jnp.sum(inn * t, axis=1) - half_logdet) * fmask
         bq = b * q
         return jnp.sum(bq), (t * il).T @ bq  # (Σ+Λ)⁻¹ν = Λ^-½ B⁻¹ Λ^-½ ν
@@ -102,12 +104,11 @@ def moment_match(
         ia = ell_a ** -2
         ib = ell_b ** -2
         dh = jnp.sqrt(ia + ib)
-        L = _chol_psd_plus_identity(dh[:, None] * s * dh[None, :] + eye)
+        B_inv, half_logdet = _inverse_psd_plus_identity(dh[:, None] * s * dh[None, :] + eye)
         u = nu * (ia / dh)
         v = nu * (ib / dh)
-        Pu = u - small_chol_solve(L, u.T).T  # (I − B⁻¹) u
-        Pv = v - small_chol_solve(L, v.T).T
-        half_logdet = jnp.sum(jnp.log(jnp.diagonal(L)))
+        Pu = u - u @ B_inv  # (I − B⁻¹) u
+        Pv = v - v @ B_inv
         c = lk_a + 0.5 * jnp.sum(u * Pu, axis=1) - half_logdet
         d = lk_b + 0.5 * jnp.sum(v * Pv, axis=1)
         off = masked_offset(c.dtype)
@@ -135,6 +136,25 @@ def moment_match(
         M2 = M2.at[iu, ju].set(off).at[ju, iu].set(off)
     cov = symmetrise(M2 - jnp.outer(mean, mean))
     return mean, cov, io.T
+
+
+def pad_for_pair_sums(model: GPModel) -> GPModel:
+    """``model`` with masked rows appended up to a multiple of the fused pair
+    kernel's tile (:data:`~softpeg_jax.gp.pair_sums.BLOCK`) when
+    :func:`gp_moments` will use that kernel; otherwise ``model`` itself.
+
+    Moments are unchanged (masked rows contribute exactly 0). The kernel pads
+    whatever is not aligned, iK (E, N, N) included, at every call; padding the
+    model once, outside the rollout's and the optimiser's loops, removes that
+    copy from every step (XLA does not hoist it). Shapes: N -> N rounded up.
+    """
+    n = model.X.shape[0]
+    pad = (-n) % _pair_sums_module.BLOCK  # read at trace time, like the kernel
+    if pad == 0 or pair_impl(n) == "xla":
+        return model
+    rows = lambda a, axes: jnp.pad(a, [(0, pad) if i in axes else (0, 0) for i in range(a.ndim)])  # noqa: E731
+    return model._replace(X=rows(model.X, (0,)), mask=rows(model.mask, (0,)), beta=rows(model.beta, (1,)),
+                          iK=rows(model.iK, (1, 2)))
 
 
 @jax.jit

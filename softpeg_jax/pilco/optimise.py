@@ -15,6 +15,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ..gp.moments import pad_for_pair_sums
 from ..gp.regression import GPModel, _run_optimiser
 from ..gp.validation import check_gaussian
 from ..policy import PolicySpec, validate_policy_params
@@ -84,6 +85,8 @@ def _random_inits(key, spec, m0, s0, R):
 
 
 def _optimise_core(inits, gp_model, spec, m0, s0, target, weights, config):
+    gp_model = pad_for_pair_sums(gp_model)  # once per optimisation, not per step
+
     def loss(p):
         return -expected_return_core(gp_model, spec, p, m0, s0, config.horizon, target, weights,
                                      config.remat)

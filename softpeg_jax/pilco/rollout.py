@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..gp.kernels import symmetrise
-from ..gp.moments import gp_moments
+from ..gp.moments import gp_moments, pad_for_pair_sums
 from ..gp.regression import GPModel
 from ..gp.validation import check_gaussian, check_psd, check_shape
 from ..policy import PolicySpec, policy_moments_core, validate_policy_params
@@ -83,6 +83,7 @@ def rollout_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights
     """``remat`` (static): rematerialise each step's propagation in the backward
     pass (``jax.checkpoint``): the gradient stores only the (m, s) carries."""
     r0, v0 = expected_reward_core(m0, s0, target, weights)
+    gp_model = pad_for_pair_sums(gp_model)  # once, not per step (no-op when aligned)
     prop = propagate_core
     if remat:
         prop = jax.checkpoint(propagate_core, static_argnums=(1,))

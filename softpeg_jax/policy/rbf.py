@@ -14,7 +14,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ..gp.kernels import chol_solve, masked_gram, se_kernel
+from ..gp.kernels import masked_gram, se_kernel, spd_inverse
 from ..gp.moments import moment_match
 
 __all__ = ["RBFPolicyParams", "rbf_weights", "rbf_action", "rbf_moments", "init_rbf"]
@@ -30,7 +30,8 @@ class RBFPolicyParams(NamedTuple):
 
 
 def rbf_weights(params: RBFPolicyParams, noise_var) -> jnp.ndarray:
-    """β (F, H) = (K_f + σ_π² I)⁻¹ t_f (jittered Cholesky, signal variance 1)."""
+    """β (F, H) = (K_f + σ_π² I)⁻¹ t_f (jittered, signal variance 1; H <= 16
+    is inverted by sweeps: no factorisation call in each rollout step)."""
     H = params.centres.shape[0]
     dtype = params.centres.dtype
     mask = jnp.ones((H,), bool)
@@ -38,7 +39,7 @@ def rbf_weights(params: RBFPolicyParams, noise_var) -> jnp.ndarray:
 
     def one_out(log_ell, t):
         K = masked_gram(params.centres, mask, jnp.exp(log_ell), one, jnp.asarray(noise_var, dtype))
-        return chol_solve(jnp.linalg.cholesky(K), t)
+        return spd_inverse(K)[0] @ t
 
     return jax.vmap(one_out, in_axes=(0, 1))(params.log_lengthscales, params.targets)
 
