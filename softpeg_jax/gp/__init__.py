@@ -1,6 +1,6 @@
 """Gaussian-process kernels, masked regression and exact moment matching."""
 
-from .kernels import default_jitter, masked_gram, scaled_sq_dist, se_kernel, symmetrise
+from .kernels import default_jitter, masked_gram, scaled_sq_dist, se_kernel, spd_inverse, symmetrise
 from . import pair_sums
 from .moments import gp_moments, moment_match, predict_moments
 from .regression import (
@@ -35,4 +35,5 @@ __all__ = [
     "masked_gram",
     "default_jitter",
     "symmetrise",
+    "spd_inverse",
 ]
