@@ -28,4 +28,4 @@ for p in "${P[@]}"; do
   [ "$only" != baseline ] && run "stages $p, current" 300 $S --primitives "$p"
   [ -n "$base" ] && [ "$only" != current ] && run "stages $p, baseline $base" 300 "${old[@]}" $S --primitives "$p" --label "baseline"
 done
-cd "$here"
+exit 0

@@ -210,7 +210,7 @@ def test_spd_inverse_matches_numpy_and_its_derivative_finite_differences(n):
     VJP against central differences."""
     from jax.test_util import check_grads
 
-    from softpeg_jax.gp.kernels import spd_inverse
+    from softpeg_jax.gp.kernels import spd_inverse, symmetrise
 
     rng = np.random.default_rng(n)
     for cond in (1.0, 1e3, 1e8):
@@ -221,14 +221,8 @@ def test_spd_inverse_matches_numpy_and_its_derivative_finite_differences(n):
         np.testing.assert_allclose(hl, 0.5 * np.linalg.slogdet(A)[1], rtol=0, atol=1e-14 * cond * n)
         np.testing.assert_array_equal(inv, np.swapaxes(inv, -1, -2))
     A = jnp.asarray(_spd(rng, n, 10.0))
-    check_grads(lambda a: spd_inverse(kernels_symmetrise(a)), (A,), order=1, modes=("fwd", "rev"),
+    check_grads(lambda a: spd_inverse(symmetrise(a)), (A,), order=1, modes=("fwd", "rev"),
                 atol=1e-7, rtol=1e-7)
-
-
-def kernels_symmetrise(a):
-    from softpeg_jax.gp.kernels import symmetrise
-
-    return symmetrise(a)
 
 
 def test_spd_inverse_flags_non_positive_definite_input():

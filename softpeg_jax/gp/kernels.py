@@ -83,8 +83,8 @@ def masked_gram(X, mask, lengthscales, signal_var, noise_var, jitter=None) -> jn
 
 
 # Largest order inverted by symmetric sweeps (below); larger orders use a
-# Cholesky factorisation and triangular solves. Moment matching, the policy and
-# the reward invert only D x D systems with D <= 8.
+# Cholesky factorisation and triangular solves. Moment matching and the reward
+# invert D x D systems with D <= 8, the RBF policy H x H ones (H = 10).
 SWEEP_MAX = 16
 
 

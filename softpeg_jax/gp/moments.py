@@ -26,8 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .kernels import spd_inverse, symmetrise
-from . import pair_sums as _pair_sums_module
-from .pair_sums import masked_offset, pair_impl, pair_sums
+from .pair_sums import masked_offset, pair_sums, tile_padding
 from .regression import GPModel, make_gp_model, validate_gp_data
 from .validation import check_gaussian
 
@@ -148,9 +147,8 @@ def pad_for_pair_sums(model: GPModel) -> GPModel:
     model once, outside the rollout's and the optimiser's loops, removes that
     copy from every step (XLA does not hoist it). Shapes: N -> N rounded up.
     """
-    n = model.X.shape[0]
-    pad = (-n) % _pair_sums_module.BLOCK  # read at trace time, like the kernel
-    if pad == 0 or pair_impl(n) == "xla":
+    pad = tile_padding(model.X.shape[0])
+    if pad == 0:
         return model
     rows = lambda a, axes: jnp.pad(a, [(0, pad) if i in axes else (0, 0) for i in range(a.ndim)])  # noqa: E731
     return model._replace(X=rows(model.X, (0,)), mask=rows(model.mask, (0,)), beta=rows(model.beta, (1,)),

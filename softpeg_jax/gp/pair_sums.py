@@ -49,7 +49,8 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plt
 
-__all__ = ["pair_sums", "pair_matrix", "PAIR_IMPL", "pair_impl", "masked_offset", "BLOCK", "FUSED_MIN_N"]
+__all__ = ["pair_sums", "pair_matrix", "PAIR_IMPL", "pair_impl", "masked_offset", "BLOCK", "FUSED_MIN_N",
+           "tile_padding"]
 
 PAIR_IMPL: Optional[str] = None
 _IMPLS = ("xla", "pallas", "interpret")
@@ -83,6 +84,12 @@ def pair_impl(n: Optional[int] = None) -> str:
         return PAIR_IMPL
     fused = jax.default_backend() == "gpu" and (n is None or n >= FUSED_MIN_N)
     return "pallas" if fused else "xla"
+
+
+def tile_padding(n: int) -> int:
+    """Rows the fused kernel appends to N = ``n`` rows (a multiple of :data:`BLOCK`;
+    read at trace time). 0 when ``n`` is aligned or the pair sums of N rows run in XLA."""
+    return 0 if pair_impl(n) == "xla" else _pad_rows(n)
 
 
 def pair_matrix(c, d, U, V) -> jnp.ndarray:
@@ -194,7 +201,7 @@ def _columns(k, *blocks, fill=None):
     """(N, ·) blocks side by side, zero-padded to (Np, k), Np a multiple of BLOCK.
     Padding rows are zero except column ``fill``, which holds the masked offset."""
     a = jnp.concatenate([b if b.ndim == 2 else b[:, None] for b in blocks], axis=1)
-    rows = jnp.zeros(((-a.shape[0]) % BLOCK, k), a.dtype)
+    rows = jnp.zeros((_pad_rows(a.shape[0]), k), a.dtype)
     if fill is not None:
         rows = rows.at[:, fill].set(masked_offset(a.dtype))
     return jnp.concatenate([jnp.pad(a, ((0, 0), (0, k - a.shape[1]))), rows], axis=0)
@@ -214,8 +221,13 @@ def _weight_operands(w, F):
     return _columns(k, w[:, None] * F, w), _columns(k, F, one)
 
 
+def _pad_rows(n: int) -> int:
+    """Rows that bring ``n`` up to a multiple of :data:`BLOCK`."""
+    return (-n) % BLOCK
+
+
 def _pad_w(W, n):
-    pad = (-n) % BLOCK
+    pad = _pad_rows(n)
     return jnp.pad(W, ((0, pad), (0, pad))) if pad else W
 
 
