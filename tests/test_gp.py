@@ -1,6 +1,7 @@
 """GP regression: dense references, masked fitting, edge cases, batching."""
 
 import jax
+import jax.extend.core
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -46,6 +47,65 @@ def test_predict_and_nlml_match_dense_reference():
     K = np.exp(-0.5 * (((Xv[:, None] - Xv[None]) / ell[0]) ** 2).sum(-1)) + sn2[0] * np.eye(NV)
     ref = 0.5 * yv @ np.linalg.solve(K, yv) + 0.5 * np.linalg.slogdet(K)[1] + 0.5 * NV * np.log(2 * np.pi)
     np.testing.assert_allclose(nlml(jnp.asarray(X), jnp.asarray(Y[:, 0]), mask, ell[0], sf2[0], sn2[0]), ref, rtol=1e-7)
+
+
+def _dense_nlml(Xv, yv, ell, sf2, sn2):
+    """Reference: the NLML of the valid rows alone, differentiated by autodiff through slogdet/solve."""
+    d = (Xv[:, None] - Xv[None]) / ell
+    K = sf2 * jnp.exp(-0.5 * jnp.sum(d * d, -1)) + (sn2 + 1e-8 * sf2) * jnp.eye(len(Xv))
+    return (0.5 * yv @ jnp.linalg.solve(K, yv) + 0.5 * jnp.linalg.slogdet(K)[1]
+            + 0.5 * len(Xv) * jnp.log(2 * jnp.pi))
+
+
+def test_nlml_analytic_derivative_matches_dense_autodiff_and_differences():
+    """The custom JVP of ``nlml`` (every float argument, forward and reverse mode) equals
+    autodiff of a dense reference on the valid rows; masked rows get zero derivative even
+    when they hold garbage; central differences agree (``check_grads``, orders 1 and 2)."""
+    from jax.test_util import check_grads
+
+    X, Y, mask = _data(3)
+    Xg = np.where(mask[:, None], X, np.nan)  # garbage in masked rows
+    y = Y[:, 1]
+    ell, sf2, sn2 = jnp.array([1.3, 2.0, 0.4]), jnp.asarray(30.0), jnp.asarray(0.2)
+    args = (jnp.asarray(Xg), jnp.asarray(y), jnp.asarray(mask), ell, sf2, sn2)
+    diff = (0, 1, 3, 4, 5)
+    got = jax.grad(nlml, argnums=diff)(*args)
+    ref = jax.grad(_dense_nlml, argnums=(0, 1, 2, 3, 4))(
+        jnp.asarray(X[mask]), jnp.asarray(y[mask]), ell, sf2, sn2)
+    np.testing.assert_allclose(got[0][mask], ref[0], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(got[1][mask], ref[1], rtol=1e-9, atol=1e-12)
+    assert np.all(got[0][~mask] == 0) and np.all(got[1][~mask] == 0)
+    for g, r in zip(got[2:], ref[2:]):
+        np.testing.assert_allclose(g, r, rtol=1e-9)
+    # forward mode equals reverse mode
+    tangent = jax.jvp(lambda l: nlml(args[0], args[1], args[2], l, sf2, sn2), (ell,), (jnp.ones(3),))[1]
+    np.testing.assert_allclose(tangent, jnp.sum(got[2]), rtol=1e-12)
+    Xc = jnp.asarray(np.where(mask[:, None], X, 0.0))
+    f = lambda X_, y_, l, s, n: nlml(X_, y_, args[2], l, s, n)  # noqa: E731
+    check_grads(f, (Xc, args[1], ell, sf2, sn2), order=2, modes=("fwd", "rev"), eps=1e-5, atol=1e-5, rtol=1e-5)
+
+
+def test_nlml_gradient_needs_one_triangular_solve_against_identity():
+    """Structure: the gradient factorises once and solves once against I (the analytic
+    derivative), not through the Cholesky's own derivative (three more N×N solves)."""
+    X, Y, mask = _data()
+    g = jax.make_jaxpr(jax.grad(nlml, argnums=(3, 4, 5)))(
+        jnp.asarray(X), jnp.asarray(Y[:, 0]), mask, jnp.ones(D), 1.0, 0.1)
+    counts = {"cholesky": 0, "N x N solves": 0, "vector solves": 0}
+
+    def walk(jaxpr):
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name == "cholesky":
+                counts["cholesky"] += 1
+            if eqn.primitive.name == "triangular_solve":
+                wide = eqn.invars[1].aval.shape == (N, N)
+                counts["N x N solves" if wide else "vector solves"] += 1
+            for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+                walk(sub)
+
+    walk(g.jaxpr)
+    # L⁻¹ (N x N); L⁻¹r and L⁻ᵀa. Autodiff through the factorisation: two N x N solves.
+    assert counts == {"cholesky": 1, "N x N solves": 1, "vector solves": 2}
 
 
 @pytest.fixture(scope="module")

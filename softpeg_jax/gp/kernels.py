@@ -17,6 +17,7 @@ __all__ = [
     "masked_gram",
     "symmetrise",
     "chol_solve",
+    "chol_inverse",
     "spd_inverse",
     "SWEEP_MAX",
 ]
@@ -103,17 +104,15 @@ def spd_inverse(A: jnp.ndarray):
     accuracy is Cholesky's). Each sweep is a handful of elementwise ops on the
     whole (..., n, n) batch, which XLA fuses: no LAPACK / cuSOLVER / cuBLAS call
     and no small-matrix kernel launches (on a GPU those were a third of the
-    rollout's time, see README "Benchmarks"). Larger n: Cholesky and two
-    triangular solves. A non-PD input gives NaN or inf, as a failed Cholesky.
+    rollout's time, see README "Benchmarks"). Larger n: Cholesky and
+    :func:`chol_inverse`. A non-PD input gives NaN or inf, as a failed Cholesky.
     The derivative is analytic (``d A⁻¹ = −A⁻¹ dA A⁻¹``, ``d ½log|A| =
     ½ tr(A⁻¹ dA)``), so reverse mode stores only ``A⁻¹``.
     """
     n = A.shape[-1]
     if n > SWEEP_MAX:
         L = jnp.linalg.cholesky(A)
-        eye = jnp.broadcast_to(jnp.eye(n, dtype=A.dtype), A.shape)
-        inv = symmetrise(chol_solve(L, eye))
-        return inv, jnp.sum(jnp.log(jnp.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
+        return chol_inverse(L), jnp.sum(jnp.log(jnp.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
     idx = jnp.arange(n)
     half_logdet = jnp.zeros(A.shape[:-2], A.dtype)
     S = A
@@ -150,3 +149,17 @@ def chol_solve(L: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
     """
     y = solve_triangular(L, b, lower=True)
     return solve_triangular(L, y, lower=True, trans=1)
+
+
+def chol_inverse(L: jnp.ndarray) -> jnp.ndarray:
+    """``(L Lᵀ)⁻¹`` from the lower Cholesky factor L (..., N, N), symmetric.
+
+    One triangular solve against the identity (``L⁻¹``) and one matrix product
+    ``L⁻ᵀ L⁻¹``, instead of two triangular solves with N right-hand sides: on
+    a GPU the product runs on the float64 tensor cores while batched
+    triangular solves are slow (README "Benchmarks", session 8).
+    """
+    n = L.shape[-1]
+    eye = jnp.broadcast_to(jnp.eye(n, dtype=L.dtype), L.shape)
+    Li = solve_triangular(L, eye, lower=True)
+    return symmetrise(jnp.swapaxes(Li, -1, -2) @ Li)

@@ -23,8 +23,8 @@ import numpy as np
 import optax
 from jax.scipy.linalg import solve_triangular
 
-from .kernels import chol_solve, default_jitter, masked_gram, se_kernel
-from .validation import check_finite, check_positive, check_shape, concrete
+from .kernels import chol_inverse, chol_solve, default_jitter, masked_gram, se_kernel
+from .validation import check_positive, check_shape, concrete
 
 __all__ = [
     "GPModel",
@@ -175,8 +175,7 @@ def _factorise_one(X, y, mask, ell, sf2, sn2, y_mean):
     K = masked_gram(X, mask, ell, sf2, sn2)
     L = jnp.linalg.cholesky(K)
     mm = mask[:, None] & mask[None, :]
-    iK = chol_solve(L, jnp.eye(K.shape[0], dtype=K.dtype))
-    iK = jnp.where(mm, 0.5 * (iK + iK.T), 0.0)
+    iK = jnp.where(mm, chol_inverse(L), 0.0)
     r = jnp.where(mask, y - y_mean, 0.0)
     beta = jnp.where(mask, chol_solve(L, r), 0.0)
     return beta, iK
@@ -228,19 +227,73 @@ def predict(model: GPModel, x: jnp.ndarray) -> Tuple[jnp.ndarray, jnp.ndarray]:
 # --------------------------------------------------------------------------
 # marginal likelihood and fitting
 # --------------------------------------------------------------------------
+@jax.custom_jvp
 def nlml(X, y, mask, lengthscales, signal_var, noise_var) -> jnp.ndarray:
     """Negative log marginal likelihood of one output on the valid rows.
 
     Args: X (N, D), y (N,), mask (N,), lengthscales (D,), signal_var (),
       noise_var (). Masked rows contribute exactly nothing (log 1 = 0).
     Returns: scalar ``½ yᵀ(K+σ²I)⁻¹y + ½ log|K+σ²I| + ½ n log 2π``.
+
+    The derivative (w.r.t. X, y and the three hyperparameters; forward and
+    reverse mode) is analytic: ``d nlml = ½ tr(W dK) + αᵀdy`` with
+    ``α = K⁻¹y`` and ``W = K⁻¹ − ααᵀ``, its sums over the N×N entries formed
+    as matrix products (:func:`_nlml_jvp`). One Cholesky factorisation, one
+    triangular solve against I and one matrix product per evaluation, instead
+    of differentiating through the factorisation (which costs two more N×N
+    triangular solves).
     """
+    L, a, _ = _nlml_factor(X, y, mask, lengthscales, signal_var, noise_var)
+    return _nlml_value(L, a, mask)
+
+
+def _nlml_factor(X, y, mask, lengthscales, signal_var, noise_var):
+    """(L, a = L⁻¹r, K) for the masked Gram matrix K and residual r = y on the valid rows."""
     K = masked_gram(X, mask, lengthscales, signal_var, noise_var)
     L = jnp.linalg.cholesky(K)
-    r = jnp.where(mask, y, 0.0)
-    a = solve_triangular(L, r, lower=True)  # yᵀK⁻¹y = ‖L⁻¹y‖²
-    n = jnp.sum(mask.astype(K.dtype))
+    a = solve_triangular(L, jnp.where(mask, y, 0.0), lower=True)  # yᵀK⁻¹y = ‖L⁻¹y‖²
+    return L, a, K
+
+
+def _nlml_value(L, a, mask):
+    n = jnp.sum(mask.astype(L.dtype))
     return 0.5 * a @ a + jnp.sum(jnp.log(jnp.diagonal(L))) + 0.5 * n * jnp.log(2 * jnp.pi)
+
+
+@nlml.defjvp
+def _nlml_jvp(primals, tangents):
+    """Tangent of the NLML. With M = W ⊙ K_se (K_se: the kernel part of K on the
+    valid block), s = M·1 and inputs x_d centred on the valid rows (the sums
+    are shift-invariant; centring keeps them accurate for offset inputs):
+
+    * ∂/∂ℓ_d  = ½ Σ_ij M_ij (x_id − x_jd)² / ℓ_d³ = (sᵀx_d² − x_dᵀ M x_d) / ℓ_d³;
+    * ∂/∂s²   = ½ (Σ_ij M_ij / s² + jitter · tr W)  (the jitter is jitter·s²);
+    * ∂/∂σ²   = ½ tr W;
+    * ∂/∂x_id = −(s_i x_id − (M x_d)_i) / ℓ_d²;  ∂/∂y = α on the valid rows.
+    """
+    X, y, mask, ell, sf2, sn2 = primals
+    dX, dy, _, dell, dsf2, dsn2 = tangents
+    L, a, K = _nlml_factor(*primals)
+    value = _nlml_value(L, a, mask)
+    alpha = solve_triangular(L, a, lower=True, trans=1)  # (N,) K⁻¹r, 0 on masked rows
+    valid = mask[:, None] & mask[None, :]
+    W = jnp.where(valid, chol_inverse(L) - alpha[:, None] * alpha[None, :], 0.0)
+    jitter = default_jitter(K.dtype)
+    kse = K - jnp.diag(jnp.where(mask, sn2 + jitter * sf2, 1.0))  # 0 off the valid block
+    M = W * kse
+    s = jnp.sum(M, axis=1)
+    w = mask.astype(K.dtype)
+    Xs = jnp.where(mask[:, None], X, 0.0)
+    xc = jnp.where(mask[:, None], Xs - (w @ Xs) / jnp.maximum(jnp.sum(w), 1.0), 0.0)
+    Mx = M @ xc  # (N, D)
+    tr_w = jnp.sum(jnp.diagonal(W))
+    g_ell = (s @ (xc * xc) - jnp.sum(xc * Mx, axis=0)) / ell**3
+    g_sf2 = 0.5 * (jnp.sum(M) / sf2 + jitter * tr_w)
+    g_sn2 = 0.5 * tr_w
+    g_X = -(s[:, None] * xc - Mx) / ell**2  # 0 on masked rows
+    tangent = (jnp.sum(g_ell * dell) + g_sf2 * dsf2 + g_sn2 * dsn2
+               + jnp.sum(alpha * dy) + jnp.sum(g_X * dX))
+    return value, tangent
 
 
 def masked_mean_std(A, mask):
