@@ -251,7 +251,7 @@ def run_sweep(
     progress: Callable[[str], None] = _log,
     stop_after_trials: int | None = None,
     parallel=None,
-    precompile: bool = False,
+    precompile: bool | int = False,
 ) -> dict:
     """Run (or resume) the sweep; write the run folder; return the results dict.
 
@@ -268,14 +268,21 @@ def run_sweep(
         ``run_sweep`` with the same arguments; process 0 writes the run
         folder's files, all of them take part in the orbax checkpoints.
       precompile: compile the later programs (every primitive's learn
-        program, the later primitives' random-trial programs) ahead of time in
-        a background thread while the earlier ones run; the loop then calls
-        those executables. Never changes the results.
+        program, the later primitives' random-trial programs, the evaluation
+        programs) ahead of time in the background while the earlier ones run;
+        the loop then calls those executables. ``True``:
+        :func:`default_compile_workers` compilations at once; an int: that
+        many. Never changes the results. ``timing`` then holds
+        ``background/{primitive}/{kind}_compile_s`` and ``_wait_s`` (how long
+        the loop waited for that program).
 
     Returns:
       ``{"results": {primitive: {variant: {...}}}, "evaluation": ..., "timing": ...}``.
     """
     out_dir = os.path.abspath(out_dir)
+    if not isinstance(precompile, (bool, int)) or (precompile is not True and precompile < 0):
+        raise ValueError(f"precompile must be a bool or a positive int (compile workers), "
+                         f"got {precompile!r}")
     if config.float64 != bool(jax.config.jax_enable_x64):
         raise ValueError(
             f"SweepConfig.float64={config.float64} but jax_enable_x64={jax.config.jax_enable_x64}; "
@@ -312,7 +319,8 @@ def run_sweep(
 
     start_pi = 0 if state is None else int(state["progress"]["primitive"])
     compiled = (_BackgroundCompiler(config, parallel, mesh, layout, env_params_in, policies, start_pi,
-                                    skip_first_init=True, progress=progress)
+                                    skip_first_init=True, progress=progress,
+                                    workers=None if precompile is True else precompile)
                 if precompile else None)
     for pi, primitive in enumerate(config.primitives):
         if pi < start_pi:
@@ -377,9 +385,11 @@ def run_sweep(
         run.save(_state(pi + 1, 0, {}, metrics, policies, timing, trained_on))
         state = None
 
+    evaluation = evaluate_policies(config, env, env_params, policies, progress, parallel=parallel,
+                                   compiled=compiled)
     if compiled is not None:
         compiled.close()
-    evaluation = evaluate_policies(config, env, env_params, policies, progress, parallel=parallel)
+        timing.update({f"background/{k}": v for k, v in compiled.seconds.items()})
     results = assemble_results(config, metrics, evaluation, timing, trained_on)
     stats = getattr(jax.local_devices()[0], "memory_stats", lambda: None)() or {}
     if "peak_bytes_in_use" in stats:  # this process's peak on its first device (None on CPU)
@@ -439,65 +449,107 @@ def report_interrupted(out_dir: str, progress: Callable[[str], None] = _log,
     return results
 
 
+def default_compile_workers() -> int:
+    """Background compilations run at once: half the host's cores, 1 to 6.
+
+    XLA compiles without the GIL, so on a GPU host (16 cores) several programs
+    compile side by side while the card trains; on a 2-core CPU one worker
+    shares the cores with training already (README "Benchmarks")."""
+    return max(1, min(6, (os.cpu_count() or 2) // 2))
+
+
 class _BackgroundCompiler:
-    """Compiles the sweep's later programs in one background thread (``run_sweep(precompile=True)``).
+    """Compiles the sweep's later programs in the background (``run_sweep(precompile=True)``).
 
     For each primitive from ``start_pi`` on, in order: its random-trial program
     (``init``; not the first one when ``skip_first_init``: the loop needs it at
-    once) and its ``learn`` program, lowered ahead of time for the shapes and
-    shardings the loop will pass (``jax.eval_shape``; under the sequential
-    protocol the earlier primitives' policies too). XLA compiles without the
-    GIL, so this overlaps the programs that are running. :meth:`program` hands
-    the loop the executable, which checks its arguments on every call; a
-    failed compilation or a mismatch is logged and the loop's own ``jit``
-    takes over.
+    once) and its ``learn`` program; then every primitive's ``evaluate``
+    program (the evaluation at the end, under its own protocol). Each is lowered
+    for the shapes and shardings the loop will pass (``jax.eval_shape``; under
+    the sequential protocol the earlier primitives' policies too) by one
+    lowering thread (tracing holds the GIL), in that order, and handed to a
+    pool of ``workers`` threads that compile (XLA compiles without the GIL, so
+    this overlaps the running programs and, with several workers, the
+    compilations each other). :meth:`program` hands the loop the executable,
+    which checks its arguments on every call; a failed compilation or a
+    mismatch is logged and the loop's own ``jit`` takes over. ``seconds``
+    records each program's compile time and how long the loop waited for it.
     """
 
     def __init__(self, config, parallel, mesh, layout, env_params_in, policies, start_pi,
-                 skip_first_init, progress):
+                 skip_first_init, progress, workers=None):
         import concurrent.futures
 
+        workers = default_compile_workers() if workers is None else workers
         self._args = (config, parallel, mesh, layout, env_params_in)
         self._progress = progress
-        self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="softpeg-compile")
+        self._lower_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="softpeg-lower")
+        self._pool = concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="softpeg-compile")
         self._futures = {}
         self._inputs_of = {}  # pi -> _inputs(pi): `_programs_for` may compile a memory probe
+        self.seconds: dict[str, float] = {}
         prev_shapes = {p: {v: jax.eval_shape(lambda x: x, policies[p][v]) for v in config.variants}
                        for p in policies}
+        submit = self._lower_pool.submit  # one lowering thread, in this order: no race
         for pi, primitive in enumerate(config.primitives[start_pi:], start_pi):
             if not (skip_first_init and pi == start_pi):
-                self._futures[primitive, "init"] = self._pool.submit(self._compile, pi, "init", prev_shapes)
-            self._futures[primitive, "learn"] = self._pool.submit(self._compile, pi, "learn", prev_shapes)
+                self._futures[primitive, "init"] = submit(self._lower, pi, "init", prev_shapes)
+            self._futures[primitive, "learn"] = submit(self._lower, pi, "learn", prev_shapes)
             # the later primitives' `prev` (sequential protocol): this primitive's policies
-            self._futures[primitive, "shapes"] = self._pool.submit(self._policy_shapes, pi, prev_shapes)
+            submit(self._policy_shapes, pi, prev_shapes)
+        for pi, primitive in enumerate(config.primitives):
+            self._futures[primitive, "evaluate"] = submit(self._lower, pi, "evaluate", prev_shapes)
+
+    def _spread(self, tree):
+        layout = self._args[3]
+        return jax.tree_util.tree_map(
+            lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=layout.sharding), tree)
 
     def _inputs(self, pi, prev_shapes):
         """(programs, keys, abstract sessions, abstract prev) of primitive ``pi``, once."""
-        if pi not in self._inputs_of:  # one worker thread: no race
+        if pi not in self._inputs_of:  # the lowering thread only: no race
             self._inputs_of[pi] = self._make_inputs(pi, prev_shapes)
         return self._inputs_of[pi]
 
     def _make_inputs(self, pi, prev_shapes):
         config, parallel, mesh, layout, env_params_in = self._args
         primitive = config.primitives[pi]
-        prev = _previous_policies(config, primitive, prev_shapes)
-        spread = lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=layout.sharding)  # noqa: E731
-        prev_in = jax.tree_util.tree_map(spread, prev)
+        prev_in = self._spread(_previous_policies(config, primitive, prev_shapes))
         progs = _programs_for(config, primitive, parallel, mesh, layout, env_params_in, prev_in)
         keys = layout.put(_session_keys(config.seed, pi, config.variants, config.n_seeds))
         sess = jax.eval_shape(lambda k: {v: o[0] for v, o in progs.init(k, env_params_in, prev_in).items()},
                               keys)
-        return progs, keys, jax.tree_util.tree_map(spread, sess), prev_in
+        return progs, keys, self._spread(sess), prev_in
 
-    def _compile(self, pi, kind, prev_shapes):
-        primitive = self._args[0].primitives[pi]
+    def _lower(self, pi, kind, prev_shapes):
+        """Lower (primitive ``pi``, ``kind``); return the future of its compilation (None: failed)."""
+        config, parallel, mesh, layout, env_params_in = self._args
+        primitive = config.primitives[pi]
         try:
             t0 = time.perf_counter()
-            progs, keys, sess, prev_in = self._inputs(pi, prev_shapes)
-            fn, first = (progs.init, keys) if kind == "init" else (progs.learn, sess)
-            exe = fn.lower(first, self._args[4], prev_in).compile()
+            if kind == "evaluate":
+                seq = _evaluation_config(config)
+                progs = _evaluation_programs(seq, primitive, parallel, mesh)
+                args = (self._spread(prev_shapes[primitive]), env_params_in,
+                        layout.put(_evaluation_keys(config, pi)),
+                        self._spread(_previous_policies(seq, primitive, prev_shapes)))
+                lowered = progs.evaluate.lower(*args)
+            else:
+                progs, keys, sess, prev_in = self._inputs(pi, prev_shapes)
+                fn, first = (progs.init, keys) if kind == "init" else (progs.learn, sess)
+                lowered = fn.lower(first, env_params_in, prev_in)
+            return self._pool.submit(self._compile, primitive, kind, lowered, time.perf_counter() - t0)
+        except Exception as e:  # the loop compiles it itself
+            self._progress(f"[{primitive}] background lowering of {kind} failed: {type(e).__name__}: {e}")
+            return None
+
+    def _compile(self, primitive, kind, lowered, lower_s):
+        try:
+            t0 = time.perf_counter()
+            exe = lowered.compile()
+            self.seconds[f"{primitive}/{kind}_compile_s"] = lower_s + time.perf_counter() - t0
             self._progress(f"[{primitive}] {kind} program compiled in the background "
-                           f"({time.perf_counter() - t0:.1f}s)")
+                           f"({lower_s:.1f}s lowering + {time.perf_counter() - t0:.1f}s compilation)")
             return exe
         except Exception as e:  # the loop compiles it itself
             self._progress(f"[{primitive}] background compilation of {kind} failed: {type(e).__name__}: {e}")
@@ -518,7 +570,10 @@ class _BackgroundCompiler:
         """The callable for ``(primitive, kind)``: the background executable (waiting for
         it) or ``fallback`` (the ``jit``) if there is none or it refuses the arguments."""
         fut = self._futures.get((primitive, kind))
-        exe = None if fut is None else fut.result()
+        t0 = time.perf_counter()
+        compiling = None if fut is None else fut.result()
+        exe = None if compiling is None else compiling.result()
+        self.seconds[f"{primitive}/{kind}_wait_s"] = time.perf_counter() - t0
         if exe is None:
             return fallback
         progress = self._progress
@@ -538,6 +593,7 @@ class _BackgroundCompiler:
         return call
 
     def close(self):
+        self._lower_pool.shutdown(wait=True, cancel_futures=True)
         self._pool.shutdown(wait=True, cancel_futures=True)
 
 
@@ -597,7 +653,29 @@ def _state(pi, trial, sessions, metrics, policies, timing, trained_on) -> dict:
     }
 
 
-def evaluate_policies(config, env, env_params, policies, progress=_log, parallel=None) -> dict:
+def _evaluation_config(config: SweepConfig) -> SweepConfig:
+    """The evaluation's protocol: sequential whenever the primitives are the learned chain's prefix."""
+    if tuple(config.primitives) == LEARNED_PRIMITIVES[: len(config.primitives)]:
+        return SweepConfig(**{**dataclasses.asdict(config), "protocol": "sequential"})
+    return config
+
+
+def _evaluation_programs(seq: SweepConfig, primitive: str, parallel, mesh) -> PrimitivePrograms:
+    if parallel is None:
+        return primitive_programs(seq, primitive)
+    chunk = None if parallel.session_chunk == "auto" else parallel.session_chunk
+    return primitive_programs(seq, primitive, mesh, chunk, parallel.remat)
+
+
+def _evaluation_keys(config: SweepConfig, pi: int) -> dict[str, jax.Array]:
+    """variant -> (n_seeds, eval_runs) keys of primitive ``pi``'s evaluation runs."""
+    base = jax.random.fold_in(jax.random.PRNGKey(config.seed + 10_000), pi)
+    return {v: jax.random.split(jax.random.fold_in(base, i), (config.n_seeds, config.eval_runs))
+            for i, v in enumerate(config.variants)}
+
+
+def evaluate_policies(config, env, env_params, policies, progress=_log, parallel=None,
+                      compiled=None) -> dict:
     """Success rates of the learned policies: ``eval_runs`` runs per session.
 
     Under the sequential protocol each primitive starts where the learned
@@ -608,26 +686,23 @@ def evaluate_policies(config, env, env_params, policies, progress=_log, parallel
     run) and ``graph_success_rate`` (every hand-over held as in
     :func:`softpeg_jax.envs.skill_graph.run_skill_graph`: transition of a
     primitive and pre-condition of the next; then success). The two chain
-    rates equal ``success_rate`` for a direct start.
+    rates equal ``success_rate`` for a direct start. ``compiled``: a
+    :class:`_BackgroundCompiler` that holds the evaluation programs.
     """
-    seq = SweepConfig(**{**dataclasses.asdict(config), "protocol": "sequential"}) \
-        if tuple(config.primitives) == LEARNED_PRIMITIVES[: len(config.primitives)] else config
+    seq = _evaluation_config(config)
     from softpeg_jax import distributed as dist
 
     mesh = None if parallel is None else parallel.resolved_mesh()
     layout = dist.SessionLayout(config.n_seeds, mesh)
-    chunk = None if parallel is None or parallel.session_chunk == "auto" else parallel.session_chunk
     out: dict[str, dict[str, dict]] = {}
     for pi, primitive in enumerate(config.primitives):
-        progs = (primitive_programs(seq, primitive) if parallel is None else
-                 primitive_programs(seq, primitive, mesh, chunk, parallel.remat))
+        progs = _evaluation_programs(seq, primitive, parallel, mesh)
+        evaluate = progs.evaluate if compiled is None else compiled.program(primitive, "evaluate",
+                                                                            progs.evaluate)
         prev = _previous_policies(seq, primitive, policies)
-        base = jax.random.fold_in(jax.random.PRNGKey(config.seed + 10_000), pi)
-        keys = {v: jax.random.split(jax.random.fold_in(base, i), (config.n_seeds, config.eval_runs))
-                for i, v in enumerate(config.variants)}
-        final = layout.get(progs.evaluate(
+        final = layout.get(evaluate(
             layout.put({v: policies[primitive][v] for v in config.variants}),
-            layout.replicate(env_params), layout.put(keys), layout.put(prev)))
+            layout.replicate(env_params), layout.put(_evaluation_keys(config, pi)), layout.put(prev)))
         chain = [PRIMITIVES[p] for p in seq.primitives[: pi + 1]] if seq.protocol == "sequential" \
             else [PRIMITIVES[primitive]]
         spec = chain[-1]

@@ -50,8 +50,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--remat", action="store_true",
                    help="rematerialise the rollout in the policy gradient (less memory)")
     g.add_argument("--precompile", action="store_true",
-                   help="compile the later programs ahead of time in a background thread while "
-                   "the earlier ones run")
+                   help="compile the later programs (learn, random-trial, evaluation) ahead of "
+                   "time in background threads while the earlier ones run")
+    g.add_argument("--compile-workers", type=positive_int,
+                   help="--precompile with this many compilations at once (default: half the cores, 1 to 6)")
     g.add_argument("--single-device", action="store_true",
                    help="do not shard sessions over devices (the pre-mesh code path)")
 
@@ -66,6 +68,12 @@ def _chunk(text: str):
     if c < 1:
         raise argparse.ArgumentTypeError(f"expected a positive int, 'auto' or 'none', got {text!r}")
     return c
+
+
+def _precompile(args: argparse.Namespace):
+    """run_sweep's ``precompile``: False, True (default workers) or the number of workers."""
+    workers = getattr(args, "compile_workers", None)
+    return workers if workers is not None else getattr(args, "precompile", False)
 
 
 def config_from_args(args: argparse.Namespace):
@@ -108,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {args.out}/results.json, table.md, fig4.png (finished primitives: "
               f"{','.join(results['partial']['finished'])})")
         return 0
+    precompile = _precompile(args)
     try:
         dist.initialize(getattr(args, "coordinator", None), getattr(args, "num_processes", None),
                         getattr(args, "process_id", None))
@@ -115,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
             session_chunk=getattr(args, "session_chunk", "auto"), remat=getattr(args, "remat", False))
         cfg = config_from_args(args)
         results = run_sweep(cfg, args.out, resume=args.resume, parallel=parallel,
-                            precompile=getattr(args, "precompile", False))
+                            precompile=precompile)
     except (ValueError, CheckpointError) as e:
         print(f"softpeg sweep: error: {e}", file=sys.stderr)
         return 2

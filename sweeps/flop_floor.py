@@ -10,8 +10,9 @@ the floating-point work of the dominant terms as implemented in
   plus the RBF policy's (H basis functions) and the means/io (E·N·D²);
   ×3 for value-and-gradient (reverse mode), × T steps, × optimiser steps ×
   restarts;
-* GP fit: per optimiser step, a Cholesky (N³/3) and the NLML gradient
-  (~2·N³ + 2·N²·D) per output and restart.
+* GP fit: per optimiser step, output and restart, the NLML and its analytic
+  gradient: a Cholesky (N³/3), L⁻¹ (N³), K⁻¹ = L⁻ᵀL⁻¹ (2·N³) and the Gram
+  matrix and ``(W ⊙ K)·X`` (~4·N²·D).
 
 Data size grows trial by trial: N = (n_random + k − 1)·T rows at learning
 trial k (the fit uses every transition recorded so far). Prints the totals
@@ -42,8 +43,10 @@ def rollout_vg_flops(n: int, d_state: int, f: int, h: int, horizon: int) -> floa
 
 
 def gp_fit_flops(n: int, d_in: int, e: int, steps: int, restarts: int) -> float:
-    per = n**3 / 3.0 + 2.0 * n**3 + 2.0 * n * n * d_in
-    return e * restarts * steps * 3.0 * per
+    """The GP fit: per optimiser step, output and restart, one value and gradient of the
+    NLML (analytic derivative): Cholesky n³/3, L⁻¹ n³, L⁻ᵀL⁻¹ 2n³, Gram and M·x 4n²d."""
+    per = n**3 / 3.0 + n**3 + 2.0 * n**3 + 4.0 * n * n * d_in
+    return e * restarts * steps * per
 
 
 def sweep_flops(cfg) -> dict:

@@ -215,14 +215,21 @@ def test_corrupt_checkpoint_gives_a_clear_error(uninterrupted, tmp_path):
 
 
 def test_precompiled_sweep_gives_the_same_results(uninterrupted, tmp_path):
-    """``precompile=True`` compiles the learn program ahead of time in a background thread;
-    the loop runs that executable, with the same results."""
+    """``precompile=2`` compiles the learn and evaluation programs ahead of time, two at
+    once in background threads; the loop runs those executables, with the same results,
+    and records how long it waited for each."""
     out, results = uninterrupted
     lines = []
-    pre = run_sweep(TINY, str(tmp_path / "pre"), progress=lines.append, precompile=True)
-    assert any("[fit] learn program compiled in the background" in line for line in lines), lines
-    assert "[fit] learn: running the background-compiled program" in lines, lines
+    pre = run_sweep(TINY, str(tmp_path / "pre"), progress=lines.append, precompile=2)
+    for kind in ("learn", "evaluate"):
+        assert any(f"[fit] {kind} program compiled in the background" in line for line in lines), lines
+        assert f"[fit] {kind}: running the background-compiled program" in lines, lines
+        assert pre["timing"][f"background/fit/{kind}_compile_s"] > 0
+        assert pre["timing"][f"background/fit/{kind}_wait_s"] >= 0
     assert not any("refused" in line or "failed" in line for line in lines), lines
+    with pytest.raises(ValueError, match="compile workers"):
+        run_sweep(TINY, str(tmp_path / "bad"), precompile=-1)
+    assert not (tmp_path / "bad").exists()  # refused before the run folder is made
     for key in ("results", "evaluation"):  # (json: NaN equals NaN)
         assert json.dumps(pre[key], sort_keys=True) == json.dumps(results[key], sort_keys=True)
 
@@ -233,6 +240,7 @@ def test_precompiled_sweep_gives_the_same_results(uninterrupted, tmp_path):
         (["sweep", "--preset", "huge", "--out", "x"], "invalid choice"),
         (["sweep", "--preset", "quick"], "--out"),
         (["sweep", "--out", "x", "--seeds", "0"], "positive integer"),
+        (["sweep", "--out", "x", "--compile-workers", "0"], "positive integer"),
         (["sweep", "--out", "x", "--primitives", "fit,wiggle"], "subset"),
         (["sweep", "--out", "x", "--variants", "low,medium"], "subset"),
         (["bogus"], "invalid choice"),
