@@ -23,7 +23,7 @@ from ..gp.kernels import symmetrise
 from ..gp.moments import gp_moments, pad_for_pair_sums
 from ..gp.regression import GPModel
 from ..gp.validation import check_gaussian, check_psd, check_shape
-from ..policy import PolicySpec, policy_moments_core, validate_policy_params
+from ..policy import PolicySpec, policy_moments_core, policy_weights_core, validate_policy_params
 from ..reward import expected_reward_core
 
 __all__ = ["Trajectory", "propagate", "rollout", "expected_return", "validate_rollout_inputs"]
@@ -38,9 +38,10 @@ class Trajectory(NamedTuple):
     reward_vars: jnp.ndarray
 
 
-def propagate_core(gp_model: GPModel, spec: PolicySpec, policy_params, m, s):
+def propagate_core(gp_model: GPModel, spec: PolicySpec, policy_params, m, s, policy_weights=None):
+    """``policy_weights``: ``policy_weights_core(spec, policy_params)``, precomputed (or None)."""
     s = symmetrise(s)
-    mu, su, cu = policy_moments_core(spec, policy_params, m, s)
+    mu, su, cu = policy_moments_core(spec, policy_params, m, s, policy_weights)
     scu = s @ cu  # (D, F) = cov[x, u]
     mt = jnp.concatenate([m, mu.astype(m.dtype)])
     st = jnp.block([[s, scu], [scu.T, su]])
@@ -84,13 +85,14 @@ def rollout_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights
     pass (``jax.checkpoint``): the gradient stores only the (m, s) carries."""
     r0, v0 = expected_reward_core(m0, s0, target, weights)
     gp_model = pad_for_pair_sums(gp_model)  # once, not per step (no-op when aligned)
+    beta = policy_weights_core(spec, policy_params)  # loop-invariant: once, not per step
     prop = propagate_core
     if remat:
         prop = jax.checkpoint(propagate_core, static_argnums=(1,))
 
     def step(carry, _):
         m, s = carry
-        m, s = prop(gp_model, spec, policy_params, m, s)
+        m, s = prop(gp_model, spec, policy_params, m, s, beta)
         r, v = expected_reward_core(m, s, target, weights)
         return (m, s), (m, s, r, v)
 

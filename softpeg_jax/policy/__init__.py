@@ -120,10 +120,20 @@ def policy_action_core(spec: PolicySpec, params, x):
     return saturate(spec.saturation, u, _u_max(spec, u.dtype))
 
 
+def policy_weights_core(spec: PolicySpec, params):
+    """What :func:`policy_moments_core` may take precomputed: the RBF policy's
+    β (F, H) (:func:`rbf_weights`); None for the linear policy. A rollout
+    computes it once, outside its step loop, so that the gradient flows
+    through the H×H inverse once rather than at every step."""
+    return rbf_weights(params, spec.noise_var) if spec.kind == "rbf" else None
+
+
 @partial(jax.jit, static_argnames=("spec",))
-def policy_moments_core(spec: PolicySpec, params, m, s):
+def policy_moments_core(spec: PolicySpec, params, m, s, weights=None):
+    """Saturated action moments (see :func:`policy_moments`); ``weights``:
+    :func:`policy_weights_core` of ``params`` or None (computed here)."""
     if spec.kind == "rbf":
-        mu, su, cu = rbf_moments(params, spec.noise_var, m, s)
+        mu, su, cu = rbf_moments(params, spec.noise_var, m, s, weights)
     else:
         mu, su, cu = linear_moments(params, m, s)
     mean, cov, cs = _saturation_moments_core(spec.saturation, mu, su, _u_max(spec, mu.dtype))

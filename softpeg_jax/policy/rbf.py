@@ -54,9 +54,13 @@ def rbf_action(params: RBFPolicyParams, noise_var, x: jnp.ndarray) -> jnp.ndarra
     return jax.vmap(one_out)(params.log_lengthscales, beta)
 
 
-def rbf_moments(params: RBFPolicyParams, noise_var, m, s):
-    """Pre-saturation moments: mean (F,), cov (F, F), io (D, F) = s⁻¹cov[x, ũ]."""
-    beta = rbf_weights(params, noise_var)
+def rbf_moments(params: RBFPolicyParams, noise_var, m, s, beta=None):
+    """Pre-saturation moments: mean (F,), cov (F, F), io (D, F) = s⁻¹cov[x, ũ].
+
+    ``beta``: :func:`rbf_weights` of ``params``, if the caller computed them
+    already (a rollout does so once, not at every step); None: computed here."""
+    if beta is None:
+        beta = rbf_weights(params, noise_var)
     H = params.centres.shape[0]
     F = params.targets.shape[1]
     dtype = params.centres.dtype
