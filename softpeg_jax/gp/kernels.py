@@ -155,9 +155,9 @@ def chol_inverse(L: jnp.ndarray) -> jnp.ndarray:
     """``(L Lᵀ)⁻¹`` from the lower Cholesky factor L (..., N, N), symmetric.
 
     One triangular solve against the identity (``L⁻¹``) and one matrix product
-    ``L⁻ᵀ L⁻¹``, instead of two triangular solves with N right-hand sides: on
-    a GPU the product runs on the float64 tensor cores while batched
-    triangular solves are slow (README "Benchmarks", session 8).
+    ``L⁻ᵀ L⁻¹`` (a GEMM), instead of two triangular solves with N right-hand
+    sides. Used by the GP fit's NLML derivative, where it replaced autodiff
+    through the Cholesky factorisation (README "Benchmarks").
     """
     n = L.shape[-1]
     eye = jnp.broadcast_to(jnp.eye(n, dtype=L.dtype), L.shape)
