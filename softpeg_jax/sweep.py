@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import numbers
 import os
 import time
 from typing import Any, Callable
@@ -280,9 +281,11 @@ def run_sweep(
       ``{"results": {primitive: {variant: {...}}}, "evaluation": ..., "timing": ...}``.
     """
     out_dir = os.path.abspath(out_dir)
-    if not isinstance(precompile, (bool, int)) or (precompile is not True and precompile < 0):
-        raise ValueError(f"precompile must be a bool or a positive int (compile workers), "
+    if not isinstance(precompile, (bool, numbers.Integral)) or precompile < 0:
+        raise ValueError(f"precompile must be a bool or a positive int (compile workers; 0: off), "
                          f"got {precompile!r}")
+    if not isinstance(precompile, bool):
+        precompile = int(precompile)
     if config.float64 != bool(jax.config.jax_enable_x64):
         raise ValueError(
             f"SweepConfig.float64={config.float64} but jax_enable_x64={jax.config.jax_enable_x64}; "
@@ -322,74 +325,79 @@ def run_sweep(
                                     skip_first_init=True, progress=progress,
                                     workers=None if precompile is True else precompile)
                 if precompile else None)
-    for pi, primitive in enumerate(config.primitives):
-        if pi < start_pi:
-            continue  # finished before the interruption
-        if here not in trained_on.get(primitive, "").split(" + "):
-            trained_on[primitive] = " + ".join(filter(None, (trained_on.get(primitive), here)))
-        prev = _previous_policies(config, primitive, policies)
-        prev_in = layout.put(prev)
-        progs = _programs_for(config, primitive, parallel, mesh, layout, env_params_in, prev_in)
-        if state is not None and state["progress"]["primitive"] == pi and state["sessions"]:
-            sessions = layout.put(
-                ckpt.sessions_from_tree(state["sessions"], progs, config, env_params, prev))
-            done = int(state["progress"]["trial"])
-            progress(f"[{primitive}] resumed at trial {done}/{n_trials}")
-        else:
-            t0 = time.perf_counter()
-            keys = layout.put(_session_keys(config.seed, pi, config.variants, config.n_seeds))
-            init = progs.init if compiled is None else compiled.program(primitive, "init", progs.init)
-            out = init(keys, env_params_in, prev_in)
-            sessions = {v: o[0] for v, o in out.items()}
-            host = layout.get({v: o[1] for v, o in out.items()})
-            metrics[primitive] = {
-                v: _alloc_metrics(_metrics_to_host(m), n_trials) for v, m in host.items()
-            }
-            jax.block_until_ready(sessions)
-            timing[f"{primitive}/init_s"] = time.perf_counter() - t0
-            done = config.n_random_trials
-            progress(f"[{primitive}] random trials done ({done}) in {timing[f'{primitive}/init_s']:.1f}s")
-        learn = progs.learn if compiled is None else compiled.program(primitive, "learn", progs.learn)
-        t_learn = time.perf_counter()
-        while done < n_trials:
-            if stop_after_trials is not None and trials_this_call >= stop_after_trials:
-                run.save(_state(pi, done, layout.get(sessions), metrics, policies, timing, trained_on))
-                progress(f"stopped after {trials_this_call} trials (checkpoint at trial {done})")
-                run.close()
-                if compiled is not None:
-                    compiled.close()
-                return {}
-            t0 = time.perf_counter()
-            out = learn(sessions, env_params_in, prev_in)
-            sessions = {v: o[0] for v, o in out.items()}
-            host = layout.get({v: o[1] for v, o in out.items()})
-            for v, hm in host.items():
-                m = _metrics_to_host(hm)
-                for k, a in m.items():
-                    metrics[primitive][v][k][:, done] = a
-            done += 1
-            trials_this_call += 1
-            dt = time.perf_counter() - t0
-            summary = "  ".join(
-                f"{v}: err {np.nanmean(metrics[primitive][v]['error'][:, done - 1]):.4f}"
-                f" succ {np.mean(metrics[primitive][v]['success'][:, done - 1]):.2f}"
-                for v in config.variants
-            )
-            progress(f"[{primitive}] trial {done - config.n_random_trials}/{config.n_learning_trials}"
-                     f" ({dt:.1f}s)  {summary}")
-            if config.checkpoint_every and (done - config.n_random_trials) % config.checkpoint_every == 0:
-                run.save(_state(pi, done, layout.get(sessions), metrics, policies, timing, trained_on))
-        timing[f"{primitive}/learn_s"] = timing.get(f"{primitive}/learn_s", 0.0) + (
-            time.perf_counter() - t_learn)
-        policies[primitive] = layout.get({v: s.policy for v, s in sessions.items()})
-        run.save(_state(pi + 1, 0, {}, metrics, policies, timing, trained_on))
-        state = None
+    try:
+        for pi, primitive in enumerate(config.primitives):
+            if pi < start_pi:
+                continue  # finished before the interruption
+            if here not in trained_on.get(primitive, "").split(" + "):
+                trained_on[primitive] = " + ".join(filter(None, (trained_on.get(primitive), here)))
+            prev = _previous_policies(config, primitive, policies)
+            prev_in = layout.put(prev)
+            progs = _programs_for(config, primitive, parallel, mesh, layout, env_params_in, prev_in)
+            if state is not None and state["progress"]["primitive"] == pi and state["sessions"]:
+                sessions = layout.put(
+                    ckpt.sessions_from_tree(state["sessions"], progs, config, env_params, prev))
+                done = int(state["progress"]["trial"])
+                progress(f"[{primitive}] resumed at trial {done}/{n_trials}")
+            else:
+                t0 = time.perf_counter()
+                keys = layout.put(_session_keys(config.seed, pi, config.variants, config.n_seeds))
+                init = progs.init if compiled is None else compiled.program(primitive, "init", progs.init)
+                out = init(keys, env_params_in, prev_in)
+                sessions = {v: o[0] for v, o in out.items()}
+                host = layout.get({v: o[1] for v, o in out.items()})
+                metrics[primitive] = {
+                    v: _alloc_metrics(_metrics_to_host(m), n_trials) for v, m in host.items()
+                }
+                jax.block_until_ready(sessions)
+                timing[f"{primitive}/init_s"] = time.perf_counter() - t0
+                done = config.n_random_trials
+                progress(f"[{primitive}] random trials done ({done}) in {timing[f'{primitive}/init_s']:.1f}s")
+            learn = progs.learn if compiled is None else compiled.program(primitive, "learn", progs.learn)
+            t_learn = time.perf_counter()
+            while done < n_trials:
+                if stop_after_trials is not None and trials_this_call >= stop_after_trials:
+                    run.save(_state(pi, done, layout.get(sessions), metrics, policies, timing, trained_on))
+                    progress(f"stopped after {trials_this_call} trials (checkpoint at trial {done})")
+                    run.close()
+                    if compiled is not None:
+                        compiled.close()
+                    return {}
+                t0 = time.perf_counter()
+                out = learn(sessions, env_params_in, prev_in)
+                sessions = {v: o[0] for v, o in out.items()}
+                host = layout.get({v: o[1] for v, o in out.items()})
+                for v, hm in host.items():
+                    m = _metrics_to_host(hm)
+                    for k, a in m.items():
+                        metrics[primitive][v][k][:, done] = a
+                done += 1
+                trials_this_call += 1
+                dt = time.perf_counter() - t0
+                summary = "  ".join(
+                    f"{v}: err {np.nanmean(metrics[primitive][v]['error'][:, done - 1]):.4f}"
+                    f" succ {np.mean(metrics[primitive][v]['success'][:, done - 1]):.2f}"
+                    for v in config.variants
+                )
+                progress(f"[{primitive}] trial {done - config.n_random_trials}/{config.n_learning_trials}"
+                         f" ({dt:.1f}s)  {summary}")
+                if config.checkpoint_every and (done - config.n_random_trials) % config.checkpoint_every == 0:
+                    run.save(_state(pi, done, layout.get(sessions), metrics, policies, timing, trained_on))
+            timing[f"{primitive}/learn_s"] = timing.get(f"{primitive}/learn_s", 0.0) + (
+                time.perf_counter() - t_learn)
+            policies[primitive] = layout.get({v: s.policy for v, s in sessions.items()})
+            run.save(_state(pi + 1, 0, {}, metrics, policies, timing, trained_on))
+            state = None
 
-    evaluation = evaluate_policies(config, env, env_params, policies, progress, parallel=parallel,
-                                   compiled=compiled)
-    if compiled is not None:
-        compiled.close()
-        timing.update({f"background/{k}": v for k, v in compiled.seconds.items()})
+        evaluation = evaluate_policies(config, env, env_params, policies, progress, parallel=parallel,
+                                       compiled=compiled)
+        if compiled is not None:
+            compiled.close()
+            timing.update({f"background/{k}": v for k, v in compiled.seconds.items()})
+    except BaseException:  # interrupted or failed: drop the queued compilations, do not wait
+        if compiled is not None:
+            compiled.close(wait=False)
+        raise
     results = assemble_results(config, metrics, evaluation, timing, trained_on)
     stats = getattr(jax.local_devices()[0], "memory_stats", lambda: None)() or {}
     if "peak_bytes_in_use" in stats:  # this process's peak on its first device (None on CPU)
@@ -455,7 +463,11 @@ def default_compile_workers() -> int:
     XLA compiles without the GIL, so on a GPU host (16 cores) several programs
     compile side by side while the card trains; on a 2-core CPU one worker
     shares the cores with training already (README "Benchmarks")."""
-    return max(1, min(6, (os.cpu_count() or 2) // 2))
+    try:
+        cores = len(os.sched_getaffinity(0))  # the cores this process may use
+    except AttributeError:  # not on every platform
+        cores = os.cpu_count() or 2
+    return max(1, min(6, cores // 2))
 
 
 class _BackgroundCompiler:
@@ -488,7 +500,9 @@ class _BackgroundCompiler:
         self._futures = {}
         self._inputs_of = {}  # pi -> _inputs(pi): `_programs_for` may compile a memory probe
         self.seconds: dict[str, float] = {}
-        prev_shapes = {p: {v: jax.eval_shape(lambda x: x, policies[p][v]) for v in config.variants}
+        # restored policies (resume) have n_seeds rows; the loop passes them padded to the layout
+        padded = lambda a: jax.ShapeDtypeStruct((layout.n_pad,) + a.shape[1:], a.dtype)  # noqa: E731
+        prev_shapes = {p: {v: jax.tree_util.tree_map(padded, policies[p][v]) for v in config.variants}
                        for p in policies}
         submit = self._lower_pool.submit  # one lowering thread, in this order: no race
         for pi, primitive in enumerate(config.primitives[start_pi:], start_pi):
@@ -570,8 +584,10 @@ class _BackgroundCompiler:
         """The callable for ``(primitive, kind)``: the background executable (waiting for
         it) or ``fallback`` (the ``jit``) if there is none or it refuses the arguments."""
         fut = self._futures.get((primitive, kind))
+        if fut is None:
+            return fallback
         t0 = time.perf_counter()
-        compiling = None if fut is None else fut.result()
+        compiling = fut.result()
         exe = None if compiling is None else compiling.result()
         self.seconds[f"{primitive}/{kind}_wait_s"] = time.perf_counter() - t0
         if exe is None:
@@ -592,9 +608,10 @@ class _BackgroundCompiler:
 
         return call
 
-    def close(self):
-        self._lower_pool.shutdown(wait=True, cancel_futures=True)
-        self._pool.shutdown(wait=True, cancel_futures=True)
+    def close(self, wait: bool = True):
+        """Stop: cancel what has not started; ``wait`` for what is running."""
+        self._lower_pool.shutdown(wait=wait, cancel_futures=True)
+        self._pool.shutdown(wait=wait, cancel_futures=True)
 
 
 def _programs_for(config, primitive, parallel, mesh, layout, env_params_in, prev_in):

@@ -7,6 +7,8 @@ For each primitive, times (compilation excluded, reported separately):
 * per variant, its stages alone, vmapped over the sessions: ``gp_fit``
   (``fit_gp``), ``policy_opt`` (``optimise_policy``), ``episode`` (the MJX
   rollout of the policy, ``Trainer.run_policy``);
+* ``episodes``: every variant's episodes together on one batched MJX step,
+  as the learn program runs them, and their share of the learn trial;
 
 for the code of this checkout ("current") and, with ``--baseline REV``, for
 the package as of git revision REV ("before" optimisation: ``e19e028`` is the
@@ -18,7 +20,8 @@ works on the full capacity N), the achieved rate and its fraction of a float64
 peak, the sweep time the trial times imply, and the peak device memory.
 
     python -m sweeps.benchmark_stages --preset paper [--baseline e19e028]
-        [--primitives fit,align,insertion] [--stages] [--out stages.json]
+        [--primitives fit,align,insertion] [--stages [gp_fit,policy_opt,episode,episodes]]
+        [--out stages.json]
 """
 
 from __future__ import annotations
@@ -97,6 +100,29 @@ def stage_programs(trainer):
             jax.vmap(episode, in_axes=(0, None)))
 
 
+def joint_episode_program(progs):
+    """Every variant's episodes through one batched MJX step, as the learn program runs
+    them (``run_episodes`` on each variant's ``episode_group``; the sessions' current
+    policies, keys split as ``plan_trial`` splits them). ``None`` for a package
+    revision without ``episode_group``."""
+    if not all(hasattr(t, "episode_group") for t in progs.trainers.values()):
+        return None
+    from softpeg_jax.pilco.episodes import run_episodes
+
+    def episodes(sessions, env_params):
+        groups = []
+        for v, t in progs.trainers.items():
+            s = sessions[v]
+            keys = jax.vmap(lambda k: jax.random.split(k, 5))(s.key)  # (B, 5, ...)
+            groups.append(t.episode_group(keys[:, 3], keys[:, 4], (), s.policy))
+        return [ep[1] for ep in run_episodes(_env(), env_params, groups)]
+
+    return episodes
+
+
+STAGES = ("gp_fit", "policy_opt", "episode", "episodes")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", choices=tuple(PRESETS), default="paper")
@@ -108,7 +134,10 @@ def main(argv=None) -> int:
     ap.add_argument("--label", default="current", help=argparse.SUPPRESS)
     ap.add_argument("--pair-impl", choices=("xla", "pallas", "interpret"), default=None,
                     help="pair_sums.PAIR_IMPL: the N×N pair sums of moment matching (default: pallas on GPU, xla on CPU)")
-    ap.add_argument("--stages", action="store_true", help="also time each stage alone")
+    ap.add_argument("--stages", nargs="?", const=",".join(STAGES), default="",
+                    help="also time stages alone: a comma list of " + ", ".join(STAGES) + " (default all; "
+                         "'episodes' = every variant's episodes on one batched MJX step, as in the "
+                         "learn program)")
     ap.add_argument("--reps", type=int, default=2)
     ap.add_argument("--peak-tflops", type=float, default=67.0, help="float64 peak for the fraction")
     ap.add_argument("--out", default=None, help="write the rows as JSON")
@@ -117,6 +146,10 @@ def main(argv=None) -> int:
     if a.seeds:
         sweep = sweep.__class__(**{**sweep.__dict__, "n_seeds": a.seeds})
     prims = [p.strip() for p in a.primitives.split(",") if p.strip()]
+    stages_wanted = [x.strip() for x in a.stages.split(",") if x.strip()]
+    for x in stages_wanted:
+        if x not in STAGES:
+            ap.error(f"unknown stage {x!r}; expected some of {','.join(STAGES)}")
     for p in prims:
         if p not in sweep.primitives:
             ap.error(f"unknown primitive {p!r}; expected some of {','.join(sweep.primitives)}")
@@ -152,28 +185,47 @@ def main(argv=None) -> int:
                        compile_s=c, flops=flops)
             rows.append(row)
             _print(row, a.peak_tflops)
-            if a.stages:
-                for v, tr in progs.trainers.items():
-                    stages = stage_programs(tr)
-                    if stages is None:
-                        print(f"{a.label}: this revision does not expose the stages; learn row only")
-                        break
-                    gp, opt, ep = stages
-                    s = sessions[v]
+            per_variant = set(stages_wanted) - {"episodes"}
+            for v, tr in (progs.trainers.items() if per_variant else ()):
+                stages = stage_programs(tr)
+                if stages is None:
+                    print(f"{a.label}: this revision does not expose the stages; learn row only")
+                    break
+                gp, opt, ep = stages
+                s = sessions[v]
+                cfg = tr.config
+                D, F = len(cfg.dims.state_idx), len(cfg.dims.action_idx)
+                timed = []
+                if "gp_fit" in stages_wanted or "policy_opt" in stages_wanted:
                     t1, c1, model = _time(gp, (s,), a.reps)
-                    cfg = tr.config
-                    D, F = len(cfg.dims.state_idx), len(cfg.dims.action_idx)
                     f_gp = gp_fit_flops(cfg.capacity, D + F, D, sweep.gp_steps, sweep.gp_restarts)
+                    if "gp_fit" in stages_wanted:
+                        timed.append(("gp_fit", t1, c1, f_gp))
+                if "policy_opt" in stages_wanted:
                     f_opt = sweep.opt_steps * sweep.opt_restarts * rollout_vg_flops(
                         cfg.capacity, D, F, sweep.n_basis, cfg.T)
                     t2, c2, _ = _time(opt, (s, model), a.reps)
+                    timed.append(("policy_opt", t2, c2, f_opt))
+                if "episode" in stages_wanted:
                     t3, c3, _ = _time(ep, (s, env_params), a.reps)
-                    for name, tt, cc, ff in (("gp_fit", t1, c1, f_gp), ("policy_opt", t2, c2, f_opt),
-                                             ("episode", t3, c3, 0.0)):
-                        row = dict(version=version, primitive=prim, stage=name, variant=v, time_s=tt,
-                                   compile_s=cc, flops=ff * sweep.n_seeds)
-                        rows.append(row)
-                        _print(row, a.peak_tflops)
+                    timed.append(("episode", t3, c3, 0.0))
+                for name, tt, cc, ff in timed:
+                    row = dict(version=version, primitive=prim, stage=name, variant=v, time_s=tt,
+                               compile_s=cc, flops=ff * sweep.n_seeds)
+                    rows.append(row)
+                    _print(row, a.peak_tflops)
+            if "episodes" in stages_wanted:
+                joint = joint_episode_program(progs)
+                if joint is None:
+                    print(f"{a.label}: this revision has no episode groups; no joint episode row")
+                else:
+                    t4, c4, _ = _time(joint, (sessions, env_params), a.reps)
+                    row = dict(version=version, primitive=prim, stage="episodes", variant="all",
+                               time_s=t4, compile_s=c4, flops=0.0)
+                    rows.append(row)
+                    _print(row, a.peak_tflops)
+                    share = t4 / t
+                    print(f"  ({prim}: the joint episodes are {share:.0%} of a learn trial)", flush=True)
     stats = getattr(dev, "memory_stats", lambda: None)() or {}
     if stats:
         print(f"peak device memory: {stats.get('peak_bytes_in_use', 0) / 2**30:.2f} GiB "

@@ -85,6 +85,29 @@ def test_nlml_analytic_derivative_matches_dense_autodiff_and_differences():
     check_grads(f, (Xc, args[1], ell, sf2, sn2), order=2, modes=("fwd", "rev"), eps=1e-5, atol=1e-5, rtol=1e-5)
 
 
+def test_nlml_derivative_edge_cases():
+    """Integer arguments are promoted (and differentiable as before); a NaN tangent on
+    masked rows does not reach the result in forward mode; in float32 the gradient
+    w.r.t. the signal variance stays accurate at low signal-to-noise (its kernel
+    diagonal is taken exactly, not by subtracting σ² from K's)."""
+    X, Y, mask = _data(1)
+    Xm, ym = jnp.asarray(np.where(mask[:, None], X, 0.0)), jnp.asarray(Y[:, 0])
+    ell = jnp.array([1.0, 2.0, 0.5])
+    g_int = jax.grad(nlml, argnums=3)(Xm, ym, mask, ell, 1, 0.1)
+    g_flt = jax.grad(nlml, argnums=3)(Xm, ym, mask, ell, 1.0, 0.1)
+    np.testing.assert_allclose(g_int, g_flt, rtol=1e-12)
+    nan_rows = jnp.where(mask[:, None], 1.0, jnp.nan) * jnp.ones_like(Xm)
+    _, t = jax.jvp(lambda X_: nlml(X_, ym, mask, ell, 1.0, 0.1), (Xm,), (nan_rows,))
+    assert np.isfinite(t)
+    x32, y32, l32 = (jnp.asarray(a, jnp.float32) for a in (Xm, ym, ell))
+    g32 = jax.grad(nlml, argnums=4)(x32, y32, mask, l32, jnp.float32(1e-4), jnp.float32(1.0))
+    assert g32.dtype == jnp.float32
+    # the reference with float32's jitter (1e-5 · s²) in float64
+    ref = lambda sf2: _dense_nlml(Xm[mask], ym[mask], ell, sf2, 1.0 + (1e-5 - 1e-8) * sf2)  # noqa: E731
+    g64 = jax.grad(ref)(1e-4)
+    np.testing.assert_allclose(g32, g64, rtol=1e-5)  # subtracting σ² from K: 1e-4
+
+
 def test_nlml_gradient_needs_one_triangular_solve_against_identity():
     """Structure: the gradient factorises once and solves once against I (the analytic
     derivative), not through the Cholesky's own derivative (three more N×N solves)."""

@@ -227,7 +227,6 @@ def predict(model: GPModel, x: jnp.ndarray) -> Tuple[jnp.ndarray, jnp.ndarray]:
 # --------------------------------------------------------------------------
 # marginal likelihood and fitting
 # --------------------------------------------------------------------------
-@jax.custom_jvp
 def nlml(X, y, mask, lengthscales, signal_var, noise_var) -> jnp.ndarray:
     """Negative log marginal likelihood of one output on the valid rows.
 
@@ -241,8 +240,17 @@ def nlml(X, y, mask, lengthscales, signal_var, noise_var) -> jnp.ndarray:
     as matrix products (:func:`_nlml_jvp`). One Cholesky factorisation, one
     triangular solve against I and one matrix product per evaluation, instead
     of differentiating through the factorisation (which costs two more N×N
-    triangular solves).
+    triangular solves). Integer arguments are promoted to the floating type
+    of the others (default float) first.
     """
+    dtype = jnp.result_type(X, y, lengthscales, signal_var, noise_var, float)
+    cast = lambda a: jnp.asarray(a, dtype)  # noqa: E731
+    return _nlml(cast(X), cast(y), jnp.asarray(mask, bool), cast(lengthscales), cast(signal_var),
+                 cast(noise_var))
+
+
+@jax.custom_jvp
+def _nlml(X, y, mask, lengthscales, signal_var, noise_var):
     L, a, _ = _nlml_factor(X, y, mask, lengthscales, signal_var, noise_var)
     return _nlml_value(L, a, mask)
 
@@ -260,7 +268,7 @@ def _nlml_value(L, a, mask):
     return 0.5 * a @ a + jnp.sum(jnp.log(jnp.diagonal(L))) + 0.5 * n * jnp.log(2 * jnp.pi)
 
 
-@nlml.defjvp
+@_nlml.defjvp
 def _nlml_jvp(primals, tangents):
     """Tangent of the NLML. With M = W ⊙ K_se (K_se: the kernel part of K on the
     valid block), s = M·1 and inputs x_d centred on the valid rows (the sums
@@ -273,13 +281,18 @@ def _nlml_jvp(primals, tangents):
     """
     X, y, mask, ell, sf2, sn2 = primals
     dX, dy, _, dell, dsf2, dsn2 = tangents
+    dX = jnp.where(mask[:, None], dX, 0.0)  # masked rows (which may hold NaN) do not count
+    dy = jnp.where(mask, dy, 0.0)
     L, a, K = _nlml_factor(*primals)
     value = _nlml_value(L, a, mask)
     alpha = solve_triangular(L, a, lower=True, trans=1)  # (N,) K⁻¹r, 0 on masked rows
     valid = mask[:, None] & mask[None, :]
     W = jnp.where(valid, chol_inverse(L) - alpha[:, None] * alpha[None, :], 0.0)
     jitter = default_jitter(K.dtype)
-    kse = K - jnp.diag(jnp.where(mask, sn2 + jitter * sf2, 1.0))  # 0 off the valid block
+    # the kernel part of K on the valid block (0 elsewhere); its diagonal is s² exactly
+    # (subtracting σ² + jitter·s² from K's diagonal would lose s² in rounding when s² ≪ σ²)
+    eye = jnp.eye(K.shape[0], dtype=bool)
+    kse = jnp.where(eye, jnp.where(mask, sf2, 0.0), K)
     M = W * kse
     s = jnp.sum(M, axis=1)
     w = mask.astype(K.dtype)

@@ -27,6 +27,8 @@ __all__ = [
     "init_policy",
     "policy_action",
     "policy_moments",
+    "policy_moments_core",
+    "policy_weights_core",
     "saturation_moments",
     "saturate",
     "sin_moments",
