@@ -110,7 +110,7 @@ def test_nlml_derivative_edge_cases():
 
 def test_nlml_gradient_needs_one_triangular_solve_against_identity():
     """Structure: the gradient factorises once and solves once against I (the analytic
-    derivative), not through the Cholesky's own derivative (three more N×N solves)."""
+    derivative), not through the Cholesky's own derivative (two more N×N solves)."""
     X, Y, mask = _data()
     g = jax.make_jaxpr(jax.grad(nlml, argnums=(3, 4, 5)))(
         jnp.asarray(X), jnp.asarray(Y[:, 0]), mask, jnp.ones(D), 1.0, 0.1)

@@ -156,8 +156,9 @@ def chol_inverse(L: jnp.ndarray) -> jnp.ndarray:
 
     One triangular solve against the identity (``L⁻¹``) and one matrix product
     ``L⁻ᵀ L⁻¹`` (a GEMM), instead of two triangular solves with N right-hand
-    sides. Used by the GP fit's NLML derivative, where it replaced autodiff
-    through the Cholesky factorisation (README "Benchmarks").
+    sides. Used by the NLML derivative of the GP fit (where it replaced
+    autodiff through the factorisation, README "Benchmarks"), by
+    ``make_gp_model`` for iK and by :func:`spd_inverse` above ``SWEEP_MAX``.
     """
     n = L.shape[-1]
     eye = jnp.broadcast_to(jnp.eye(n, dtype=L.dtype), L.shape)

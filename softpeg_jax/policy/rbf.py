@@ -31,7 +31,8 @@ class RBFPolicyParams(NamedTuple):
 
 def rbf_weights(params: RBFPolicyParams, noise_var) -> jnp.ndarray:
     """β (F, H) = (K_f + σ_π² I)⁻¹ t_f (jittered, signal variance 1; H <= 16
-    is inverted by sweeps: no factorisation call in each rollout step)."""
+    is inverted by sweeps, no factorisation call). A rollout computes it once
+    (``policy.policy_weights_core``), not at every step."""
     H = params.centres.shape[0]
     dtype = params.centres.dtype
     mask = jnp.ones((H,), bool)
