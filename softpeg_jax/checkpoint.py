@@ -362,11 +362,10 @@ def policies_from_tree(tree: dict, config) -> dict:
 def sessions_from_tree(tree: dict, progs, config, env_params, prev) -> dict:
     """Rebuild the per-variant batched Session pytrees of a resumed primitive."""
     out = {}
-    for v, trainer in progs.trainers.items():
+    keys = jax.random.split(jax.random.PRNGKey(0), config.n_seeds)
+    templates = progs.session_shapes({v: keys for v in progs.trainers})
+    for v in progs.trainers:
         if v not in tree:
             raise CheckpointError(f"checkpoint lacks the sessions of variant {v!r}")
-        keys = jax.random.split(jax.random.PRNGKey(0), config.n_seeds)
-        template = jax.eval_shape(
-            lambda k: jax.vmap(trainer.init, in_axes=(0, None, 0))(k, env_params, prev[v])[0], keys)
-        out[v] = from_tree(template, tree[v], f"sessions.{v}")
+        out[v] = from_tree(templates[v], tree[v], f"sessions.{v}")
     return out

@@ -1,12 +1,15 @@
-"""The Fig. 4 sweep: every seed × dimensional variant of each primitive in one program.
+"""The Fig. 4 sweep: every seed × dimensional variant of each primitive trained together.
 
 ``run_sweep(config, out_dir)`` trains, for each primitive in turn, all
-``n_seeds`` sessions of every variant with ONE jitted call per trial (one
-``vmap`` per variant for the GP fit and the policy optimisation, and one
-batched MJX step for every variant's episodes; the low-dim variant is not
-padded to full size), checkpoints after every ``checkpoint_every`` trials with orbax,
-and writes ``config.json``, ``results.json``, ``fig4.png`` and ``table.md``
-into ``out_dir``. ``resume=True`` continues from the latest checkpoint.
+``n_seeds`` sessions of every variant together, one trial at a time: a trial
+is one ``vmap`` over the sessions per variant for the GP fit and for the
+policy optimisation, and one batched MJX step for every variant's episodes
+(the low-dim variant is not padded to full size), each stage its own jitted
+program (:class:`~softpeg_jax.pipeline.LearnPipeline`: they compile side by
+side; the device runs them back to back without a host round trip). It
+checkpoints after every ``checkpoint_every`` trials with orbax, and writes
+``config.json``, ``results.json``, ``fig4.png`` and ``table.md`` into
+``out_dir``. ``resume=True`` continues from the latest checkpoint.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
 
 from softpeg_jax import checkpoint as ckpt
 from softpeg_jax.envs import PRIMITIVES, default_params, make_peg_env
@@ -28,14 +32,15 @@ from softpeg_jax.envs import primitives as P
 from softpeg_jax.gp import GPFitConfig
 from softpeg_jax.pilco.episodes import run_episodes
 from softpeg_jax.pilco.optimise import PolicyOptConfig
+from softpeg_jax.pipeline import LearnPipeline
 from softpeg_jax.pilco.train import (
     LEARNED_PRIMITIVES,
     START_MODES,
     VARIANTS,
     TrainConfig,
     TrialMetrics,
+    act_groups,
     init_groups,
-    learn_groups,
     make_train,
 )
 
@@ -154,11 +159,13 @@ class PrimitivePrograms:
 
     ``init(keys, env_params, prev)`` and ``learn(sessions, env_params, prev)``
     take dicts variant -> batched (leading axis = sessions) pytrees and return
-    dicts of the same: one program; the learning (GP fit, policy optimisation)
-    is one ``vmap`` per variant, the episodes of every variant share one
-    batched MJX step (:func:`~softpeg_jax.pilco.episodes.run_episodes`).
+    dicts of the same. ``init`` is one program; ``learn`` is a
+    :class:`~softpeg_jax.pipeline.LearnPipeline` of 2·V + 1 programs: per
+    variant the GP fit and the policy optimisation (each one ``vmap`` over
+    the sessions), then every variant's episodes on one batched MJX step
+    (:func:`~softpeg_jax.pilco.episodes.run_episodes`).
 
-    With a ``mesh`` (see :mod:`softpeg_jax.distributed`) the program is a
+    With a ``mesh`` (see :mod:`softpeg_jax.distributed`) every program is a
     ``shard_map`` over the mesh's session axis: inputs must be global arrays
     whose session axis is a multiple of the mesh size (``SessionLayout.put``)
     and env_params replicated. ``session_chunk`` runs each device's sessions'
@@ -184,15 +191,14 @@ class PrimitivePrograms:
 
         trainers = list(self.trainers.values())
         names = list(self.trainers)
-        planners = [per(t.plan_trial, (0,)) for t in trainers]  # chunked: the memory is there
 
         def init(keys, env_params, prev):
             out = init_groups(trainers, [keys[v] for v in names], env_params, [prev[v] for v in names])
             return dict(zip(names, out))
 
-        def learn(sessions, env_params, prev):
-            out = learn_groups(trainers, [sessions[v] for v in names], env_params, [prev[v] for v in names],
-                               plan_trial=lambda g, t, s: planners[g](s))
+        def act(sessions, plans, env_params, prev):
+            out = act_groups(trainers, [sessions[v] for v in names], [plans[v] for v in names], env_params,
+                             [prev[v] for v in names])
             return dict(zip(names, out))
 
         def evaluate(policies, env_params, keys, prev):
@@ -210,8 +216,26 @@ class PrimitivePrograms:
             }
 
         self.init = dist.shard_sessions(init, mesh, replicated_args=(1,), n_args=3)
-        self.learn = dist.shard_sessions(learn, mesh, replicated_args=(1,), n_args=3)
+        self.session_shapes = lambda keys: session_shapes(self.trainers, keys)
+        # the learning trial: per variant GP fit and policy optimisation (chunked: the
+        # memory is there), then the joint episodes; separate programs (see pipeline)
+        stages = {"act": dist.shard_sessions(act, mesh, replicated_args=(2,), n_args=4)}
+        for v, t in self.trainers.items():
+            stages[f"gp:{v}"] = dist.shard_sessions(per(t.fit_dynamics, (0,)), mesh, (), n_args=1)
+            stages[f"policy:{v}"] = dist.shard_sessions(per(t.plan_from_model, (0, 0)), mesh, (), n_args=2)
+        self.learn = LearnPipeline(names, stages, None if mesh is None else NamedSharding(mesh, PartitionSpec(dist.AXIS)))
         self.evaluate = dist.shard_sessions(evaluate, mesh, replicated_args=(1,), n_args=4)
+
+
+def session_shapes(trainers: dict, keys: dict) -> dict:
+    """Abstract (shape, dtype) batched Sessions of ``init(keys, ...)``, per variant.
+
+    They are those of ``new_session``: the random trials and ``start_policy``
+    change no shape or dtype. Tracing only ``new_session`` spares the random
+    trials' MJX episodes a second trace (seconds, on the critical path of the
+    background compilation).
+    """
+    return {v: jax.eval_shape(jax.vmap(t.new_session), keys[v])[0] for v, t in trainers.items()}
 
 
 @functools.lru_cache(maxsize=16)
@@ -531,9 +555,7 @@ class _BackgroundCompiler:
         prev_in = self._spread(_previous_policies(config, primitive, prev_shapes))
         progs = _programs_for(config, primitive, parallel, mesh, layout, env_params_in, prev_in)
         keys = layout.put(_session_keys(config.seed, pi, config.variants, config.n_seeds))
-        sess = jax.eval_shape(lambda k: {v: o[0] for v, o in progs.init(k, env_params_in, prev_in).items()},
-                              keys)
-        return progs, keys, self._spread(sess), prev_in
+        return progs, keys, self._spread(progs.session_shapes(keys)), prev_in
 
     def _lower(self, pi, kind, prev_shapes):
         """Lower (primitive ``pi``, ``kind``); return the future of its compilation (None: failed)."""
@@ -548,10 +570,17 @@ class _BackgroundCompiler:
                         layout.put(_evaluation_keys(config, pi)),
                         self._spread(_previous_policies(seq, primitive, prev_shapes)))
                 lowered = progs.evaluate.lower(*args)
+            elif kind == "learn":  # stage by stage: each compiles as soon as it is lowered
+                progs, keys, sess, prev_in = self._inputs(pi, prev_shapes)
+                stages = {}
+                for name, lowered in progs.learn.lower_stages(sess, env_params_in, prev_in):
+                    stages[name] = self._pool.submit(self._compile, primitive, f"learn.{name}", lowered,
+                                                     time.perf_counter() - t0)
+                    t0 = time.perf_counter()
+                return _PendingPipeline(self, primitive, progs.learn, stages)
             else:
                 progs, keys, sess, prev_in = self._inputs(pi, prev_shapes)
-                fn, first = (progs.init, keys) if kind == "init" else (progs.learn, sess)
-                lowered = fn.lower(first, env_params_in, prev_in)
+                lowered = progs.init.lower(keys, env_params_in, prev_in)
             return self._pool.submit(self._compile, primitive, kind, lowered, time.perf_counter() - t0)
         except Exception as e:  # the loop compiles it itself
             self._progress(f"[{primitive}] background lowering of {kind} failed: {type(e).__name__}: {e}")
@@ -614,6 +643,24 @@ class _BackgroundCompiler:
         self._pool.shutdown(wait=wait, cancel_futures=True)
 
 
+class _PendingPipeline:
+    """The background compilations of one learn pipeline's stages; ``result()``
+    waits for them: the :class:`LearnPipeline` of executables, or ``None`` if a
+    stage failed (the loop then runs the jitted pipeline)."""
+
+    def __init__(self, compiler, primitive, pipeline, stages):
+        self._compiler, self._primitive, self._pipeline, self._stages = compiler, primitive, pipeline, stages
+
+    def result(self):
+        exes = {name: fut.result() for name, fut in self._stages.items()}
+        if any(e is None for e in exes.values()):
+            return None
+        seconds = self._compiler.seconds
+        seconds[f"{self._primitive}/learn_compile_s"] = sum(
+            seconds.get(f"{self._primitive}/learn.{name}_compile_s", 0.0) for name in exes)
+        return self._pipeline.map_stages(lambda name, _: exes[name])
+
+
 def _programs_for(config, primitive, parallel, mesh, layout, env_params_in, prev_in):
     """The primitive's programs under ``parallel``, resolving ``session_chunk='auto'``."""
     if parallel is None:
@@ -631,10 +678,8 @@ def _programs_for(config, primitive, parallel, mesh, layout, env_params_in, prev
 
         probe = primitive_programs(config, primitive, mesh, None, parallel.remat)
         keys = layout.put(_session_keys(config.seed, 0, config.variants, config.n_seeds))
-        sess = jax.eval_shape(lambda k: {v: o[0] for v, o in probe.init(k, env_params_in, prev_in).items()},
-                              keys)
         sess = jax.tree_util.tree_map(
-            lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=layout.sharding), sess)
+            lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=layout.sharding), probe.session_shapes(keys))
         chunk = dist.auto_session_chunk(probe.learn, (sess, env_params_in, prev_in),
                                         layout.n_pad // mesh.size)
     return primitive_programs(config, primitive, mesh, chunk, parallel.remat)

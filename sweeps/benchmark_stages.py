@@ -2,8 +2,10 @@
 
 For each primitive, times (compilation excluded, reported separately):
 
-* ``learn``: the sweep's own program (``PrimitivePrograms.learn``: every
-  variant's sessions, GP fit → policy optimisation → MJX episode → record);
+* ``learn``: the sweep's own programs (``PrimitivePrograms.learn``: every
+  variant's sessions, GP fit → policy optimisation → MJX episode → record;
+  since session 9 a pipeline of stage programs, compiled side by side with
+  ``default_compile_workers()`` threads: its compile time is their wall time);
 * per variant, its stages alone, vmapped over the sessions: ``gp_fit``
   (``fit_gp``), ``policy_opt`` (``optimise_policy``), ``episode`` (the MJX
   rollout of the policy, ``Trainer.run_policy``);
@@ -27,6 +29,7 @@ peak, the sweep time the trial times imply, and the peak device memory.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import json
 import os
 import platform
@@ -62,7 +65,14 @@ def _time(fn, args, reps, what=""):
     Prints the compile time as soon as it is known (a run cut off by a time limit
     still tells where its time went)."""
     t0 = time.perf_counter()
-    compiled = (fn if hasattr(fn, "lower") else jax.jit(fn)).lower(*args).compile()
+    lowered = (fn if hasattr(fn, "lower") else jax.jit(fn)).lower(*args)
+    if hasattr(lowered, "stages"):  # a LearnPipeline: its stages compile side by side, as in the sweep
+        from softpeg_jax.sweep import default_compile_workers  # (absent in a --baseline before session 8)
+
+        with concurrent.futures.ThreadPoolExecutor(default_compile_workers()) as pool:
+            compiled = lowered.compile(pool)
+    else:
+        compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
     if what:
         print(f"  ({what}: compiled in {compile_s:.1f} s)", flush=True)

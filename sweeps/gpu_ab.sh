@@ -12,7 +12,7 @@ base=${2:-}
 only=${3:-both}  # both | current | baseline
 here=$PWD
 run() { local tag=$1 lim=$2 t0; t0=$(date +%s); shift 2
-  echo "=== $tag"; timeout "$lim" "$@" 2>&1 | grep -v -i -E "warn"
+  echo "=== $tag"; timeout "$lim" "$@" 2>&1 | grep --line-buffered -v -i -E "warn"
   echo "=== $tag wall $(( $(date +%s) - t0 )) s"; }
 old=(env -C "$base" PYTHONPATH="$here/$base:${PYTHONPATH:-}")  # the baseline's own package and scripts
 IFS=, read -ra P <<< "$prims"

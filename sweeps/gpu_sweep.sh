@@ -13,7 +13,7 @@ resume=""
 [ -f runs/paper/config.json ] && resume="--resume"
 start=$(date +%s)
 timeout "$budget" python3 -m softpeg_jax sweep --preset paper --out runs/paper --single-device \
-  --precompile $resume "$@" 2>&1 | grep -v -i -E "warp|warn" | tee -a "$out/paper.log"
+  --precompile $resume "$@" 2>&1 | grep --line-buffered -v -i -E "warp|warn" | tee -a "$out/paper.log"
 echo "sweep rc=${PIPESTATUS[0]} wall=$(( $(date +%s) - start ))s $resume" | tee -a "$out/paper.log"
 tar czf "$out/paper_run.tgz" runs/paper 2>/dev/null; cp runs/paper/results.json runs/paper/table.md runs/paper/fig4.png "$out/" 2>/dev/null
 exit 0

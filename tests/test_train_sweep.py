@@ -20,6 +20,7 @@ from softpeg_jax import cli
 from softpeg_jax.checkpoint import CheckpointError, RunFolder, restore_policy
 from softpeg_jax.envs import default_params
 from softpeg_jax.pilco.train import TrainConfig, init_groups, learn_groups, make_train, variant_dims
+from softpeg_jax.pipeline import stage_names
 from softpeg_jax.policy import policy_action
 from softpeg_jax.sweep import SweepConfig, primitive_programs, report_interrupted, run_sweep
 
@@ -73,6 +74,12 @@ def test_one_jitted_call_trains_seeds_by_variants_and_matches_unbatched():
     out = progs.init({v: keys for v in TINY.variants}, params, prev)
     sessions = {v: o[0] for v, o in out.items()}
     trials = {v: [o[1]] for v, o in out.items()}
+    # the background compiler's and resume's cheap session shapes are init's
+    shapes = progs.session_shapes({v: keys for v in TINY.variants})
+    for v in TINY.variants:
+        assert jax.tree_util.tree_structure(shapes[v]) == jax.tree_util.tree_structure(sessions[v])
+        assert [(a.shape, a.dtype) for a in jax.tree_util.tree_leaves(shapes[v])] == [
+            (a.shape, a.dtype) for a in jax.tree_util.tree_leaves(sessions[v])]
     for _ in range(TINY.n_learning_trials):
         out = progs.learn(sessions, params, prev)
         sessions = {v: o[0] for v, o in out.items()}
@@ -215,17 +222,20 @@ def test_corrupt_checkpoint_gives_a_clear_error(uninterrupted, tmp_path):
 
 
 def test_precompiled_sweep_gives_the_same_results(uninterrupted, tmp_path):
-    """``precompile=2`` compiles the learn and evaluation programs ahead of time, two at
-    once in background threads; the loop runs those executables, with the same results,
+    """``precompile=2`` compiles the learn pipeline's stages and the evaluation programs
+    ahead of time, two at once in background threads; the loop runs those executables, with the same results,
     and records how long it waited for each."""
     out, results = uninterrupted
     lines = []
     pre = run_sweep(TINY, str(tmp_path / "pre"), progress=lines.append, precompile=2)
     for kind in ("learn", "evaluate"):
-        assert any(f"[fit] {kind} program compiled in the background" in line for line in lines), lines
         assert f"[fit] {kind}: running the background-compiled program" in lines, lines
         assert pre["timing"][f"background/fit/{kind}_compile_s"] > 0
         assert pre["timing"][f"background/fit/{kind}_wait_s"] >= 0
+    # the learn program's stages compile one by one (lowered in stage order)
+    for kind in ["evaluate"] + [f"learn.{name}" for name in stage_names(TINY.variants)]:
+        assert any(f"[fit] {kind} program compiled in the background" in line for line in lines), lines
+        assert pre["timing"][f"background/fit/{kind}_compile_s"] > 0
     assert not any("refused" in line or "failed" in line for line in lines), lines
     with pytest.raises(ValueError, match="compile workers"):
         run_sweep(TINY, str(tmp_path / "bad"), precompile=-1)

@@ -220,7 +220,8 @@ class Trainer(NamedTuple):
     ``fit_dynamics`` and ``improve_policy`` are the first two stages of
     ``learn_trial`` on their own (for profiling and for users who drive the
     loop themselves); ``learn_trial`` is exactly them, then an episode.
-    ``learn_trial`` is also ``plan_trial`` (GP fit + policy optimisation) →
+    ``learn_trial`` is also ``plan_trial`` (GP fit + policy optimisation, i.e.
+    ``plan_from_model(session, fit_dynamics(session))``) →
     the episode of ``episode_group(k_start, k_ep, prev, policy)`` (batched; see
     :func:`~softpeg_jax.pilco.episodes.run_episodes`, which runs several
     variants' groups on one MJX step) → ``finish_trial``; ``init`` is
@@ -236,6 +237,7 @@ class Trainer(NamedTuple):
     fit_dynamics: Callable[..., Any]
     improve_policy: Callable[..., tuple[TrainedPolicy, jax.Array, jax.Array]]
     plan_trial: Callable[..., "TrialPlan"]
+    plan_from_model: Callable[..., "TrialPlan"]
     episode_group: Callable[..., EpisodeGroup]
     finish_trial: Callable[..., tuple[Session, TrialMetrics]]
     new_session: Callable[..., tuple[Session, jax.Array]]
@@ -524,7 +526,8 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         return jnp.where(session.mask[:, None], X, 0.0), session.targets / pol.state_scale
 
     def fit_dynamics(session, key=None):
-        """GP dynamics on the session's data in normalised coordinates -> ``GPModel``."""
+        """GP dynamics on the session's data in normalised coordinates -> ``GPModel``
+        (default key: the one ``plan_trial`` uses)."""
         X, Y = normalised_data(session)
         key = jax.random.split(session.key, 5)[1] if key is None else key
         return fit_gp(key, X, Y, session.mask, config.gp)[0]
@@ -548,13 +551,17 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         policy = session.policy._replace(params=_tree_where(ok, params, session.policy.params))
         return policy, predicted, ok
 
-    def plan_trial(session):
-        """The learning half of a trial: fit the GP, optimise the policy -> :class:`TrialPlan`."""
-        key, k_gp, k_opt, k_start, k_ep = jax.random.split(session.key, 5)
-        gp_model = fit_dynamics(session, k_gp)
+    def plan_from_model(session, gp_model):
+        """The second half of ``plan_trial``: optimise the policy against ``gp_model``
+        (``fit_dynamics(session)``, the same key) -> :class:`TrialPlan`."""
+        key, _, k_opt, k_start, k_ep = jax.random.split(session.key, 5)
         params, predicted, ok = improve_policy(session, gp_model, k_opt)
         gp_info = (gp_model.lengthscales, gp_model.signal_var, gp_model.noise_var)
         return TrialPlan(key, k_start, k_ep, params, predicted, ok, gp_info)
+
+    def plan_trial(session):
+        """The learning half of a trial: fit the GP, optimise the policy -> :class:`TrialPlan`."""
+        return plan_from_model(session, fit_dynamics(session))
 
     def finish_trial(session, plan, obs, actions):
         """Append the episode of ``plan`` (obs (T+1, 6), actions (T, F)) -> (Session, TrialMetrics)."""
@@ -602,7 +609,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
     # init and learn_trial refer to this name; the closures read it when called
     trainer = Trainer(init=init, learn_trial=learn_trial, train=train, run_policy=run_policy,
                       run_chain=run_chain, fit_dynamics=fit_dynamics, improve_policy=improve_policy,
-                      plan_trial=plan_trial, episode_group=episode_group, finish_trial=finish_trial,
+                      plan_trial=plan_trial, plan_from_model=plan_from_model, episode_group=episode_group, finish_trial=finish_trial,
                       new_session=new_session, random_split=random_split, random_group=random_group,
                       finish_random=finish_random, start_policy=start_policy, config=config, env=env)
     return trainer
@@ -675,10 +682,22 @@ def learn_groups(trainers: Sequence[Trainer], sessions, env_params, prevs, plan_
 
     Returns per group ``(Session, TrialMetrics)`` batched over the group's sessions.
     """
-    env = _shared_env(trainers)
+    _shared_env(trainers)
     if plan_trial is None:
         plan_trial = lambda g, t, s: jax.vmap(t.plan_trial)(s)  # noqa: E731
     plans = [plan_trial(g, t, s) for g, (t, s) in enumerate(zip(trainers, sessions))]
+    return act_groups(trainers, sessions, plans, env_params, prevs)
+
+
+def act_groups(trainers: Sequence[Trainer], sessions, plans, env_params, prevs):
+    """The acting half of a learning trial: every group's episodes of its batched
+    :class:`TrialPlan` on one MJX step, then ``finish_trial``.
+
+    ``learn_groups`` is the plans, then this; the sweep runs the two halves as
+    separate programs (:class:`softpeg_jax.pipeline.LearnPipeline`).
+    Returns per group ``(Session, TrialMetrics)`` batched over the group's sessions.
+    """
+    env = _shared_env(trainers)
     groups = [t.episode_group(p.k_start, p.k_ep, tuple(pr), p.policy) for t, p, pr in zip(trainers, plans, prevs)]
     episodes = run_episodes(env, env_params, groups)
     return [jax.vmap(t.finish_trial)(s, p, ep[1], ep[2]) for t, s, p, ep in zip(trainers, sessions, plans, episodes)]

@@ -1,0 +1,127 @@
+"""A learning trial of every variant as a pipeline of separately compiled programs.
+
+The sweep's learning trial (``PrimitivePrograms.learn``) is, per variant v,
+
+* ``gp:v``     ``(sessions[v]) -> GPModel``: the GP dynamics fit;
+* ``policy:v`` ``(sessions[v], gp) -> TrialPlan``: the policy optimisation;
+
+then one
+
+* ``act``      ``(sessions, plans, env_params, prev) -> {v: (Session, TrialMetrics)}``:
+  every variant's episodes on one batched MJX step and the bookkeeping
+  (:func:`~softpeg_jax.pilco.train.act_groups`).
+
+Each stage is its own ``jit``. The arithmetic is that of one fused program
+(:func:`~softpeg_jax.pilco.train.learn_groups`), but 2·V + 1 smaller XLA
+programs compile side by side in a thread pool (XLA compiles without the
+GIL): on one H100 the fused paper-preset fit trial took 52 s to compile, and
+its largest stage compiled alone takes about 17 s. The GP models and plans
+between stages stay on the device (no host round trip), and each stage is
+dispatched asynchronously, so the device runs the stages back to back.
+
+A :class:`LearnPipeline` holds one callable per stage: jitted functions
+(:meth:`LearnPipeline.lower` lowers them), ``jax.stages.Lowered`` objects
+(:meth:`LearnPipeline.compile`) or compiled executables; a pipeline of
+compiled stages is called like the jitted one.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Iterator, Mapping, NamedTuple, Sequence
+
+import jax
+
+__all__ = ["LearnPipeline", "MemoryEstimate", "stage_names"]
+
+
+def stage_names(variants: Sequence[str]) -> tuple[str, ...]:
+    """The stages in lowering order: ``gp:v, policy:v`` per variant (the full
+    variants first: they take longest to compile), then ``act``."""
+    ordered = sorted(variants, key=lambda v: not v.startswith("full"))
+    return tuple(s for v in ordered for s in (f"gp:{v}", f"policy:{v}")) + ("act",)
+
+
+class MemoryEstimate(NamedTuple):
+    """The largest stage's ``memory_analysis()`` fields (bytes), for
+    :func:`softpeg_jax.distributed.auto_session_chunk`."""
+
+    argument_size_in_bytes: int
+    output_size_in_bytes: int
+    temp_size_in_bytes: int
+
+
+class LearnPipeline:
+    """``learn(sessions, env_params, prev) -> {variant: (Session, TrialMetrics)}`` as stages.
+
+    Args:
+      variants: the variant names, in the order of the output dict.
+      stages: stage name (:func:`stage_names`) -> callable (jitted, lowered or compiled).
+      sharding: the sharding of every stage output's leading session axis
+        (``None`` on one device); attached to the abstract intermediate
+        arguments when lowering.
+    """
+
+    def __init__(self, variants: Sequence[str], stages: Mapping[str, Any], sharding=None):
+        self.variants = tuple(variants)
+        missing = set(stage_names(self.variants)) - set(stages)
+        if missing:
+            raise ValueError(f"LearnPipeline: missing stages {sorted(missing)}")
+        self.stages = dict(stages)
+        self.sharding = sharding
+
+    def __call__(self, sessions, env_params, prev):
+        st = self.stages
+        plans = {v: st[f"policy:{v}"](sessions[v], st[f"gp:{v}"](sessions[v])) for v in self.variants}
+        return st["act"](sessions, plans, env_params, prev)
+
+    def _abstract(self, lowered) -> Any:
+        """Abstract arguments for the next stage from a lowered stage's outputs."""
+        return jax.tree_util.tree_map(
+            lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=self.sharding), lowered.out_info)
+
+    def lower_stages(self, sessions, env_params, prev) -> Iterator[tuple[str, Any]]:
+        """Lower the (jitted) stages one at a time, in :func:`stage_names` order;
+        yields ``(name, jax.stages.Lowered)``. Arguments concrete or abstract
+        (``jax.ShapeDtypeStruct`` with the input shardings)."""
+        gp, plans = {}, {}
+        for name in stage_names(self.variants):
+            kind, _, v = name.partition(":")
+            fn = self.stages[name]
+            if kind == "gp":
+                lowered = fn.lower(sessions[v])
+                gp[v] = self._abstract(lowered)
+            elif kind == "policy":
+                lowered = fn.lower(sessions[v], gp[v])
+                plans[v] = self._abstract(lowered)
+            else:
+                lowered = fn.lower(sessions, {v: plans[v] for v in self.variants}, env_params, prev)
+            yield name, lowered
+
+    def lower(self, sessions, env_params, prev) -> "LearnPipeline":
+        """The pipeline of ``jax.stages.Lowered`` stages for these arguments."""
+        return LearnPipeline(self.variants, dict(self.lower_stages(sessions, env_params, prev)), self.sharding)
+
+    def compile(self, pool=None) -> "LearnPipeline":
+        """Compile lowered stages (side by side in ``pool``, a
+        ``concurrent.futures.Executor``, if given) -> pipeline of executables."""
+        if pool is None:
+            return self.map_stages(lambda name, s: s.compile())
+        futures = {name: pool.submit(s.compile) for name, s in self.stages.items()}
+        return LearnPipeline(self.variants, {n: f.result() for n, f in futures.items()}, self.sharding)
+
+    def map_stages(self, f: Callable[[str, Any], Any]) -> "LearnPipeline":
+        """The pipeline with every stage ``s`` replaced by ``f(name, s)``."""
+        return LearnPipeline(self.variants, {n: f(n, s) for n, s in self.stages.items()}, self.sharding)
+
+    def memory_analysis(self) -> MemoryEstimate | None:
+        """Compiled stages: the fields of the stage whose arguments, outputs and
+        temporaries sum highest (stages run one after the other); ``None``
+        if a backend reports none."""
+        rows = []
+        for s in self.stages.values():
+            ma = s.memory_analysis()
+            if ma is None:
+                return None
+            rows.append(MemoryEstimate(int(ma.argument_size_in_bytes), int(ma.output_size_in_bytes),
+                                       int(ma.temp_size_in_bytes)))
+        return max(rows, key=sum)

@@ -1,0 +1,77 @@
+"""LearnPipeline: stages lowered in order, compiled side by side, called like the jits.
+
+Toy stages (small jitted functions of the same signatures as the sweep's), so
+this is quick; the sweep's own pipeline is checked in test_train_sweep.py.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from softpeg_jax.pipeline import LearnPipeline, stage_names
+
+VARIANTS = ("low", "full")
+
+
+def _toy_pipeline():
+    def gp(v):
+        return jax.jit(lambda s: {"w": s["x"] * (2.0 if v == "low" else 3.0)})
+
+    def policy(s, model):
+        return {"p": jnp.sum(model["w"] * s["x"], axis=-1), "k": s["x"][:, 0]}
+
+    def act(sessions, plans, env_params, prev):
+        return {v: (sessions[v]["x"] + plans[v]["p"][:, None] * env_params, plans[v]["k"] + prev[v])
+                for v in sessions}
+
+    stages = {"act": jax.jit(act)}
+    for v in VARIANTS:
+        stages[f"gp:{v}"] = gp(v)
+        stages[f"policy:{v}"] = jax.jit(policy)
+    return LearnPipeline(VARIANTS, stages)
+
+
+def _args():
+    sessions = {"low": {"x": jnp.arange(6.0).reshape(3, 2)}, "full": {"x": jnp.arange(12.0).reshape(3, 4)}}
+    return sessions, jnp.asarray(0.5), {v: jnp.ones(3) for v in VARIANTS}
+
+
+def test_stage_order_puts_full_variants_first_and_act_last():
+    assert stage_names(("low", "full")) == ("gp:full", "policy:full", "gp:low", "policy:low", "act")
+    assert stage_names(("low",)) == ("gp:low", "policy:low", "act")
+
+
+def test_pipeline_lowers_compiles_in_a_pool_and_matches_the_jits():
+    pipe = _toy_pipeline()
+    sessions, env_params, prev = _args()
+    expected = pipe(sessions, env_params, prev)
+    abstract = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), (sessions, env_params, prev))
+    names = [name for name, _ in pipe.lower_stages(*abstract)]
+    assert names == list(stage_names(VARIANTS))
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        compiled = pipe.lower(*abstract).compile(pool)
+    for a, b in zip(jax.tree_util.tree_leaves(compiled(sessions, env_params, prev)),
+                    jax.tree_util.tree_leaves(expected)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # hand-checked values: low p = sum(2 x * x), full p = sum(3 x * x)
+    x = np.arange(6.0).reshape(3, 2)
+    np.testing.assert_allclose(np.asarray(expected["low"][0]), x + 0.5 * (2 * x * x).sum(1)[:, None])
+    # sequential compilation gives the same executables' results; memory of the largest stage
+    seq = pipe.lower(sessions, env_params, prev).compile()
+    ma = seq.memory_analysis()
+    assert ma is None or sum(ma) >= 12 * 8  # the full variant's sessions are an argument of act
+    with pytest.raises(TypeError):  # a compiled stage checks its arguments
+        seq({v: {"x": s["x"][:2]} for v, s in sessions.items()}, env_params, prev)
+
+
+def test_pipeline_refuses_missing_stages():
+    pipe = _toy_pipeline()
+    stages = dict(pipe.stages)
+    del stages["policy:full"]
+    with pytest.raises(ValueError, match="missing stages.*policy:full"):
+        LearnPipeline(VARIANTS, stages)
