@@ -345,10 +345,13 @@ def run_sweep(
     trials_this_call = 0
 
     start_pi = 0 if state is None else int(state["progress"]["primitive"])
-    compiled = (_BackgroundCompiler(config, parallel, mesh, layout, env_params_in, policies, start_pi,
-                                    skip_first_init=True, progress=progress,
-                                    workers=None if precompile is True else precompile)
-                if precompile else None)
+    compiled = None
+
+    def start_background(skip_first_init):
+        return _BackgroundCompiler(config, parallel, mesh, layout, env_params_in, policies, start_pi,
+                                   skip_first_init=skip_first_init, progress=progress,
+                                   workers=None if precompile is True else precompile)
+
     try:
         for pi, primitive in enumerate(config.primitives):
             if pi < start_pi:
@@ -359,6 +362,8 @@ def run_sweep(
             prev_in = layout.put(prev)
             progs = _programs_for(config, primitive, parallel, mesh, layout, env_params_in, prev_in)
             if state is not None and state["progress"]["primitive"] == pi and state["sessions"]:
+                if precompile and compiled is None:
+                    compiled = start_background(skip_first_init=True)
                 sessions = layout.put(
                     ckpt.sessions_from_tree(state["sessions"], progs, config, env_params, prev))
                 done = int(state["progress"]["trial"])
@@ -366,7 +371,15 @@ def run_sweep(
             else:
                 t0 = time.perf_counter()
                 keys = layout.put(_session_keys(config.seed, pi, config.variants, config.n_seeds))
-                init = progs.init if compiled is None else compiled.program(primitive, "init", progs.init)
+                if precompile and compiled is None:
+                    # The first random-trial program is needed at once: trace it here
+                    # before the background lowering starts (tracing holds the GIL),
+                    # then compile it while the background lowers the learn stages.
+                    lowered = progs.init.lower(keys, env_params_in, prev_in)
+                    compiled = start_background(skip_first_init=True)
+                    init = lowered.compile()
+                else:
+                    init = progs.init if compiled is None else compiled.program(primitive, "init", progs.init)
                 out = init(keys, env_params_in, prev_in)
                 sessions = {v: o[0] for v, o in out.items()}
                 host = layout.get({v: o[1] for v, o in out.items()})
@@ -506,7 +519,13 @@ class _BackgroundCompiler:
     lowering thread (tracing holds the GIL), in that order, and handed to a
     pool of ``workers`` threads that compile (XLA compiles without the GIL, so
     this overlaps the running programs and, with several workers, the
-    compilations each other). :meth:`program` hands the loop the executable,
+    compilations each other). The start primitive's programs come first and
+    compile as soon as they are lowered (the loop waits for them); the later
+    primitives' and the evaluation programs are lowered only once those are
+    compiled, and compile at most ``max(1, workers // 2)`` at a time (they
+    have a whole primitive's training to finish in, and every compilation
+    takes host cores from the training programs' kernel launches).
+    :meth:`program` hands the loop the executable,
     which checks its arguments on every call; a failed compilation or a
     mismatch is logged and the loop's own ``jit`` takes over. ``seconds``
     records each program's compile time and how long the loop waited for it.
@@ -515,10 +534,14 @@ class _BackgroundCompiler:
     def __init__(self, config, parallel, mesh, layout, env_params_in, policies, start_pi,
                  skip_first_init, progress, workers=None):
         import concurrent.futures
+        import threading
 
         workers = default_compile_workers() if workers is None else workers
         self._args = (config, parallel, mesh, layout, env_params_in)
         self._progress = progress
+        self._start_pi = start_pi
+        self._critical = []  # compile futures of the start primitive (the lowering thread only)
+        self._later_slots = threading.BoundedSemaphore(max(1, workers // 2))
         self._lower_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="softpeg-lower")
         self._pool = concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="softpeg-compile")
         self._futures = {}
@@ -559,8 +582,14 @@ class _BackgroundCompiler:
 
     def _lower(self, pi, kind, prev_shapes):
         """Lower (primitive ``pi``, ``kind``); return the future of its compilation (None: failed)."""
+        import concurrent.futures
+
         config, parallel, mesh, layout, env_params_in = self._args
         primitive = config.primitives[pi]
+        later = pi != self._start_pi or kind == "evaluate"
+        if later:  # the start primitive's programs compile first, alone
+            concurrent.futures.wait(self._critical)
+        submit = functools.partial(self._submit, later)
         try:
             t0 = time.perf_counter()
             if kind == "evaluate":
@@ -574,19 +603,27 @@ class _BackgroundCompiler:
                 progs, keys, sess, prev_in = self._inputs(pi, prev_shapes)
                 stages = {}
                 for name, lowered in progs.learn.lower_stages(sess, env_params_in, prev_in):
-                    stages[name] = self._pool.submit(self._compile, primitive, f"learn.{name}", lowered,
-                                                     time.perf_counter() - t0)
+                    stages[name] = submit(primitive, f"learn.{name}", lowered, time.perf_counter() - t0)
                     t0 = time.perf_counter()
                 return _PendingPipeline(self, primitive, progs.learn, stages)
             else:
                 progs, keys, sess, prev_in = self._inputs(pi, prev_shapes)
                 lowered = progs.init.lower(keys, env_params_in, prev_in)
-            return self._pool.submit(self._compile, primitive, kind, lowered, time.perf_counter() - t0)
+            return submit(primitive, kind, lowered, time.perf_counter() - t0)
         except Exception as e:  # the loop compiles it itself
             self._progress(f"[{primitive}] background lowering of {kind} failed: {type(e).__name__}: {e}")
             return None
 
-    def _compile(self, primitive, kind, lowered, lower_s):
+    def _submit(self, later, primitive, kind, lowered, lower_s):
+        fut = self._pool.submit(self._compile, primitive, kind, lowered, lower_s, later)
+        if not later:
+            self._critical.append(fut)
+        return fut
+
+    def _compile(self, primitive, kind, lowered, lower_s, later=False):
+        if later:
+            with self._later_slots:
+                return self._compile(primitive, kind, lowered, lower_s)
         try:
             t0 = time.perf_counter()
             exe = lowered.compile()

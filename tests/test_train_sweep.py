@@ -142,7 +142,9 @@ def test_resume_after_interrupt_equals_uninterrupted(uninterrupted, tmp_path):
     assert not os.path.exists(os.path.join(out, "results.json"))
     with pytest.raises(ValueError, match="not finished any primitive"):
         report_interrupted(out, progress=lambda s: None)
-    resumed = run_sweep(TINY, out, resume=True, progress=lambda s: None)
+    # resumed with the learn stages compiled in the background (the restored sessions' shapes)
+    resumed = run_sweep(TINY, out, resume=True, progress=lambda s: None, precompile=1)
+    assert resumed["timing"]["background/fit/learn_compile_s"] > 0
     for v in ("low", "full"):
         a = np.asarray(resumed["results"]["fit"][v]["error"])
         b = np.asarray(results["results"]["fit"][v]["error"])
