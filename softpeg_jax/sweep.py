@@ -524,7 +524,8 @@ class _BackgroundCompiler:
     primitives' and the evaluation programs are lowered only once those are
     compiled, and compile at most ``max(1, workers // 2)`` at a time (they
     have a whole primitive's training to finish in, and every compilation
-    takes host cores from the training programs' kernel launches).
+    takes host cores from the training programs' kernel launches; their
+    threads run at a lower OS priority).
     :meth:`program` hands the loop the executable,
     which checks its arguments on every call; a failed compilation or a
     mismatch is logged and the loop's own ``jit`` takes over. ``seconds``
@@ -622,6 +623,7 @@ class _BackgroundCompiler:
 
     def _compile(self, primitive, kind, lowered, lower_s, later=False):
         if later:
+            _lower_thread_priority()
             with self._later_slots:
                 return self._compile(primitive, kind, lowered, lower_s)
         try:
@@ -678,6 +680,19 @@ class _BackgroundCompiler:
         """Stop: cancel what has not started; ``wait`` for what is running."""
         self._lower_pool.shutdown(wait=wait, cancel_futures=True)
         self._pool.shutdown(wait=wait, cancel_futures=True)
+
+
+def _lower_thread_priority(niceness: int = 10) -> None:
+    """Make the calling thread (and the compiler threads it starts) yield the
+    host's cores to the training loop's kernel launches: Linux nice values are
+    per thread and inherited by new threads. Best effort (no-op elsewhere)."""
+    import threading
+
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, max(os.getpriority(os.PRIO_PROCESS, tid), niceness))
+    except (AttributeError, OSError):
+        pass
 
 
 class _PendingPipeline:
