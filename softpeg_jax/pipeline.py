@@ -42,8 +42,10 @@ def stage_names(variants: Sequence[str]) -> tuple[str, ...]:
 
 
 class MemoryEstimate(NamedTuple):
-    """The largest stage's ``memory_analysis()`` fields (bytes), for
-    :func:`softpeg_jax.distributed.auto_session_chunk`."""
+    """``memory_analysis()``-like fields (bytes) of a whole pipeline, for
+    :func:`softpeg_jax.distributed.auto_session_chunk`: each the largest over
+    the stages (``act``'s arguments hold every variant's sessions and plans,
+    the buffers alive between stages)."""
 
     argument_size_in_bytes: int
     output_size_in_bytes: int
@@ -114,14 +116,14 @@ class LearnPipeline:
         return LearnPipeline(self.variants, {n: f(n, s) for n, s in self.stages.items()}, self.sharding)
 
     def memory_analysis(self) -> MemoryEstimate | None:
-        """Compiled stages: the fields of the stage whose arguments, outputs and
-        temporaries sum highest (stages run one after the other); ``None``
-        if a backend reports none."""
+        """Compiled stages: per field, the largest over the stages (they run one
+        after the other; taking each maximum separately errs on the large side);
+        ``None`` if a backend reports none."""
         rows = []
         for s in self.stages.values():
             ma = s.memory_analysis()
             if ma is None:
                 return None
-            rows.append(MemoryEstimate(int(ma.argument_size_in_bytes), int(ma.output_size_in_bytes),
-                                       int(ma.temp_size_in_bytes)))
-        return max(rows, key=sum)
+            rows.append((int(ma.argument_size_in_bytes), int(ma.output_size_in_bytes),
+                         int(ma.temp_size_in_bytes)))
+        return MemoryEstimate(*(max(col) for col in zip(*rows)))

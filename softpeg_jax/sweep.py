@@ -5,8 +5,9 @@
 is one ``vmap`` over the sessions per variant for the GP fit and for the
 policy optimisation, and one batched MJX step for every variant's episodes
 (the low-dim variant is not padded to full size), each stage its own jitted
-program (:class:`~softpeg_jax.pipeline.LearnPipeline`: they compile side by
-side; the device runs them back to back without a host round trip). It
+program (:class:`~softpeg_jax.pipeline.LearnPipeline`: with ``precompile``
+they compile side by side; the device runs them back to back without a host
+round trip). It
 checkpoints after every ``checkpoint_every`` trials with orbax, and writes
 ``config.json``, ``results.json``, ``fig4.png`` and ``table.md`` into
 ``out_dir``. ``resume=True`` continues from the latest checkpoint.
@@ -297,9 +298,14 @@ def run_sweep(
         programs) ahead of time in the background while the earlier ones run;
         the loop then calls those executables. ``True``:
         :func:`default_compile_workers` compilations at once; an int: that
-        many. Never changes the results. ``timing`` then holds
-        ``background/{primitive}/{kind}_compile_s`` and ``_wait_s`` (how long
-        the loop waited for that program).
+        many. The same programs as the loop's own ``jit``; on XLA:CPU the
+        results have been seen to differ from the jit's in the last bits
+        (about 1e-11 relative in GP hyperparameters). ``timing`` then holds
+        ``background/{primitive}/{kind}_compile_s`` (lowering + compilation;
+        for ``learn``, the wall time from the start of its lowering to the
+        end of its last stage's compilation, each stage's own as
+        ``learn.{stage}_compile_s``) and ``_wait_s`` (how long the loop
+        waited for that program).
 
     Returns:
       ``{"results": {primitive: {variant: {...}}}, "evaluation": ..., "timing": ...}``.
@@ -541,6 +547,8 @@ class _BackgroundCompiler:
         self._args = (config, parallel, mesh, layout, env_params_in)
         self._progress = progress
         self._start_pi = start_pi
+        self._closed = False
+        self._finished_at = {}  # (primitive, kind) -> perf_counter at the end of its compilation
         self._critical = []  # compile futures of the start primitive (the lowering thread only)
         self._later_slots = threading.BoundedSemaphore(max(1, workers // 2))
         self._lower_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="softpeg-lower")
@@ -590,9 +598,11 @@ class _BackgroundCompiler:
         later = pi != self._start_pi or kind == "evaluate"
         if later:  # the start primitive's programs compile first, alone
             concurrent.futures.wait(self._critical)
+        if self._closed:
+            return None
         submit = functools.partial(self._submit, later)
         try:
-            t0 = time.perf_counter()
+            t_start = t0 = time.perf_counter()
             if kind == "evaluate":
                 seq = _evaluation_config(config)
                 progs = _evaluation_programs(seq, primitive, parallel, mesh)
@@ -605,8 +615,10 @@ class _BackgroundCompiler:
                 stages = {}
                 for name, lowered in progs.learn.lower_stages(sess, env_params_in, prev_in):
                     stages[name] = submit(primitive, f"learn.{name}", lowered, time.perf_counter() - t0)
+                    if stages[name] is None:  # closed meanwhile
+                        return None
                     t0 = time.perf_counter()
-                return _PendingPipeline(self, primitive, progs.learn, stages)
+                return _PendingPipeline(self, primitive, progs.learn, stages, t_start)
             else:
                 progs, keys, sess, prev_in = self._inputs(pi, prev_shapes)
                 lowered = progs.init.lower(keys, env_params_in, prev_in)
@@ -616,19 +628,34 @@ class _BackgroundCompiler:
             return None
 
     def _submit(self, later, primitive, kind, lowered, lower_s):
-        fut = self._pool.submit(self._compile, primitive, kind, lowered, lower_s, later)
-        if not later:
+        """Queue a compilation (``None`` once closed). A later one first takes one of
+        ``_later_slots`` here, in the lowering thread, so that at most that many are
+        queued or running and ``close`` can cancel the rest."""
+        if later:
+            while not self._later_slots.acquire(timeout=0.2):
+                if self._closed:
+                    return None
+        try:
+            if self._closed:
+                raise RuntimeError("closed")
+            fut = self._pool.submit(self._compile, primitive, kind, lowered, lower_s, later)
+        except RuntimeError:  # closed, or the pool shut down meanwhile
+            if later:
+                self._later_slots.release()
+            return None
+        if later:
+            fut.add_done_callback(lambda _: self._later_slots.release())
+        else:
             self._critical.append(fut)
         return fut
 
     def _compile(self, primitive, kind, lowered, lower_s, later=False):
         if later:
             _lower_thread_priority()
-            with self._later_slots:
-                return self._compile(primitive, kind, lowered, lower_s)
         try:
             t0 = time.perf_counter()
             exe = lowered.compile()
+            self._finished_at[primitive, kind] = time.perf_counter()
             self.seconds[f"{primitive}/{kind}_compile_s"] = lower_s + time.perf_counter() - t0
             self._progress(f"[{primitive}] {kind} program compiled in the background "
                            f"({lower_s:.1f}s lowering + {time.perf_counter() - t0:.1f}s compilation)")
@@ -677,7 +704,9 @@ class _BackgroundCompiler:
         return call
 
     def close(self, wait: bool = True):
-        """Stop: cancel what has not started; ``wait`` for what is running."""
+        """Stop: cancel what has not started (the lowering thread stops at its next
+        step); ``wait`` for what is running."""
+        self._closed = True
         self._lower_pool.shutdown(wait=wait, cancel_futures=True)
         self._pool.shutdown(wait=wait, cancel_futures=True)
 
@@ -700,16 +729,18 @@ class _PendingPipeline:
     waits for them: the :class:`LearnPipeline` of executables, or ``None`` if a
     stage failed (the loop then runs the jitted pipeline)."""
 
-    def __init__(self, compiler, primitive, pipeline, stages):
+    def __init__(self, compiler, primitive, pipeline, stages, t_start):
         self._compiler, self._primitive, self._pipeline, self._stages = compiler, primitive, pipeline, stages
+        self._t_start = t_start
 
     def result(self):
+        """Also records ``{primitive}/learn_compile_s``: wall time from the start of
+        the lowering to the end of the last stage's compilation."""
         exes = {name: fut.result() for name, fut in self._stages.items()}
         if any(e is None for e in exes.values()):
             return None
-        seconds = self._compiler.seconds
-        seconds[f"{self._primitive}/learn_compile_s"] = sum(
-            seconds.get(f"{self._primitive}/learn.{name}_compile_s", 0.0) for name in exes)
+        ends = [self._compiler._finished_at[self._primitive, f"learn.{name}"] for name in exes]
+        self._compiler.seconds[f"{self._primitive}/learn_compile_s"] = max(ends) - self._t_start
         return self._pipeline.map_stages(lambda name, _: exes[name])
 
 

@@ -9,7 +9,9 @@ trial and ``--trials`` learning trials, and reports the compile+first-trial
 time and the steady-state time per learning trial (median of the later
 ones). A third subprocess compiles the learn step of one device with and
 without rematerialisation and reports ``compiled.memory_analysis()``
-(on GPU it would also report ``device.memory_stats()['peak_bytes_in_use']``).
+(since session 9 the learn step is a pipeline of stage programs: each field is
+the largest over its stages, and the compile time their sequential sum; on GPU
+it would also report ``device.memory_stats()['peak_bytes_in_use']``).
 Prints a markdown table.
 """
 

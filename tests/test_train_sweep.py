@@ -246,6 +246,28 @@ def test_precompiled_sweep_gives_the_same_results(uninterrupted, tmp_path):
         assert json.dumps(pre[key], sort_keys=True) == json.dumps(results[key], sort_keys=True)
 
 
+def test_interrupted_precompiled_sweep_stops_its_background_threads(uninterrupted, tmp_path):
+    """An interrupt (here from the progress callback, right after the random trials)
+    propagates; the background lowering stops at its next step without logging a
+    failure of its own, and its threads end."""
+    import threading
+
+    lines = []
+
+    def progress(line):
+        lines.append(line)
+        if "random trials done" in line:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(TINY, str(tmp_path / "stopped"), progress=progress, precompile=2)
+    for t in threading.enumerate():
+        if t.name.startswith(("softpeg-lower", "softpeg-compile")):
+            t.join(timeout=120)
+            assert not t.is_alive(), t.name
+    assert not any("failed" in line for line in lines), lines
+
+
 @pytest.mark.parametrize(
     "argv, message",
     [

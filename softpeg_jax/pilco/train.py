@@ -26,8 +26,11 @@ paper's sequential protocol: align starts where the learned fit ends); it is
 as one program. The order of a trial's steps is written once, for several
 groups of sessions at a time: :func:`init_groups` and :func:`learn_groups`
 (every group's episodes on one MJX step). ``Trainer.init`` / ``learn_trial``
-are them on one session; the sweep driver calls them on every variant's
-sessions, one program per trial (so that it can checkpoint in between).
+are them on one session; the sweep driver runs their steps on every
+variant's sessions, trial by trial (so that it can checkpoint in between):
+the random trials as one program, each learning trial as the stage programs
+of :class:`softpeg_jax.pipeline.LearnPipeline` (``fit_dynamics`` and
+``plan_from_model`` per variant, then :func:`act_groups`).
 """
 
 from __future__ import annotations
