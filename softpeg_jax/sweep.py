@@ -432,6 +432,8 @@ def run_sweep(
             run.save(_state(pi + 1, 0, {}, metrics, policies, timing, trained_on))
             state = None
 
+        if precompile and compiled is None:  # resumed after the last primitive: the evaluation programs
+            compiled = start_background(skip_first_init=True)
         evaluation = evaluate_policies(config, env, env_params, policies, progress, parallel=parallel,
                                        compiled=compiled)
         if compiled is not None:

@@ -246,6 +246,25 @@ def test_precompiled_sweep_gives_the_same_results(uninterrupted, tmp_path):
         assert json.dumps(pre[key], sort_keys=True) == json.dumps(results[key], sort_keys=True)
 
 
+def test_resume_after_the_last_primitive_precompiles_the_evaluation(uninterrupted, tmp_path):
+    """Interrupted during the evaluation, a resumed ``precompile`` run trains nothing and
+    compiles the evaluation programs in the background; same evaluation."""
+    out_full, results = uninterrupted
+
+    def progress(line):
+        if line.startswith("[eval"):
+            raise KeyboardInterrupt
+
+    out = str(tmp_path / "eval")
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(TINY, out, progress=progress)
+    lines = []
+    resumed = run_sweep(TINY, out, resume=True, progress=lines.append, precompile=1)
+    assert "[fit] evaluate: running the background-compiled program" in lines, lines
+    assert not any("trial" in line for line in lines), lines
+    assert json.dumps(resumed["evaluation"], sort_keys=True) == json.dumps(results["evaluation"], sort_keys=True)
+
+
 def test_interrupted_precompiled_sweep_stops_its_background_threads(uninterrupted, tmp_path):
     """An interrupt (here from the progress callback, right after the random trials)
     propagates; the background lowering stops at its next step without logging a
