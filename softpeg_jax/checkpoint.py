@@ -359,8 +359,9 @@ def policies_from_tree(tree: dict, config) -> dict:
     return out
 
 
-def sessions_from_tree(tree: dict, progs, config, env_params, prev) -> dict:
-    """Rebuild the per-variant batched Session pytrees of a resumed primitive."""
+def sessions_from_tree(tree: dict, progs, config) -> dict:
+    """Rebuild the per-variant batched Session pytrees of a resumed primitive
+    (``progs``: its ``PrimitivePrograms``, whose ``session_shapes`` give the template)."""
     out = {}
     keys = jax.random.split(jax.random.PRNGKey(0), config.n_seeds)
     templates = progs.session_shapes({v: keys for v in progs.trainers})

@@ -5,8 +5,8 @@ axis is split over a 1-D device :class:`~jax.sharding.Mesh` (axis
 ``"sessions"``) with ``shard_map``: every device runs the same per-session
 program on its block of sessions, with no communication; each of a trial's
 jitted programs (the random trials; the learn pipeline's stages, see
-:mod:`softpeg_jax.pipeline`) is one ``shard_map``. The number of sessions need not divide the
-device count: :class:`SessionLayout` pads the session axis (repeating the last
+:mod:`softpeg_jax.pipeline`) is one ``shard_map``. The number of sessions
+need not divide the device count: :class:`SessionLayout` pads the session axis (repeating the last
 session, whose copies are computed and dropped) and slices outputs back.
 
 Multi-host: :func:`initialize` calls ``jax.distributed.initialize`` from CLI

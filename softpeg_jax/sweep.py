@@ -7,10 +7,9 @@ policy optimisation, and one batched MJX step for every variant's episodes
 (the low-dim variant is not padded to full size), each stage its own jitted
 program (:class:`~softpeg_jax.pipeline.LearnPipeline`: with ``precompile``
 they compile side by side; the device runs them back to back without a host
-round trip). It
-checkpoints after every ``checkpoint_every`` trials with orbax, and writes
-``config.json``, ``results.json``, ``fig4.png`` and ``table.md`` into
-``out_dir``. ``resume=True`` continues from the latest checkpoint.
+round trip). It checkpoints after every ``checkpoint_every`` trials with
+orbax, and writes ``config.json``, ``results.json``, ``fig4.png`` and
+``table.md`` into ``out_dir``. ``resume=True`` continues from the latest checkpoint.
 """
 
 from __future__ import annotations
@@ -217,26 +216,25 @@ class PrimitivePrograms:
             }
 
         self.init = dist.shard_sessions(init, mesh, replicated_args=(1,), n_args=3)
-        self.session_shapes = lambda keys: session_shapes(self.trainers, keys)
         # the learning trial: per variant GP fit and policy optimisation (chunked: the
         # memory is there), then the joint episodes; separate programs (see pipeline)
         stages = {"act": dist.shard_sessions(act, mesh, replicated_args=(2,), n_args=4)}
         for v, t in self.trainers.items():
             stages[f"gp:{v}"] = dist.shard_sessions(per(t.fit_dynamics, (0,)), mesh, (), n_args=1)
             stages[f"policy:{v}"] = dist.shard_sessions(per(t.plan_from_model, (0, 0)), mesh, (), n_args=2)
-        self.learn = LearnPipeline(names, stages, None if mesh is None else NamedSharding(mesh, PartitionSpec(dist.AXIS)))
+        self.learn = LearnPipeline(
+            names, stages, None if mesh is None else NamedSharding(mesh, PartitionSpec(dist.AXIS)))
         self.evaluate = dist.shard_sessions(evaluate, mesh, replicated_args=(1,), n_args=4)
 
+    def session_shapes(self, keys: dict) -> dict:
+        """Abstract (shape, dtype) batched Sessions of ``init(keys, ...)``, per variant.
 
-def session_shapes(trainers: dict, keys: dict) -> dict:
-    """Abstract (shape, dtype) batched Sessions of ``init(keys, ...)``, per variant.
-
-    They are those of ``new_session``: the random trials and ``start_policy``
-    change no shape or dtype. Tracing only ``new_session`` spares the random
-    trials' MJX episodes a second trace (seconds, on the critical path of the
-    background compilation).
-    """
-    return {v: jax.eval_shape(jax.vmap(t.new_session), keys[v])[0] for v, t in trainers.items()}
+        They are those of ``new_session``: the random trials and ``start_policy``
+        change no shape or dtype. Tracing only ``new_session`` spares the random
+        trials' MJX episodes a second trace (seconds, on the critical path of the
+        background compilation).
+        """
+        return {v: jax.eval_shape(jax.vmap(t.new_session), keys[v])[0] for v, t in self.trainers.items()}
 
 
 @functools.lru_cache(maxsize=16)
@@ -353,10 +351,9 @@ def run_sweep(
     start_pi = 0 if state is None else int(state["progress"]["primitive"])
     compiled = None
 
-    def start_background(skip_first_init):
+    def start_background():
         return _BackgroundCompiler(config, parallel, mesh, layout, env_params_in, policies, start_pi,
-                                   skip_first_init=skip_first_init, progress=progress,
-                                   workers=None if precompile is True else precompile)
+                                   progress=progress, workers=None if precompile is True else precompile)
 
     try:
         for pi, primitive in enumerate(config.primitives):
@@ -369,9 +366,9 @@ def run_sweep(
             progs = _programs_for(config, primitive, parallel, mesh, layout, env_params_in, prev_in)
             if state is not None and state["progress"]["primitive"] == pi and state["sessions"]:
                 if precompile and compiled is None:
-                    compiled = start_background(skip_first_init=True)
+                    compiled = start_background()
                 sessions = layout.put(
-                    ckpt.sessions_from_tree(state["sessions"], progs, config, env_params, prev))
+                    ckpt.sessions_from_tree(state["sessions"], progs, config))
                 done = int(state["progress"]["trial"])
                 progress(f"[{primitive}] resumed at trial {done}/{n_trials}")
             else:
@@ -382,7 +379,7 @@ def run_sweep(
                     # before the background lowering starts (tracing holds the GIL),
                     # then compile it while the background lowers the learn stages.
                     lowered = progs.init.lower(keys, env_params_in, prev_in)
-                    compiled = start_background(skip_first_init=True)
+                    compiled = start_background()
                     init = lowered.compile()
                 else:
                     init = progs.init if compiled is None else compiled.program(primitive, "init", progs.init)
@@ -433,7 +430,7 @@ def run_sweep(
             state = None
 
         if precompile and compiled is None:  # resumed after the last primitive: the evaluation programs
-            compiled = start_background(skip_first_init=True)
+            compiled = start_background()
         evaluation = evaluate_policies(config, env, env_params, policies, progress, parallel=parallel,
                                        compiled=compiled)
         if compiled is not None:
@@ -519,8 +516,8 @@ class _BackgroundCompiler:
     """Compiles the sweep's later programs in the background (``run_sweep(precompile=True)``).
 
     For each primitive from ``start_pi`` on, in order: its random-trial program
-    (``init``; not the first one when ``skip_first_init``: the loop needs it at
-    once) and its ``learn`` program; then every primitive's ``evaluate``
+    (``init``; not ``start_pi``'s: the loop lowers that one itself, or resumes
+    without it) and its ``learn`` program; then every primitive's ``evaluate``
     program (the evaluation at the end, under its own protocol). Each is lowered
     for the shapes and shardings the loop will pass (``jax.eval_shape``; under
     the sequential protocol the earlier primitives' policies too) by one
@@ -541,7 +538,7 @@ class _BackgroundCompiler:
     """
 
     def __init__(self, config, parallel, mesh, layout, env_params_in, policies, start_pi,
-                 skip_first_init, progress, workers=None):
+                 progress, workers=None):
         import concurrent.futures
         import threading
 
@@ -564,7 +561,7 @@ class _BackgroundCompiler:
                        for p in policies}
         submit = self._lower_pool.submit  # one lowering thread, in this order: no race
         for pi, primitive in enumerate(config.primitives[start_pi:], start_pi):
-            if not (skip_first_init and pi == start_pi):
+            if pi != start_pi:
                 self._futures[primitive, "init"] = submit(self._lower, pi, "init", prev_shapes)
             self._futures[primitive, "learn"] = submit(self._lower, pi, "learn", prev_shapes)
             # the later primitives' `prev` (sequential protocol): this primitive's policies
@@ -653,7 +650,7 @@ class _BackgroundCompiler:
 
     def _compile(self, primitive, kind, lowered, lower_s, later=False):
         if later:
-            _lower_thread_priority()
+            _deprioritise_this_thread()
         try:
             t0 = time.perf_counter()
             exe = lowered.compile()
@@ -713,7 +710,7 @@ class _BackgroundCompiler:
         self._pool.shutdown(wait=wait, cancel_futures=True)
 
 
-def _lower_thread_priority(niceness: int = 10) -> None:
+def _deprioritise_this_thread(niceness: int = 10) -> None:
     """Make the calling thread (and the compiler threads it starts) yield the
     host's cores to the training loop's kernel launches: Linux nice values are
     per thread and inherited by new threads. Best effort (no-op elsewhere)."""
@@ -763,8 +760,8 @@ def _programs_for(config, primitive, parallel, mesh, layout, env_params_in, prev
 
         probe = primitive_programs(config, primitive, mesh, None, parallel.remat)
         keys = layout.put(_session_keys(config.seed, 0, config.variants, config.n_seeds))
-        sess = jax.tree_util.tree_map(
-            lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=layout.sharding), probe.session_shapes(keys))
+        sess = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=layout.sharding),
+                                      probe.session_shapes(keys))
         chunk = dist.auto_session_chunk(probe.learn, (sess, env_params_in, prev_in),
                                         layout.n_pad // mesh.size)
     return primitive_programs(config, primitive, mesh, chunk, parallel.remat)

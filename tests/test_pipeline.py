@@ -61,10 +61,17 @@ def test_pipeline_lowers_compiles_in_a_pool_and_matches_the_jits():
     # hand-checked values: low p = sum(2 x * x), full p = sum(3 x * x)
     x = np.arange(6.0).reshape(3, 2)
     np.testing.assert_allclose(np.asarray(expected["low"][0]), x + 0.5 * (2 * x * x).sum(1)[:, None])
-    # sequential compilation gives the same executables' results; memory of the largest stage
+    # sequential compilation gives the same results
     seq = pipe.lower(sessions, env_params, prev).compile()
+    for a, b in zip(jax.tree_util.tree_leaves(seq(sessions, env_params, prev)),
+                    jax.tree_util.tree_leaves(expected)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # memory: per field the largest stage; act's arguments hold every variant's sessions
     ma = seq.memory_analysis()
-    assert ma is None or sum(ma) >= 12 * 8  # the full variant's sessions are an argument of act
+    per_stage = [s.memory_analysis() for s in seq.stages.values()]
+    assert ma.argument_size_in_bytes == max(m.argument_size_in_bytes for m in per_stage)
+    assert ma.output_size_in_bytes == max(m.output_size_in_bytes for m in per_stage)
+    assert ma.argument_size_in_bytes >= sum(a.nbytes for a in jax.tree_util.tree_leaves(sessions))
     with pytest.raises(TypeError):  # a compiled stage checks its arguments
         seq({v: {"x": s["x"][:2]} for v, s in sessions.items()}, env_params, prev)
 

@@ -225,8 +225,8 @@ def test_corrupt_checkpoint_gives_a_clear_error(uninterrupted, tmp_path):
 
 def test_precompiled_sweep_gives_the_same_results(uninterrupted, tmp_path):
     """``precompile=2`` compiles the learn pipeline's stages and the evaluation programs
-    ahead of time, two at once in background threads; the loop runs those executables, with the same results,
-    and records how long it waited for each."""
+    ahead of time, two at once in background threads; the loop runs those executables,
+    with the same results, and records how long it waited for each."""
     out, results = uninterrupted
     lines = []
     pre = run_sweep(TINY, str(tmp_path / "pre"), progress=lines.append, precompile=2)

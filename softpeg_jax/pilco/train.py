@@ -612,7 +612,8 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
     # init and learn_trial refer to this name; the closures read it when called
     trainer = Trainer(init=init, learn_trial=learn_trial, train=train, run_policy=run_policy,
                       run_chain=run_chain, fit_dynamics=fit_dynamics, improve_policy=improve_policy,
-                      plan_trial=plan_trial, plan_from_model=plan_from_model, episode_group=episode_group, finish_trial=finish_trial,
+                      plan_trial=plan_trial, plan_from_model=plan_from_model, episode_group=episode_group,
+                      finish_trial=finish_trial,
                       new_session=new_session, random_split=random_split, random_group=random_group,
                       finish_random=finish_random, start_policy=start_policy, config=config, env=env)
     return trainer
