@@ -1,11 +1,14 @@
 """Policy optimisation on a learned 1-D double integrator: improvement, keep-best, batching."""
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from softpeg_jax.gp import GPFitConfig, fit_gp
+from softpeg_jax.gp.regression import _run_optimiser
 from softpeg_jax.pilco import PolicyOptConfig, expected_return, optimise_policy, select_best
 from softpeg_jax.policy import PolicySpec
 
@@ -63,6 +66,44 @@ def test_nan_restart_is_never_chosen_and_warm_start(gp_model, optimised):
     p3, i3 = optimise_policy(jax.random.PRNGKey(2), gp_model, SPEC, M0, S0, TARGET, W, CFG, init_params=params)
     np.testing.assert_allclose(i3.initial_returns[0], info.best_return, rtol=1e-10)
     assert i3.restart_returns[0] >= info.best_return - 1e-12
+
+
+def test_optimiser_scores_every_iterate_including_the_last():
+    """values[k] is the loss at the k-th iterate, k = 0..n_steps (the last one
+    from the scan's extra step, whose update is dropped); best is over all of them."""
+    loss = lambda p: jnp.sum((p - 3.0) ** 2)  # noqa: E731  Adam from 0 improves every step
+    p0 = jnp.zeros(2)
+    best_p, best_v, values = _run_optimiser(loss, p0, 5, "adam", 0.1)
+    opt = optax.adam(0.1)
+    p, state, ref = p0, opt.init(p0), [float(loss(p0))]
+    for _ in range(5):
+        upd, state = opt.update(jax.grad(loss)(p), state, p)
+        p = optax.apply_updates(p, upd)
+        ref.append(float(loss(p)))
+    np.testing.assert_allclose(values, ref, rtol=1e-12)
+    np.testing.assert_allclose(best_p, p, rtol=1e-12)  # the final iterate, never updated again
+    assert float(best_v) == float(values[-1])
+    _, v0, values0 = _run_optimiser(loss, p0, 0, "adam", 0.1)  # no budget: p0 scored
+    assert values0.shape == (1,) and float(v0) == ref[0]
+
+
+def test_policy_optimisation_holds_one_rollout(gp_model):
+    """Structure: the optimiser's program has the rollout's forward scan and its
+    transpose only; the initial and final returns come from the gradient steps
+    (a separate forward rollout for each would be two more scans to compile)."""
+    jaxpr = jax.make_jaxpr(lambda k: optimise_policy(k, gp_model, SPEC, M0, S0, TARGET, W, CFG))(
+        jax.random.PRNGKey(1))
+    lengths = []
+
+    def walk(j):
+        for eqn in j.eqns:
+            if eqn.primitive.name == "scan":
+                lengths.append(eqn.params["length"])
+            for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+                walk(sub)
+
+    walk(jaxpr.jaxpr)
+    assert sorted(lengths) == [CFG.horizon, CFG.horizon, CFG.n_steps + 1]
 
 
 def test_select_best_by_value():

@@ -329,8 +329,14 @@ def _run_optimiser(loss_fn, params0, n_steps, optimiser, learning_rate):
     """Minimise ``loss_fn`` from ``params0`` for a fixed budget (lax.scan).
 
     Non-finite gradients/values skip the update (params and state unchanged).
-    Returns (best params seen, best value seen, value trace (n_steps,)).
-    Best is by value: the final params are evaluated as well.
+    Returns (best params seen, best value seen, values (n_steps + 1,)): the
+    value at ``params0`` and after each update. Best is by value, the final
+    params included.
+
+    The scan runs ``n_steps + 1`` value-and-gradient steps and drops the last
+    update, so the program holds one copy of ``loss_fn`` (its forward and
+    backward pass) rather than that plus a separate forward evaluation of the
+    final params: a smaller program to compile, for one gradient more.
     """
     if optimiser == "adam":
         opt = optax.adam(learning_rate)
@@ -376,14 +382,10 @@ def _run_optimiser(loss_fn, params0, n_steps, optimiser, learning_rate):
         state = select(ok, new_state, state)
         return (p, state, best_p, best_v), v
 
-    (p, _, best_p, best_v), trace = jax.lax.scan(
-        step, (params0, state0, params0, inf), None, length=n_steps
+    (_, _, best_p, best_v), values = jax.lax.scan(
+        step, (params0, state0, params0, inf), None, length=n_steps + 1
     )
-    v_last = loss_fn(p)
-    better = jnp.isfinite(v_last) & (v_last < best_v)
-    best_p = select(better, p, best_p)
-    best_v = jnp.where(better, v_last, best_v)
-    return best_p, best_v, trace
+    return best_p, best_v, values
 
 
 def _fit_gp_core(key, X, Y, mask, config: GPFitConfig):

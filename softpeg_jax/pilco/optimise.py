@@ -92,8 +92,9 @@ def _optimise_core(inits, gp_model, spec, m0, s0, target, weights, config):
                                      config.remat)
 
     def one(p0):
-        best_p, best_v, trace = _run_optimiser(loss, p0, config.n_steps, config.optimiser, config.learning_rate)
-        return best_p, -best_v, -trace, -loss(p0)
+        best_p, best_v, values = _run_optimiser(loss, p0, config.n_steps, config.optimiser,
+                                                config.learning_rate)
+        return best_p, -best_v, -values[:-1], -values[0]
 
     best_p, rets, trace, init_rets = jax.vmap(one)(inits)
     i, v, params = select_best(rets, best_p)
