@@ -19,6 +19,10 @@ its largest stage compiled alone takes about 17 s. The GP models and plans
 between stages stay on the device (no host round trip), and each stage is
 dispatched asynchronously, so the device runs the stages back to back.
 
+Given the plans' shapes, ``act`` is lowered first, so that its compilation
+(it holds the MJX step, one of the slowest to compile) starts while the
+planning stages are still being traced.
+
 A :class:`LearnPipeline` holds one callable per stage: jitted functions
 (:meth:`LearnPipeline.lower` lowers them), ``jax.stages.Lowered`` objects
 (:meth:`LearnPipeline.compile`) or compiled executables; a pipeline of
@@ -34,11 +38,20 @@ import jax
 __all__ = ["LearnPipeline", "MemoryEstimate", "stage_names"]
 
 
-def stage_names(variants: Sequence[str]) -> tuple[str, ...]:
+def stage_names(variants: Sequence[str], act_first: bool = False) -> tuple[str, ...]:
     """The stages in lowering order: ``gp:v, policy:v`` per variant (the full
-    variants first: they take longest to compile), then ``act``."""
+    variants first: they take longest to compile), then ``act``; with
+    ``act_first``, ``act`` (given the plans' shapes, see
+    :meth:`LearnPipeline.lower_stages`) before them."""
     ordered = sorted(variants, key=lambda v: not v.startswith("full"))
-    return tuple(s for v in ordered for s in (f"gp:{v}", f"policy:{v}")) + ("act",)
+    planning = tuple(s for v in ordered for s in (f"gp:{v}", f"policy:{v}"))
+    return ("act",) + planning if act_first else planning + ("act",)
+
+
+def _shapes(tree) -> tuple:
+    """(tree structure, [(shape, dtype) per leaf]) of a pytree of arrays or abstract arrays."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    return treedef, [(tuple(a.shape), str(a.dtype)) for a in leaves]
 
 
 class MemoryEstimate(NamedTuple):
@@ -76,32 +89,47 @@ class LearnPipeline:
         plans = {v: st[f"policy:{v}"](sessions[v], st[f"gp:{v}"](sessions[v])) for v in self.variants}
         return st["act"](sessions, plans, env_params, prev)
 
-    def _abstract(self, lowered) -> Any:
-        """Abstract arguments for the next stage from a lowered stage's outputs."""
+    def _abstract(self, tree) -> Any:
+        """Abstract arguments for a stage: ``tree``'s shapes and dtypes (e.g. a lowered
+        stage's ``out_info``) on the stage outputs' sharding."""
         return jax.tree_util.tree_map(
-            lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=self.sharding), lowered.out_info)
+            lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=self.sharding), tree)
 
-    def lower_stages(self, sessions, env_params, prev) -> Iterator[tuple[str, Any]]:
+    def lower_stages(self, sessions, env_params, prev, plan_shapes=None) -> Iterator[tuple[str, Any]]:
         """Lower the (jitted) stages one at a time, in :func:`stage_names` order;
         yields ``(name, jax.stages.Lowered)``. Arguments concrete or abstract
-        (``jax.ShapeDtypeStruct`` with the input shardings)."""
+        (``jax.ShapeDtypeStruct`` with the input shardings).
+
+        ``plan_shapes`` (variant -> the shapes and dtypes of ``policy:v``'s
+        output, e.g. from ``jax.eval_shape`` of something cheaper than the
+        optimisation) lowers ``act`` first, so that its compilation (the MJX
+        step: the longest) starts before the planning stages are traced; each
+        ``policy:v`` is then checked against them (``ValueError`` if they differ).
+        """
         gp, plans = {}, {}
-        for name in stage_names(self.variants):
+        if plan_shapes is not None:
+            plan_shapes = {v: self._abstract(plan_shapes[v]) for v in self.variants}
+        for name in stage_names(self.variants, act_first=plan_shapes is not None):
             kind, _, v = name.partition(":")
             fn = self.stages[name]
             if kind == "gp":
                 lowered = fn.lower(sessions[v])
-                gp[v] = self._abstract(lowered)
+                gp[v] = self._abstract(lowered.out_info)
             elif kind == "policy":
                 lowered = fn.lower(sessions[v], gp[v])
-                plans[v] = self._abstract(lowered)
+                plans[v] = self._abstract(lowered.out_info)
+                if plan_shapes is not None and _shapes(plans[v]) != _shapes(plan_shapes[v]):
+                    raise ValueError(f"LearnPipeline: stage {name} returns {_shapes(plans[v])}, "
+                                     f"but act was lowered for plans {_shapes(plan_shapes[v])}")
             else:
-                lowered = fn.lower(sessions, {v: plans[v] for v in self.variants}, env_params, prev)
+                act_plans = {v: plans[v] for v in self.variants} if plan_shapes is None else plan_shapes
+                lowered = fn.lower(sessions, act_plans, env_params, prev)
             yield name, lowered
 
-    def lower(self, sessions, env_params, prev) -> "LearnPipeline":
+    def lower(self, sessions, env_params, prev, plan_shapes=None) -> "LearnPipeline":
         """The pipeline of ``jax.stages.Lowered`` stages for these arguments."""
-        return LearnPipeline(self.variants, dict(self.lower_stages(sessions, env_params, prev)), self.sharding)
+        return LearnPipeline(self.variants, dict(self.lower_stages(sessions, env_params, prev, plan_shapes)),
+                             self.sharding)
 
     def compile(self, pool=None) -> "LearnPipeline":
         """Compile lowered stages (side by side in ``pool``, a

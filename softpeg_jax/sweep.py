@@ -236,6 +236,13 @@ class PrimitivePrograms:
         """
         return {v: jax.eval_shape(jax.vmap(t.new_session), keys[v])[0] for v, t in self.trainers.items()}
 
+    def plan_shapes(self, sessions: dict) -> dict:
+        """Abstract batched :class:`~softpeg_jax.pilco.train.TrialPlan` of the
+        ``policy:v`` stages for these (abstract) sessions, per variant, without
+        tracing the optimisation (``Trainer.plan_like``): with them the ``act``
+        stage is lowered first (:meth:`LearnPipeline.lower_stages`)."""
+        return {v: jax.eval_shape(jax.vmap(t.plan_like), sessions[v]) for v, t in self.trainers.items()}
+
 
 @functools.lru_cache(maxsize=16)
 def primitive_programs(config: SweepConfig, primitive: str, mesh=None, session_chunk=None,
@@ -612,7 +619,8 @@ class _BackgroundCompiler:
             elif kind == "learn":  # stage by stage: each compiles as soon as it is lowered
                 progs, keys, sess, prev_in = self._inputs(pi, prev_shapes)
                 stages = {}
-                for name, lowered in progs.learn.lower_stages(sess, env_params_in, prev_in):
+                for name, lowered in progs.learn.lower_stages(sess, env_params_in, prev_in,
+                                                              progs.plan_shapes(sess)):
                     stages[name] = submit(primitive, f"learn.{name}", lowered, time.perf_counter() - t0)
                     if stages[name] is None:  # closed meanwhile
                         return None

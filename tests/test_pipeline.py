@@ -76,6 +76,25 @@ def test_pipeline_lowers_compiles_in_a_pool_and_matches_the_jits():
         seq({v: {"x": s["x"][:2]} for v, s in sessions.items()}, env_params, prev)
 
 
+def test_act_is_lowered_first_given_the_plan_shapes_and_they_are_checked():
+    pipe = _toy_pipeline()
+    sessions, env_params, prev = _args()
+    expected = pipe(sessions, env_params, prev)
+    f = sessions["low"]["x"].dtype
+    plan_shapes = {v: {"p": jax.ShapeDtypeStruct((3,), f), "k": jax.ShapeDtypeStruct((3,), f)} for v in VARIANTS}
+    assert stage_names(VARIANTS, act_first=True) == ("act", "gp:full", "policy:full", "gp:low", "policy:low")
+    names = [name for name, _ in pipe.lower_stages(sessions, env_params, prev, plan_shapes)]
+    assert names == list(stage_names(VARIANTS, act_first=True))
+    compiled = pipe.lower(sessions, env_params, prev, plan_shapes).compile()
+    for a, b in zip(jax.tree_util.tree_leaves(compiled(sessions, env_params, prev)),
+                    jax.tree_util.tree_leaves(expected)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # plans of other shapes than the policy stage returns: refused, naming the stage
+    wrong = dict(plan_shapes, full={"p": jax.ShapeDtypeStruct((3,), jnp.int32), "k": jax.ShapeDtypeStruct((3,), f)})
+    with pytest.raises(ValueError, match="policy:full returns"):
+        list(pipe.lower_stages(sessions, env_params, prev, wrong))
+
+
 def test_pipeline_refuses_missing_stages():
     pipe = _toy_pipeline()
     stages = dict(pipe.stages)

@@ -80,6 +80,14 @@ def test_one_jitted_call_trains_seeds_by_variants_and_matches_unbatched():
         assert jax.tree_util.tree_structure(shapes[v]) == jax.tree_util.tree_structure(sessions[v])
         assert [(a.shape, a.dtype) for a in jax.tree_util.tree_leaves(shapes[v])] == [
             (a.shape, a.dtype) for a in jax.tree_util.tree_leaves(sessions[v])]
+    # the acting stage is lowered first for plans of these shapes: those the planning stages return
+    plan_shapes = progs.plan_shapes(sessions)
+    for v in TINY.variants:
+        st = progs.learn.stages
+        plan = st[f"policy:{v}"](sessions[v], st[f"gp:{v}"](sessions[v]))
+        assert jax.tree_util.tree_structure(plan_shapes[v]) == jax.tree_util.tree_structure(plan)
+        assert [(a.shape, a.dtype) for a in jax.tree_util.tree_leaves(plan_shapes[v])] == [
+            (a.shape, a.dtype) for a in jax.tree_util.tree_leaves(plan)]
     for _ in range(TINY.n_learning_trials):
         out = progs.learn(sessions, params, prev)
         sessions = {v: o[0] for v, o in out.items()}

@@ -241,6 +241,7 @@ class Trainer(NamedTuple):
     improve_policy: Callable[..., tuple[TrainedPolicy, jax.Array, jax.Array]]
     plan_trial: Callable[..., "TrialPlan"]
     plan_from_model: Callable[..., "TrialPlan"]
+    plan_like: Callable[..., "TrialPlan"]
     episode_group: Callable[..., EpisodeGroup]
     finish_trial: Callable[..., tuple[Session, TrialMetrics]]
     new_session: Callable[..., tuple[Session, jax.Array]]
@@ -562,6 +563,14 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         gp_info = (gp_model.lengthscales, gp_model.signal_var, gp_model.noise_var)
         return TrialPlan(key, k_start, k_ep, params, predicted, ok, gp_info)
 
+    def plan_like(session):
+        """A :class:`TrialPlan` of the shapes and dtypes ``plan_from_model`` returns,
+        without the GP or the optimisation (for ``jax.eval_shape``: lowering the
+        acting program before the planning one is traced)."""
+        key, _, _, k_start, k_ep = jax.random.split(session.key, 5)
+        return TrialPlan(key, k_start, k_ep, session.policy, jnp.zeros((), dtype), jnp.zeros((), bool),
+                         no_gp_info())
+
     def plan_trial(session):
         """The learning half of a trial: fit the GP, optimise the policy -> :class:`TrialPlan`."""
         return plan_from_model(session, fit_dynamics(session))
@@ -612,7 +621,8 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
     # init and learn_trial refer to this name; the closures read it when called
     trainer = Trainer(init=init, learn_trial=learn_trial, train=train, run_policy=run_policy,
                       run_chain=run_chain, fit_dynamics=fit_dynamics, improve_policy=improve_policy,
-                      plan_trial=plan_trial, plan_from_model=plan_from_model, episode_group=episode_group,
+                      plan_trial=plan_trial, plan_from_model=plan_from_model, plan_like=plan_like,
+                      episode_group=episode_group,
                       finish_trial=finish_trial,
                       new_session=new_session, random_split=random_split, random_group=random_group,
                       finish_random=finish_random, start_policy=start_policy, config=config, env=env)
