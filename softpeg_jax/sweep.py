@@ -40,7 +40,6 @@ from softpeg_jax.pilco.train import (
     TrainConfig,
     TrialMetrics,
     act_groups,
-    init_groups,
     make_train,
 )
 
@@ -159,11 +158,14 @@ class PrimitivePrograms:
 
     ``init(keys, env_params, prev)`` and ``learn(sessions, env_params, prev)``
     take dicts variant -> batched (leading axis = sessions) pytrees and return
-    dicts of the same. ``init`` is one program; ``learn`` is a
+    dicts of the same. ``learn`` is a
     :class:`~softpeg_jax.pipeline.LearnPipeline` of 2·V + 1 programs: per
     variant the GP fit and the policy optimisation (each one ``vmap`` over
-    the sessions), then every variant's episodes on one batched MJX step
-    (:func:`~softpeg_jax.pilco.episodes.run_episodes`).
+    the sessions), then ``act``, every variant's episodes on one batched MJX
+    step (:func:`~softpeg_jax.pilco.episodes.run_episodes`). ``init`` runs the
+    random trials through that same ``act`` program (with random plans),
+    between two small programs (``start``: new sessions; ``begin``: the
+    initial policies), so the MJX step is compiled once per primitive.
 
     With a ``mesh`` (see :mod:`softpeg_jax.distributed`) every program is a
     ``shard_map`` over the mesh's session axis: inputs must be global arrays
@@ -192,9 +194,18 @@ class PrimitivePrograms:
         trainers = list(self.trainers.values())
         names = list(self.trainers)
 
-        def init(keys, env_params, prev):
-            out = init_groups(trainers, [keys[v] for v in names], env_params, [prev[v] for v in names])
-            return dict(zip(names, out))
+        self.n_random_trials = sweep.n_random_trials
+
+        def start(keys):
+            return {v: jax.vmap(t.new_session)(keys[v]) for v, t in self.trainers.items()}
+
+        def random_plans(sessions):
+            return {v: jax.vmap(t.random_plan)(sessions[v]) for v, t in self.trainers.items()}
+
+        def begin(sessions, policy_keys, trials):
+            return {v: (jax.vmap(t.start_policy)(sessions[v], policy_keys[v]),
+                        jax.tree_util.tree_map(lambda *a: jnp.stack(a, axis=1), *[m[v] for m in trials]))
+                    for v, t in self.trainers.items()}
 
         def act(sessions, plans, env_params, prev):
             out = act_groups(trainers, [sessions[v] for v in names], [plans[v] for v in names], env_params,
@@ -215,7 +226,11 @@ class PrimitivePrograms:
                 for v, (S, R), (_, obs, _, ends) in zip(self.trainers, shapes, run_episodes(env, env_params, groups))
             }
 
-        self.init = dist.shard_sessions(init, mesh, replicated_args=(1,), n_args=3)
+        # the random trials: new sessions, then each trial through the learn pipeline's
+        # act stage with random plans, then the initial policies (see init)
+        self.start = dist.shard_sessions(start, mesh, (), n_args=1)
+        self.random_plans = dist.shard_sessions(random_plans, mesh, (), n_args=1)
+        self.begin = dist.shard_sessions(begin, mesh, (), n_args=3)
         # the learning trial: per variant GP fit and policy optimisation (chunked: the
         # memory is there), then the joint episodes; separate programs (see pipeline)
         stages = {"act": dist.shard_sessions(act, mesh, replicated_args=(2,), n_args=4)}
@@ -225,6 +240,24 @@ class PrimitivePrograms:
         self.learn = LearnPipeline(
             names, stages, None if mesh is None else NamedSharding(mesh, PartitionSpec(dist.AXIS)))
         self.evaluate = dist.shard_sessions(evaluate, mesh, replicated_args=(1,), n_args=4)
+
+    def init(self, keys, env_params, prev, act=None) -> dict:
+        """New sessions and their random trials -> {variant: (Session, TrialMetrics
+        (sessions, n_random_trials, ...))}: :func:`~softpeg_jax.pilco.train.init_groups`
+        as small programs around ``act`` (default: ``learn.stages["act"]``; the
+        sweep passes the background-compiled one), so that the MJX step is compiled
+        once for the random and the learning trials. Arguments as ``learn``'s,
+        with ``keys`` ({variant: (sessions, ...) session keys}) for the sessions.
+        """
+        act = self.learn.stages["act"] if act is None else act
+        started = self.start(keys)
+        sessions = {v: s for v, (s, _) in started.items()}
+        trials = []
+        for _ in range(self.n_random_trials):
+            out = act(sessions, self.random_plans(sessions), env_params, prev)
+            sessions = {v: o[0] for v, o in out.items()}
+            trials.append({v: o[1] for v, o in out.items()})
+        return self.begin(sessions, {v: k for v, (_, k) in started.items()}, tuple(trials))
 
     def session_shapes(self, keys: dict) -> dict:
         """Abstract (shape, dtype) batched Sessions of ``init(keys, ...)``, per variant.
@@ -298,8 +331,8 @@ def run_sweep(
         one device, as before. In a multi-process run every process calls
         ``run_sweep`` with the same arguments; process 0 writes the run
         folder's files, all of them take part in the orbax checkpoints.
-      precompile: compile the later programs (every primitive's learn
-        program, the later primitives' random-trial programs, the evaluation
+      precompile: compile the programs (every primitive's learn pipeline,
+        whose act stage also runs the random trials, and the evaluation
         programs) ahead of time in the background while the earlier ones run;
         the loop then calls those executables. ``True``:
         :func:`default_compile_workers` compilations at once; an int: that
@@ -371,9 +404,11 @@ def run_sweep(
             prev = _previous_policies(config, primitive, policies)
             prev_in = layout.put(prev)
             progs = _programs_for(config, primitive, parallel, mesh, layout, env_params_in, prev_in)
+            if precompile and compiled is None:
+                compiled = start_background()
+            # the random trials run the learn pipeline's act stage too: wait for it here
+            learn = progs.learn if compiled is None else compiled.program(primitive, "learn", progs.learn)
             if state is not None and state["progress"]["primitive"] == pi and state["sessions"]:
-                if precompile and compiled is None:
-                    compiled = start_background()
                 sessions = layout.put(
                     ckpt.sessions_from_tree(state["sessions"], progs, config))
                 done = int(state["progress"]["trial"])
@@ -381,16 +416,7 @@ def run_sweep(
             else:
                 t0 = time.perf_counter()
                 keys = layout.put(_session_keys(config.seed, pi, config.variants, config.n_seeds))
-                if precompile and compiled is None:
-                    # The first random-trial program is needed at once: trace it here
-                    # before the background lowering starts (tracing holds the GIL),
-                    # then compile it while the background lowers the learn stages.
-                    lowered = progs.init.lower(keys, env_params_in, prev_in)
-                    compiled = start_background()
-                    init = lowered.compile()
-                else:
-                    init = progs.init if compiled is None else compiled.program(primitive, "init", progs.init)
-                out = init(keys, env_params_in, prev_in)
+                out = progs.init(keys, env_params_in, prev_in, act=learn.stages["act"])
                 sessions = {v: o[0] for v, o in out.items()}
                 host = layout.get({v: o[1] for v, o in out.items()})
                 metrics[primitive] = {
@@ -400,7 +426,6 @@ def run_sweep(
                 timing[f"{primitive}/init_s"] = time.perf_counter() - t0
                 done = config.n_random_trials
                 progress(f"[{primitive}] random trials done ({done}) in {timing[f'{primitive}/init_s']:.1f}s")
-            learn = progs.learn if compiled is None else compiled.program(primitive, "learn", progs.learn)
             t_learn = time.perf_counter()
             while done < n_trials:
                 if stop_after_trials is not None and trials_this_call >= stop_after_trials:
@@ -522,10 +547,11 @@ def default_compile_workers() -> int:
 class _BackgroundCompiler:
     """Compiles the sweep's later programs in the background (``run_sweep(precompile=True)``).
 
-    For each primitive from ``start_pi`` on, in order: its random-trial program
-    (``init``; not ``start_pi``'s: the loop lowers that one itself, or resumes
-    without it) and its ``learn`` program; then every primitive's ``evaluate``
-    program (the evaluation at the end, under its own protocol). Each is lowered
+    For each primitive from ``start_pi`` on, in order, its ``learn`` pipeline
+    (whose ``act`` stage also runs the random trials; ``init``'s other
+    programs are small and left to the loop's ``jit``); then every
+    primitive's ``evaluate`` program (the evaluation at the end, under its own
+    protocol). Each is lowered
     for the shapes and shardings the loop will pass (``jax.eval_shape``; under
     the sequential protocol the earlier primitives' policies too) by one
     lowering thread (tracing holds the GIL), in that order, and handed to a
@@ -568,8 +594,6 @@ class _BackgroundCompiler:
                        for p in policies}
         submit = self._lower_pool.submit  # one lowering thread, in this order: no race
         for pi, primitive in enumerate(config.primitives[start_pi:], start_pi):
-            if pi != start_pi:
-                self._futures[primitive, "init"] = submit(self._lower, pi, "init", prev_shapes)
             self._futures[primitive, "learn"] = submit(self._lower, pi, "learn", prev_shapes)
             # the later primitives' `prev` (sequential protocol): this primitive's policies
             submit(self._policy_shapes, pi, prev_shapes)
@@ -627,8 +651,7 @@ class _BackgroundCompiler:
                     t0 = time.perf_counter()
                 return _PendingPipeline(self, primitive, progs.learn, stages, t_start)
             else:
-                progs, keys, sess, prev_in = self._inputs(pi, prev_shapes)
-                lowered = progs.init.lower(keys, env_params_in, prev_in)
+                raise ValueError(f"unknown program kind {kind!r}")
             return submit(primitive, kind, lowered, time.perf_counter() - t0)
         except Exception as e:  # the loop compiles it itself
             self._progress(f"[{primitive}] background lowering of {kind} failed: {type(e).__name__}: {e}")
@@ -694,8 +717,15 @@ class _BackgroundCompiler:
         self.seconds[f"{primitive}/{kind}_wait_s"] = time.perf_counter() - t0
         if exe is None:
             return fallback
+        self._progress(f"[{primitive}] {kind}: running the background-compiled program")
+        if kind == "learn":  # a LearnPipeline of executables: each stage falls back to its own jit
+            return exe.map_stages(lambda name, e: self._guarded(primitive, f"learn.{name}", e,
+                                                                fallback.stages[name]))
+        return self._guarded(primitive, kind, exe, fallback)
+
+    def _guarded(self, primitive, kind, exe, fallback):
+        """``exe``, or ``fallback`` from the first call whose arguments it refuses."""
         progress = self._progress
-        progress(f"[{primitive}] {kind}: running the background-compiled program")
 
         def call(*args):
             nonlocal exe

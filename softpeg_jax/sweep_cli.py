@@ -50,8 +50,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--remat", action="store_true",
                    help="rematerialise the rollout in the policy gradient (less memory)")
     g.add_argument("--precompile", action="store_true",
-                   help="compile the later programs (learn, random-trial, evaluation) ahead of "
-                   "time in background threads while the earlier ones run")
+                   help="compile the programs (each primitive's learn stages, which also run its "
+                   "random trials, and the evaluation) ahead of time in background threads "
+                   "while the earlier ones run")
     g.add_argument("--compile-workers", type=positive_int,
                    help="--precompile with this many compilations at once (default: half the cores, 1 to 6)")
     g.add_argument("--single-device", action="store_true",

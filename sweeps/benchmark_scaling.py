@@ -81,8 +81,7 @@ def worker_memory(seeds: int, trials: int) -> dict:
         progs = PrimitivePrograms(cfg, "fit", _env(), remat=remat)
         keys = _session_keys(cfg.seed, 0, cfg.variants, seeds)
         prev = {"low": ()}
-        sess = jax.eval_shape(lambda k: {v: o[0] for v, o in progs.init(k, default_params(), prev).items()},
-                              keys)
+        sess = progs.session_shapes(keys)
         t0 = time.perf_counter()
         compiled = progs.learn.lower(sess, default_params(), prev).compile()
         ma = compiled.memory_analysis()

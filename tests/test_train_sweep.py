@@ -6,6 +6,7 @@ All sweeps here share one SweepConfig so the jitted programs compile once.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import os
@@ -113,6 +114,38 @@ def test_one_jitted_call_trains_seeds_by_variants_and_matches_unbatched():
                                rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(np.asarray(single[0].inputs), np.asarray(sessions["low"].inputs[1]),
                                rtol=1e-9, atol=1e-12)
+
+
+def test_random_trials_run_through_the_learn_pipelines_act_stage():
+    """``init`` runs each random trial through the act stage (random plans), so the
+    MJX step is compiled once per primitive; trials stack along axis 1."""
+    progs = primitive_programs(TINY, "fit")
+    params = default_params()
+    keys = {v: jax.random.split(jax.random.PRNGKey(3), 2) for v in TINY.variants}
+    prev = {v: () for v in TINY.variants}
+    calls = []
+
+    def act(*args):
+        calls.append(1)
+        return progs.learn.stages["act"](*args)
+
+    two = copy.copy(progs)  # the same (compiled) programs, two random trials
+    two.n_random_trials = 2
+    out = two.init(keys, params, prev, act=act)
+    assert len(calls) == 2
+    one = progs.init(keys, params, prev)
+    for v in TINY.variants:
+        session, m = out[v]
+        T = progs.trainers[v].config.T
+        assert m.error.shape == (2, 2) and not np.any(np.asarray(m.learned))
+        assert np.all(np.isnan(np.asarray(m.predicted_return))) and not np.any(np.asarray(m.nan))
+        assert np.asarray(session.trial).tolist() == [2, 2]
+        assert np.asarray(session.mask).sum(axis=1).tolist() == [2 * T] * 2
+        # trial 1 is the one-trial init's, then a second random episode from the next key
+        np.testing.assert_array_equal(np.asarray(m.error[:, 0]), np.asarray(one[v][1].error[:, 0]))
+        assert not np.allclose(np.asarray(m.final_obs[:, 0]), np.asarray(m.final_obs[:, 1]))
+        # the initial policy is set after the random trials (state scale from their data)
+        assert np.all(np.asarray(session.policy.state_scale) != 1.0)
 
 
 def test_groups_of_one_program_must_share_env_and_trial_shape():

@@ -242,6 +242,8 @@ class Trainer(NamedTuple):
     plan_trial: Callable[..., "TrialPlan"]
     plan_from_model: Callable[..., "TrialPlan"]
     plan_like: Callable[..., "TrialPlan"]
+    random_plan: Callable[..., "TrialPlan"]
+    trial_group: Callable[..., EpisodeGroup]
     episode_group: Callable[..., EpisodeGroup]
     finish_trial: Callable[..., tuple[Session, TrialMetrics]]
     new_session: Callable[..., tuple[Session, jax.Array]]
@@ -254,7 +256,8 @@ class Trainer(NamedTuple):
 
 
 class TrialPlan(NamedTuple):
-    """What ``plan_trial`` decides before a learning trial's episode (one session)."""
+    """What ``plan_trial`` decides before a learning trial's episode (one session);
+    ``random_plan`` makes one for a random trial (``learned`` False)."""
 
     key: jax.Array  # the session's next key
     k_start: jax.Array  # episode start key
@@ -263,6 +266,7 @@ class TrialPlan(NamedTuple):
     predicted: jax.Array  # () J(θ) the optimiser predicted
     ok: jax.Array  # () bool, the optimisation stayed finite
     gp_info: tuple  # (lengthscales (D, D+F), signal_var (D,), noise_var (D,))
+    learned: jax.Array  # () bool: act with ``policy`` (False: uniform random actions)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -561,7 +565,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         key, _, k_opt, k_start, k_ep = jax.random.split(session.key, 5)
         params, predicted, ok = improve_policy(session, gp_model, k_opt)
         gp_info = (gp_model.lengthscales, gp_model.signal_var, gp_model.noise_var)
-        return TrialPlan(key, k_start, k_ep, params, predicted, ok, gp_info)
+        return TrialPlan(key, k_start, k_ep, params, predicted, ok, gp_info, jnp.asarray(True))
 
     def plan_like(session):
         """A :class:`TrialPlan` of the shapes and dtypes ``plan_from_model`` returns,
@@ -569,7 +573,15 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         acting program before the planning one is traced)."""
         key, _, _, k_start, k_ep = jax.random.split(session.key, 5)
         return TrialPlan(key, k_start, k_ep, session.policy, jnp.zeros((), dtype), jnp.zeros((), bool),
-                         no_gp_info())
+                         no_gp_info(), jnp.zeros((), bool))
+
+    def random_plan(session):
+        """The :class:`TrialPlan` of a random trial: :func:`random_split`'s keys,
+        uniform random actions, no prediction (``finish_trial`` of it is
+        ``finish_random``)."""
+        key, k_start, k_ep = random_split(session)
+        return TrialPlan(key, k_start, k_ep, session.policy, jnp.asarray(jnp.nan, dtype), jnp.asarray(True),
+                         no_gp_info(), jnp.asarray(False))
 
     def plan_trial(session):
         """The learning half of a trial: fit the GP, optimise the policy -> :class:`TrialPlan`."""
@@ -577,8 +589,21 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
 
     def finish_trial(session, plan, obs, actions):
         """Append the episode of ``plan`` (obs (T+1, 6), actions (T, F)) -> (Session, TrialMetrics)."""
-        return record(session._replace(key=plan.key, policy=plan.policy), obs, actions, True,
+        return record(session._replace(key=plan.key, policy=plan.policy), obs, actions, plan.learned,
                       plan.predicted, plan.gp_info, ~plan.ok)
+
+    def plan_final(obs, k, policy_and_learned):
+        """``trial_group``'s controller: the plan's policy, or uniform random actions
+        where the plan is a random one (both are computed; the policy's cost is
+        small beside the MJX step)."""
+        policy, learned = policy_and_learned
+        return _tree_where(learned, policy_final(obs, k, policy), random_controller(obs, k, None))
+
+    def trial_group(plan, prev):
+        """The :class:`EpisodeGroup` of B sessions' trials of the batched :class:`TrialPlan`
+        ``plan``, learned or random (one program runs both: the MJX step is
+        compiled once for the random and the learning trials)."""
+        return EpisodeGroup(episode, plan_final, plan.k_start, plan.k_ep, tuple(prev), (plan.policy, plan.learned))
 
     def episode_group(k_start, k_ep, prev, policy):
         """The :class:`EpisodeGroup` of B sessions running ``policy`` (batched
@@ -622,7 +647,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
     trainer = Trainer(init=init, learn_trial=learn_trial, train=train, run_policy=run_policy,
                       run_chain=run_chain, fit_dynamics=fit_dynamics, improve_policy=improve_policy,
                       plan_trial=plan_trial, plan_from_model=plan_from_model, plan_like=plan_like,
-                      episode_group=episode_group,
+                      random_plan=random_plan, trial_group=trial_group, episode_group=episode_group,
                       finish_trial=finish_trial,
                       new_session=new_session, random_split=random_split, random_group=random_group,
                       finish_random=finish_random, start_policy=start_policy, config=config, env=env)
@@ -704,14 +729,16 @@ def learn_groups(trainers: Sequence[Trainer], sessions, env_params, prevs, plan_
 
 
 def act_groups(trainers: Sequence[Trainer], sessions, plans, env_params, prevs):
-    """The acting half of a learning trial: every group's episodes of its batched
+    """The acting half of a trial: every group's episodes of its batched
     :class:`TrialPlan` on one MJX step, then ``finish_trial``.
 
     ``learn_groups`` is the plans, then this; the sweep runs the two halves as
-    separate programs (:class:`softpeg_jax.pipeline.LearnPipeline`).
+    separate programs (:class:`softpeg_jax.pipeline.LearnPipeline`), and its
+    random trials through the same one, with ``random_plan``'s plans (what
+    :func:`init_groups` does in one program).
     Returns per group ``(Session, TrialMetrics)`` batched over the group's sessions.
     """
     env = _shared_env(trainers)
-    groups = [t.episode_group(p.k_start, p.k_ep, tuple(pr), p.policy) for t, p, pr in zip(trainers, plans, prevs)]
+    groups = [t.trial_group(p, pr) for t, p, pr in zip(trainers, plans, prevs)]
     episodes = run_episodes(env, env_params, groups)
     return [jax.vmap(t.finish_trial)(s, p, ep[1], ep[2]) for t, s, p, ep in zip(trainers, sessions, plans, episodes)]
