@@ -357,3 +357,12 @@ def test_bad_sweep_configs_are_rejected():
         SweepConfig(primitives=("align",), protocol="sequential")
     with pytest.raises(ValueError, match="unknown sweep config keys"):
         SweepConfig.from_json({"n_seedz": 3})
+
+
+def test_compile_stages_script_rejects_unknown_primitives(capsys):
+    from sweeps import compile_stages
+
+    with pytest.raises(SystemExit) as e:
+        compile_stages.main(["--preset", "quick", "--primitives", "fit,wiggle"])
+    assert e.value.code == 2
+    assert "'wiggle'" in capsys.readouterr().err
