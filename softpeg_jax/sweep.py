@@ -643,13 +643,20 @@ class _BackgroundCompiler:
             elif kind == "learn":  # stage by stage: each compiles as soon as it is lowered
                 progs, keys, sess, prev_in = self._inputs(pi, prev_shapes)
                 stages = {}
-                for name, lowered in progs.learn.lower_stages(sess, env_params_in, prev_in,
-                                                              progs.plan_shapes(sess)):
-                    stages[name] = submit(primitive, f"learn.{name}", lowered, time.perf_counter() - t0)
-                    if stages[name] is None:  # closed meanwhile
-                        return None
-                    t0 = time.perf_counter()
-                return _PendingPipeline(self, primitive, progs.learn, stages, t_start)
+                try:
+                    for name, lowered in progs.learn.lower_stages(sess, env_params_in, prev_in,
+                                                                  progs.plan_shapes(sess)):
+                        stages[name] = submit(primitive, f"learn.{name}", lowered, time.perf_counter() - t0)
+                        if stages[name] is None:  # closed meanwhile
+                            return None
+                        t0 = time.perf_counter()
+                except Exception:  # nobody will use the stages already submitted
+                    for fut in stages.values():
+                        fut.cancel()
+                        if fut in self._critical:
+                            self._critical.remove(fut)
+                    raise
+                return _PendingPipeline(self, primitive, stages, t_start)
             else:
                 raise ValueError(f"unknown program kind {kind!r}")
             return submit(primitive, kind, lowered, time.perf_counter() - t0)
@@ -711,6 +718,9 @@ class _BackgroundCompiler:
         fut = self._futures.get((primitive, kind))
         if fut is None:
             return fallback
+        if kind == "learn":  # stage by stage: each waits for its own compilation when first called
+            self.seconds[f"{primitive}/learn_wait_s"] = 0.0
+            return fallback.map_stages(lambda name, jitted: self._pending_stage(primitive, fut, name, jitted))
         t0 = time.perf_counter()
         compiling = fut.result()
         exe = None if compiling is None else compiling.result()
@@ -718,10 +728,31 @@ class _BackgroundCompiler:
         if exe is None:
             return fallback
         self._progress(f"[{primitive}] {kind}: running the background-compiled program")
-        if kind == "learn":  # a LearnPipeline of executables: each stage falls back to its own jit
-            return exe.map_stages(lambda name, e: self._guarded(primitive, f"learn.{name}", e,
-                                                                fallback.stages[name]))
         return self._guarded(primitive, kind, exe, fallback)
+
+    def _pending_stage(self, primitive, lowering, name, fallback):
+        """Stage ``name`` of the learn pipeline whose lowering is the future ``lowering``:
+        on its first call, waits for the pipeline's lowering and this stage's
+        compilation (adding to ``learn_wait_s``), then runs the background
+        executable, or ``fallback`` (the stage's jit) if it has none. So the random
+        trials wait only for ``act``, and a failed stage costs only itself."""
+        fn = None
+
+        def call(*args):
+            nonlocal fn
+            if fn is None:
+                t0 = time.perf_counter()
+                pending = lowering.result()
+                exe = None if pending is None else pending.stage(name)
+                self.seconds[f"{primitive}/learn_wait_s"] += time.perf_counter() - t0
+                if exe is None:
+                    fn = fallback
+                else:
+                    self._progress(f"[{primitive}] learn.{name}: running the background-compiled program")
+                    fn = self._guarded(primitive, f"learn.{name}", exe, fallback)
+            return fn(*args)
+
+        return call
 
     def _guarded(self, primitive, kind, exe, fallback):
         """``exe``, or ``fallback`` from the first call whose arguments it refuses."""
@@ -762,23 +793,23 @@ def _deprioritise_this_thread(niceness: int = 10) -> None:
 
 
 class _PendingPipeline:
-    """The background compilations of one learn pipeline's stages; ``result()``
-    waits for them: the :class:`LearnPipeline` of executables, or ``None`` if a
-    stage failed (the loop then runs the jitted pipeline)."""
+    """The background compilations of one learn pipeline's stages (name -> future of
+    the executable, ``None`` where its compilation failed)."""
 
-    def __init__(self, compiler, primitive, pipeline, stages, t_start):
-        self._compiler, self._primitive, self._pipeline, self._stages = compiler, primitive, pipeline, stages
+    def __init__(self, compiler, primitive, stages, t_start):
+        self._compiler, self._primitive, self._stages = compiler, primitive, stages
         self._t_start = t_start
 
-    def result(self):
-        """Also records ``{primitive}/learn_compile_s``: wall time from the start of
-        the lowering to the end of the last stage's compilation."""
-        exes = {name: fut.result() for name, fut in self._stages.items()}
-        if any(e is None for e in exes.values()):
-            return None
-        ends = [self._compiler._finished_at[self._primitive, f"learn.{name}"] for name in exes]
-        self._compiler.seconds[f"{self._primitive}/learn_compile_s"] = max(ends) - self._t_start
-        return self._pipeline.map_stages(lambda name, _: exes[name])
+    def stage(self, name):
+        """Wait for stage ``name``'s executable (``None``: failed). Once every stage is
+        done, records ``{primitive}/learn_compile_s``: the wall time from the start
+        of the lowering to the end of the last stage's compilation."""
+        exe = self._stages[name].result()
+        if all(f.done() for f in self._stages.values()):
+            ends = [self._compiler._finished_at.get((self._primitive, f"learn.{n}")) for n in self._stages]
+            if all(e is not None for e in ends):
+                self._compiler.seconds[f"{self._primitive}/learn_compile_s"] = max(ends) - self._t_start
+        return exe
 
 
 def _programs_for(config, primitive, parallel, mesh, layout, env_params_in, prev_in):

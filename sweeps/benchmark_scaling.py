@@ -62,6 +62,8 @@ def worker_time(seeds: int, trials: int, sharded: bool) -> dict:
         sessions = {v: o[0] for v, o in out.items()}
         err = layout.get({v: o[1].error for v, o in out.items()})
         steps.append(time.perf_counter() - t0)
+    # init_incl_compile_s: the random trials, with the act stage's (MJX) compilation since
+    # session 10 (it used to fall in the first learning trial)
     return {"devices": jax.device_count(), "sharded": sharded, "init_incl_compile_s": init_s,
             "first_learn_incl_compile_s": steps[0],
             "learn_trial_s": float(np.median(steps[1:])) if len(steps) > 1 else float("nan"),

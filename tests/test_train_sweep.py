@@ -272,9 +272,15 @@ def test_precompiled_sweep_gives_the_same_results(uninterrupted, tmp_path):
     lines = []
     pre = run_sweep(TINY, str(tmp_path / "pre"), progress=lines.append, precompile=2)
     for kind in ("learn", "evaluate"):
-        assert f"[fit] {kind}: running the background-compiled program" in lines, lines
         assert pre["timing"][f"background/fit/{kind}_compile_s"] > 0
         assert pre["timing"][f"background/fit/{kind}_wait_s"] >= 0
+    running = lambda kind: lines.index(f"[fit] {kind}: running the background-compiled program")  # noqa: E731
+    random_done = next(i for i, line in enumerate(lines) if "random trials done" in line)
+    # the random trials ran the background act stage, waiting for it alone; the
+    # planning stages were taken up at the first learning trial
+    assert running("learn.act") < random_done < min(running(f"learn.{n}") for n in stage_names(TINY.variants)
+                                                    if n != "act")
+    running("evaluate")
     # the learn program's stages compile one by one (lowered in stage order)
     for kind in ["evaluate"] + [f"learn.{name}" for name in stage_names(TINY.variants)]:
         assert any(f"[fit] {kind} program compiled in the background" in line for line in lines), lines

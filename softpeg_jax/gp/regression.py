@@ -333,7 +333,7 @@ def _run_optimiser(loss_fn, params0, n_steps, optimiser, learning_rate):
     value at ``params0`` and after each update. Best is by value, the final
     params included.
 
-    The scan runs ``n_steps + 1`` value-and-gradient steps and drops the last
+    The scan runs ``n_steps + 1`` value-and-gradient steps, the last without an
     update, so the program holds one copy of ``loss_fn`` (its forward and
     backward pass) rather than that plus a separate forward evaluation of the
     final params: a smaller program to compile, for one gradient more.
@@ -367,24 +367,27 @@ def _run_optimiser(loss_fn, params0, n_steps, optimiser, learning_rate):
     state0 = opt.init(params0)
     inf = jnp.asarray(jnp.inf, jnp.result_type(*jax.tree_util.tree_leaves(params0)))
 
-    def step(carry, _):
-        p, state, best_p, best_v = carry
-        v, g = vg_state(p, state)
+    def updated(p, state, g, v):
         ok = jnp.isfinite(v) & finite_tree(g)
-        better = jnp.isfinite(v) & (v < best_v)
-        best_p = select(better, p, best_p)
-        best_v = jnp.where(better, v, best_v)
         g_safe = jax.tree_util.tree_map(lambda x: jnp.where(ok, x, 0.0), g)
         upd, new_state = update(g_safe, state, p, jnp.where(ok, v, 0.0))
         new_p = optax.apply_updates(p, upd)
         ok = ok & finite_tree(new_p)
-        p = select(ok, new_p, p)
-        state = select(ok, new_state, state)
+        return select(ok, new_p, p), select(ok, new_state, state)
+
+    def step(carry, last):
+        p, state, best_p, best_v = carry
+        v, g = vg_state(p, state)
+        better = jnp.isfinite(v) & (v < best_v)
+        best_p = select(better, p, best_p)
+        best_v = jnp.where(better, v, best_v)
+        # the last step only scores: no update (nor L-BFGS's line search). `last` is
+        # the scan's own input, never batched, so this stays a branch under vmap
+        p, state = jax.lax.cond(last, lambda: (p, state), lambda: updated(p, state, g, v))
         return (p, state, best_p, best_v), v
 
     (_, _, best_p, best_v), values = jax.lax.scan(
-        step, (params0, state0, params0, inf), None, length=n_steps + 1
-    )
+        step, (params0, state0, params0, inf), jnp.arange(n_steps + 1) == n_steps)
     return best_p, best_v, values
 
 

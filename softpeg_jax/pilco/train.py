@@ -28,9 +28,10 @@ groups of sessions at a time: :func:`init_groups` and :func:`learn_groups`
 (every group's episodes on one MJX step). ``Trainer.init`` / ``learn_trial``
 are them on one session; the sweep driver runs their steps on every
 variant's sessions, trial by trial (so that it can checkpoint in between):
-the random trials as one program, each learning trial as the stage programs
-of :class:`softpeg_jax.pipeline.LearnPipeline` (``fit_dynamics`` and
-``plan_from_model`` per variant, then :func:`act_groups`).
+each learning trial as the stage programs of
+:class:`softpeg_jax.pipeline.LearnPipeline` (``fit_dynamics`` and
+``plan_from_model`` per variant, then :func:`act_groups`), and each random
+trial through the same :func:`act_groups` program with ``random_plan``'s plans.
 """
 
 from __future__ import annotations
@@ -225,11 +226,13 @@ class Trainer(NamedTuple):
     loop themselves); ``learn_trial`` is exactly them, then an episode.
     ``learn_trial`` is also ``plan_trial`` (GP fit + policy optimisation, i.e.
     ``plan_from_model(session, fit_dynamics(session))``) →
-    the episode of ``episode_group(k_start, k_ep, prev, policy)`` (batched; see
+    the episode of ``trial_group(plan, prev)`` (batched; see
     :func:`~softpeg_jax.pilco.episodes.run_episodes`, which runs several
     variants' groups on one MJX step) → ``finish_trial``; ``init`` is
     ``new_session`` → random trials (``random_split`` → the episode of
-    ``random_group`` → ``finish_random``) → ``start_policy``.
+    ``random_group`` → ``finish_random``, which is ``trial_group`` →
+    ``finish_trial`` of ``random_plan(session)``) → ``start_policy``.
+    ``episode_group(k_start, k_ep, prev, policy)`` runs a given policy (evaluation).
     """
 
     init: Callable[..., tuple[Session, TrialMetrics]]
