@@ -372,3 +372,43 @@ def test_compile_stages_script_rejects_unknown_primitives(capsys):
         compile_stages.main(["--preset", "quick", "--primitives", "fit,wiggle"])
     assert e.value.code == 2
     assert "'wiggle'" in capsys.readouterr().err
+
+
+def test_background_learn_stages_fall_back_one_by_one():
+    """The loop takes each background learn stage up on its first call: a stage whose
+    compilation failed (None) runs its own jit, the others their executables; the
+    waits add up in ``learn_wait_s`` and ``learn_compile_s`` is recorded once all are done."""
+    import concurrent.futures
+    import functools
+    import types
+
+    from softpeg_jax import sweep as sw
+
+    lines = []
+    fake = types.SimpleNamespace(seconds={"fit/learn_wait_s": 0.0}, _progress=lines.append,
+                                 _finished_at={("fit", "learn.act"): 5.0})
+    fake._guarded = functools.partial(sw._BackgroundCompiler._guarded, fake)
+    stage_futures = {n: concurrent.futures.Future() for n in ("act", "gp:low")}
+    stage_futures["act"].set_result(lambda x: ("exe", x))
+    stage_futures["gp:low"].set_result(None)  # its compilation failed
+    lowering = concurrent.futures.Future()
+    lowering.set_result(sw._PendingPipeline(fake, "fit", stage_futures, t_start=1.0))
+    act = sw._BackgroundCompiler._pending_stage(fake, "fit", lowering, "act", lambda x: ("jit act", x))
+    gp = sw._BackgroundCompiler._pending_stage(fake, "fit", lowering, "gp:low", lambda x: ("jit gp", x))
+    assert act(1) == ("exe", 1) and gp(2) == ("jit gp", 2) and act(3) == ("exe", 3)
+    assert lines == ["[fit] learn.act: running the background-compiled program"]
+    assert fake.seconds["fit/learn_wait_s"] >= 0.0
+    assert "fit/learn_compile_s" not in fake.seconds  # a stage failed: no pipeline compile time
+    ok = {n: concurrent.futures.Future() for n in ("act", "gp:low")}
+    for n, f in ok.items():
+        f.set_result(lambda x, n=n: (n, x))
+    fake._finished_at[("fit", "learn.gp:low")] = 7.5
+    pending = sw._PendingPipeline(fake, "fit", ok, t_start=1.0)
+    assert pending.stage("act")(0) == ("act", 0) and pending.stage("gp:low")(0) == ("gp:low", 0)
+    assert fake.seconds["fit/learn_compile_s"] == 6.5  # the last stage's end minus the start
+    # a refused argument (shape check) switches that stage to its jit, with a log line
+    def strict(x):
+        raise TypeError("bad shapes")
+
+    guarded = sw._BackgroundCompiler._guarded(fake, "fit", "learn.act", strict, lambda x: ("jit", x))
+    assert guarded(4) == ("jit", 4) and "refused the arguments" in lines[-1]
