@@ -103,7 +103,7 @@ class LearnPipeline:
         ``plan_shapes`` (variant -> the shapes and dtypes of ``policy:v``'s
         output, e.g. from ``jax.eval_shape`` of something cheaper than the
         optimisation) lowers ``act`` first, so that its compilation (the MJX
-        step: the longest) starts before the planning stages are traced; each
+        step: one of the slowest) starts before the planning stages are traced; each
         ``policy:v`` is then checked against them (``ValueError`` if they differ).
         """
         gp, plans = {}, {}

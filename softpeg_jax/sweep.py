@@ -272,9 +272,9 @@ class PrimitivePrograms:
     def plan_shapes(self, sessions: dict) -> dict:
         """Abstract batched :class:`~softpeg_jax.pilco.train.TrialPlan` of the
         ``policy:v`` stages for these (abstract) sessions, per variant, without
-        tracing the optimisation (``Trainer.plan_like``): with them the ``act``
-        stage is lowered first (:meth:`LearnPipeline.lower_stages`)."""
-        return {v: jax.eval_shape(jax.vmap(t.plan_like), sessions[v]) for v, t in self.trainers.items()}
+        tracing the optimisation (those of ``Trainer.random_plan``, the same): with
+        them the ``act`` stage is lowered first (:meth:`LearnPipeline.lower_stages`)."""
+        return {v: jax.eval_shape(jax.vmap(t.random_plan), sessions[v]) for v, t in self.trainers.items()}
 
 
 @functools.lru_cache(maxsize=16)

@@ -1,11 +1,11 @@
 """What one primitive's sweep programs cost to compile, stage by stage (issue 8).
 
 For each primitive, the learn pipeline's stages in the order the sweep's
-background compiler lowers them (``act`` first, for ``Trainer.plan_like``'s
-plan shapes; then ``gp:v``, ``policy:v``, the full variants first), then the
-random trials' two small programs (``start``, ``begin``; the random trials
-themselves run ``act``). Each is traced, lowered and compiled alone, one after
-another, so every figure is that program's own cost on an idle host; the
+background compiler lowers them (``LearnPipeline.lower_stages`` with
+``PrimitivePrograms.plan_shapes``: ``act`` first, then ``gp:v``, ``policy:v``,
+the full variants first), then the random trials' two small programs
+(``start``, ``begin``; the random trials themselves run ``act``). Each is
+traced and lowered, then compiled alone, one after another, so every figure is that program's own cost on an idle host; the
 sweep compiles them side by side, and its log gives the wall times.
 
     python -m sweeps.compile_stages --preset paper [--primitives fit,align,insertion]
@@ -25,20 +25,19 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 from softpeg_jax.envs import default_params  # noqa: E402
-from softpeg_jax.pipeline import stage_names  # noqa: E402
 from softpeg_jax.sweep import PRESETS, _previous_policies, _session_keys, primitive_programs  # noqa: E402
 
 
-def _timed(jitted, *args) -> tuple[dict, jax.stages.Lowered]:
+def _compiled(lowered, lower_s: float) -> dict:
     t0 = time.perf_counter()
-    traced = jitted.trace(*args)
-    t1 = time.perf_counter()
-    lowered = traced.lower()
-    t2 = time.perf_counter()
     lowered.compile()
-    t3 = time.perf_counter()
-    return dict(trace_s=t1 - t0, lower_s=t2 - t1, compile_s=t3 - t2,
-                hlo_kb=len(lowered.as_text()) / 1e3), lowered
+    return dict(lower_s=lower_s, compile_s=time.perf_counter() - t0, hlo_kb=len(lowered.as_text()) / 1e3)
+
+
+def _lowered(jitted, *args) -> tuple:
+    t0 = time.perf_counter()
+    lowered = jitted.lower(*args)
+    return lowered, time.perf_counter() - t0
 
 
 def primitive_rows(config, primitive: str) -> list[dict]:
@@ -51,26 +50,18 @@ def primitive_rows(config, primitive: str) -> list[dict]:
         raise SystemExit("compile_stages: only the direct protocol (no earlier policies) is supported")
     env_params = default_params()
     sessions = progs.session_shapes(keys)
-    learn, plans = progs.learn, progs.plan_shapes(sessions)
+    plans = progs.plan_shapes(sessions)
     rows = []
-    for name in stage_names(learn.variants, act_first=True):
-        kind, _, v = name.partition(":")
-        if kind == "act":
-            row, _ = _timed(learn.stages[name], sessions, plans, env_params, prev)
-        elif kind == "gp":
-            row, lowered = _timed(learn.stages[name], sessions[v])
-            gp = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), lowered.out_info)
-        else:
-            row, _ = _timed(learn.stages[name], sessions[v], gp)
-        rows.append(dict(stage=name, **row))
+    t0 = time.perf_counter()
+    for name, lowered in progs.learn.lower_stages(sessions, env_params, prev, plans):
+        rows.append(dict(stage=name, **_compiled(lowered, time.perf_counter() - t0)))
+        t0 = time.perf_counter()
     started = jax.eval_shape(progs.start, keys)
-    row, _ = _timed(progs.start, keys)
-    rows.append(dict(stage="start", **row))
-    metrics = jax.eval_shape(learn.stages["act"], sessions, plans, env_params, prev)
+    rows.append(dict(stage="start", **_compiled(*_lowered(progs.start, keys))))
+    metrics = jax.eval_shape(progs.learn.stages["act"], sessions, plans, env_params, prev)
     trials = tuple({v: m for v, (_, m) in metrics.items()} for _ in range(config.n_random_trials))
-    row, _ = _timed(progs.begin, {v: s for v, (s, _) in started.items()},
-                    {v: k for v, (_, k) in started.items()}, trials)
-    rows.append(dict(stage="begin", **row))
+    rows.append(dict(stage="begin", **_compiled(*_lowered(
+        progs.begin, {v: s for v, (s, _) in started.items()}, {v: k for v, (_, k) in started.items()}, trials))))
     for r in rows:
         r["primitive"] = primitive
     return rows
@@ -91,17 +82,17 @@ def main(argv=None) -> int:
     dev = jax.devices()[0]
     print(f"# compile_stages: preset {a.preset}, {dev.platform} ({dev.device_kind}), jax {jax.__version__}, "
           f"python {platform.python_version()}; each program alone, one after another", flush=True)
-    print("| primitive | program | trace (s) | lower (s) | compile (s) | HLO text (kB) |")
-    print("|---|---|---|---|---|---|")
+    print("| primitive | program | trace + lower (s) | compile (s) | HLO text (kB) |")
+    print("|---|---|---|---|---|")
     rows = []
     for p in prims:
         for r in primitive_rows(config, p):
             rows.append(r)
-            print(f"| {p} | {r['stage']} | {r['trace_s']:.2f} | {r['lower_s']:.2f} | {r['compile_s']:.2f} "
-                  f"| {r['hlo_kb']:.0f} |", flush=True)
+            print(f"| {p} | {r['stage']} | {r['lower_s']:.2f} | {r['compile_s']:.2f} | {r['hlo_kb']:.0f} |",
+                  flush=True)
         mine = [r for r in rows if r["primitive"] == p]
-        print(f"| {p} | **all** | {sum(r['trace_s'] for r in mine):.2f} | {sum(r['lower_s'] for r in mine):.2f} "
-              f"| {sum(r['compile_s'] for r in mine):.2f} | |", flush=True)
+        print(f"| {p} | **all** | {sum(r['lower_s'] for r in mine):.2f} | {sum(r['compile_s'] for r in mine):.2f} | |",
+              flush=True)
     if a.out:
         with open(a.out, "w") as f:
             json.dump(dict(preset=a.preset, device=dev.device_kind, jax=jax.__version__, rows=rows), f, indent=1)

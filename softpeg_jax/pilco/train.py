@@ -244,7 +244,6 @@ class Trainer(NamedTuple):
     improve_policy: Callable[..., tuple[TrainedPolicy, jax.Array, jax.Array]]
     plan_trial: Callable[..., "TrialPlan"]
     plan_from_model: Callable[..., "TrialPlan"]
-    plan_like: Callable[..., "TrialPlan"]
     random_plan: Callable[..., "TrialPlan"]
     trial_group: Callable[..., EpisodeGroup]
     episode_group: Callable[..., EpisodeGroup]
@@ -570,18 +569,12 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         gp_info = (gp_model.lengthscales, gp_model.signal_var, gp_model.noise_var)
         return TrialPlan(key, k_start, k_ep, params, predicted, ok, gp_info, jnp.asarray(True))
 
-    def plan_like(session):
-        """A :class:`TrialPlan` of the shapes and dtypes ``plan_from_model`` returns,
-        without the GP or the optimisation (for ``jax.eval_shape``: lowering the
-        acting program before the planning one is traced)."""
-        key, _, _, k_start, k_ep = jax.random.split(session.key, 5)
-        return TrialPlan(key, k_start, k_ep, session.policy, jnp.zeros((), dtype), jnp.zeros((), bool),
-                         no_gp_info(), jnp.zeros((), bool))
-
     def random_plan(session):
         """The :class:`TrialPlan` of a random trial: :func:`random_split`'s keys,
         uniform random actions, no prediction (``finish_trial`` of it is
-        ``finish_random``)."""
+        ``finish_random``). Its shapes and dtypes are ``plan_from_model``'s, so
+        ``jax.eval_shape`` of it stands in for the planning stage when the acting
+        program is lowered first."""
         key, k_start, k_ep = random_split(session)
         return TrialPlan(key, k_start, k_ep, session.policy, jnp.asarray(jnp.nan, dtype), jnp.asarray(True),
                          no_gp_info(), jnp.asarray(False))
@@ -649,7 +642,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
     # init and learn_trial refer to this name; the closures read it when called
     trainer = Trainer(init=init, learn_trial=learn_trial, train=train, run_policy=run_policy,
                       run_chain=run_chain, fit_dynamics=fit_dynamics, improve_policy=improve_policy,
-                      plan_trial=plan_trial, plan_from_model=plan_from_model, plan_like=plan_like,
+                      plan_trial=plan_trial, plan_from_model=plan_from_model,
                       random_plan=random_plan, trial_group=trial_group, episode_group=episode_group,
                       finish_trial=finish_trial,
                       new_session=new_session, random_split=random_split, random_group=random_group,
