@@ -117,7 +117,8 @@ def _profile(compiled, args, reps, top=25):
             total[e["name"]] += e.get("dur", 0.0)
             count[e["name"]] += 1
     busy = sum(total.values())
-    print(f"  profile ({'device' if gpu else 'host'} ops, {reps} calls, {busy / 1e3 / reps:.1f} ms busy per call; {path}):")
+    print(f"  profile ({'device' if gpu else 'host'} ops, {reps} calls, {busy / 1e3 / reps:.1f} ms busy per call, "
+          f"{sum(count.values()) // reps} ops per call, {len(total)} distinct; {path}):")
     for name, us in total.most_common(top):
         print(f"    {us / 1e3 / reps:9.2f} ms/call {count[name] // reps:6d}x  {name[:110]}")
 

@@ -114,20 +114,23 @@ def spd_inverse(A: jnp.ndarray):
         L = jnp.linalg.cholesky(A)
         return chol_inverse(L), jnp.sum(jnp.log(jnp.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
     idx = jnp.arange(n)
-    half_logdet = jnp.zeros(A.shape[:-2], A.dtype)
+    pivots = []
     S = A
     for k in range(n):
         # Sweep on pivot k: S ← S − a aᵀ/d off row/column k; row and column k ← a/d;
-        # S_kk ← −1/d. After all n sweeps, S = −A⁻¹.
+        # S_kk ← −1/d. After all n sweeps, S = −A⁻¹. One elementwise expression
+        # of S and its column k, so each sweep is one fused kernel.
         a = S[..., :, k]
         d = a[..., k]
-        half_logdet = half_logdet + 0.5 * jnp.log(d)
+        pivots.append(d)
         ad = a / d[..., None]
         on_row = (idx == k)[:, None]
         on_col = (idx == k)[None, :]
-        S = jnp.where(on_row | on_col, 0.0, S - a[..., :, None] * ad[..., None, :])
-        S = S + jnp.where(on_row, ad[..., None, :], 0.0) + jnp.where(on_col, ad[..., :, None], 0.0)
-        S = jnp.where(on_row & on_col, -1.0 / d[..., None, None], S)
+        S = jnp.where(on_row & on_col, -1.0 / d[..., None, None],
+                      jnp.where(on_row, ad[..., None, :],
+                                jnp.where(on_col, ad[..., :, None], S - a[..., :, None] * ad[..., None, :])))
+    # ½ log|A| = ½ Σ_k log d_k (the pivots are the Cholesky factor's L_kk²), in one kernel.
+    half_logdet = jnp.sum(0.5 * jnp.log(jnp.stack(pivots, axis=-1)), axis=-1)
     return symmetrise(-S), half_logdet
 
 

@@ -79,17 +79,29 @@ def moment_match(
     fmask = mask.astype(dtype)
     nu = jnp.where(mask[:, None], X, m[None, :]) - m[None, :]  # (N, D)
 
-    # ---- first moments and input-output covariance -----------------------
-    def first(ell, sf2, b):
-        il = 1.0 / ell
-        inn = nu * il  # Λ^-½ ν
-        B_inv, half_logdet = _inverse_psd_plus_identity(il[:, None] * s * il[None, :] + eye)
-        t = inn @ B_inv  # B⁻¹ Λ^-½ ν (B symmetric)
-        q = sf2 * jnp.exp(-0.5 * jnp.sum(inn * t, axis=1) - half_logdet) * fmask
-        bq = b * q
-        return jnp.sum(bq), (t * il).T @ bq  # (Σ+Λ)⁻¹ν = Λ^-½ B⁻¹ Λ^-½ ν
+    iu, ju = np.triu_indices(E, k=1)  # off-diagonal output pairs a < b
 
-    mean, io = jax.vmap(first)(lengthscales, signal_var, beta)  # (E,), (E, D)
+    # ---- every D x D inverse of this call in one batched spd_inverse -------
+    # Per output a, B_a = Λ_a^-½ Σ Λ_a^-½ + I (first moments); per pair (a, b)
+    # (diagonal pairs first, then a < b), B_ab = D_ab^½ Σ D_ab^½ + I with
+    # D_ab = Λ_a⁻¹ + Λ_b⁻¹. One call instead of three: the sweeps of
+    # spd_inverse are a chain of small kernels whose count, not their size,
+    # sets the GPU time.
+    il = 1.0 / lengthscales  # (E, D) Λ^-½
+    iell2 = lengthscales ** -2  # (E, D) Λ⁻¹
+    dh = jnp.concatenate([jnp.sqrt(2.0 * iell2), jnp.sqrt(iell2[iu] + iell2[ju])])  # (P, D) D_ab^½
+    scales = jnp.concatenate([il, dh])  # (E + P, D), P = E(E+1)/2
+    B_inv, half_logdet = _inverse_psd_plus_identity(scales[:, :, None] * s[None] * scales[:, None, :] + eye)
+
+    # ---- first moments and input-output covariance -----------------------
+    def first(il_a, sf2, b, Bi, hl):
+        inn = nu * il_a  # Λ^-½ ν
+        t = inn @ Bi  # B⁻¹ Λ^-½ ν (B symmetric)
+        q = sf2 * jnp.exp(-0.5 * jnp.sum(inn * t, axis=1) - hl) * fmask
+        bq = b * q
+        return jnp.sum(bq), (t * il_a).T @ bq  # (Σ+Λ)⁻¹ν = Λ^-½ B⁻¹ Λ^-½ ν
+
+    mean, io = jax.vmap(first)(il, signal_var, beta, B_inv[:E], half_logdet[:E])  # (E,), (E, D)
 
     # ---- second moments over the upper triangle of output pairs -----------
     log_k = jnp.log(signal_var)[:, None] - 0.5 * jnp.sum(
@@ -97,18 +109,14 @@ def moment_match(
     )  # (E, N): log k_a(x̃_i, μ)
     with_var = iK is not None
 
-    def pair_factors(ell_a, ell_b, lk_a, lk_b):
+    def pair_factors(ia, ib, dh_ab, Bi, hl, lk_a, lk_b):
         """(c, d, U, V) with Q_ij = exp(c_i + d_j + U_i·V_j)
         = k_a(x_i, μ) k_b(x_j, μ) |R|^-½ exp(½ z_ijᵀ R⁻¹Σ z_ij) (masked rows: 0)."""
-        ia = ell_a ** -2
-        ib = ell_b ** -2
-        dh = jnp.sqrt(ia + ib)
-        B_inv, half_logdet = _inverse_psd_plus_identity(dh[:, None] * s * dh[None, :] + eye)
-        u = nu * (ia / dh)
-        v = nu * (ib / dh)
-        Pu = u - u @ B_inv  # (I − B⁻¹) u
-        Pv = v - v @ B_inv
-        c = lk_a + 0.5 * jnp.sum(u * Pu, axis=1) - half_logdet
+        u = nu * (ia / dh_ab)
+        v = nu * (ib / dh_ab)
+        Pu = u - u @ Bi  # (I − B⁻¹) u
+        Pv = v - v @ Bi
+        c = lk_a + 0.5 * jnp.sum(u * Pu, axis=1) - hl
         d = lk_b + 0.5 * jnp.sum(v * Pv, axis=1)
         off = masked_offset(c.dtype)
         return jnp.where(mask, c, off), jnp.where(mask, d, off), u, Pv
@@ -117,21 +125,20 @@ def moment_match(
     # off-diagonal ones need only β_aᵀ Q_ab β_b, so iK (E, N, N) is read E times,
     # not E(E+1)/2 (and never gathered per pair). Q itself is never stored for
     # the backward pass (see pair_sums).
-    def same_pair(ell, lk, b, iKa):
-        return pair_sums(*pair_factors(ell, ell, lk, lk), b, b, iKa if with_var else None)
+    def same_pair(ia, dh_ab, Bi, hl, lk, b, iKa):
+        return pair_sums(*pair_factors(ia, ia, dh_ab, Bi, hl, lk, lk), b, b, iKa if with_var else None)
 
-    def cross_pair(ell_a, ell_b, lk_a, lk_b, b_a, b_b):
-        return pair_sums(*pair_factors(ell_a, ell_b, lk_a, lk_b), b_a, b_b)[0]
+    def cross_pair(ia, ib, dh_ab, Bi, hl, lk_a, lk_b, b_a, b_b):
+        return pair_sums(*pair_factors(ia, ib, dh_ab, Bi, hl, lk_a, lk_b), b_a, b_b)[0]
 
     iK_arg = iK.astype(dtype) if with_var else jnp.zeros((), dtype)
-    diag_vals, trs = jax.vmap(same_pair, in_axes=(0, 0, 0, 0 if with_var else None))(
-        lengthscales, log_k, beta, iK_arg)
+    diag_vals, trs = jax.vmap(same_pair, in_axes=(0, 0, 0, 0, 0, 0, 0 if with_var else None))(
+        iell2, dh[:E], B_inv[E:2 * E], half_logdet[E:2 * E], log_k, beta, iK_arg)
     diag_term = diag_vals + (signal_var - trs if with_var else 0.0)
     M2 = jnp.diag(diag_term)
     if E > 1:
-        iu, ju = np.triu_indices(E, k=1)
-        off = jax.vmap(cross_pair)(lengthscales[iu], lengthscales[ju], log_k[iu], log_k[ju],
-                                   beta[iu], beta[ju])
+        off = jax.vmap(cross_pair)(iell2[iu], iell2[ju], dh[E:], B_inv[2 * E:], half_logdet[2 * E:],
+                                   log_k[iu], log_k[ju], beta[iu], beta[ju])
         M2 = M2.at[iu, ju].set(off).at[ju, iu].set(off)
     cov = symmetrise(M2 - jnp.outer(mean, mean))
     return mean, cov, io.T
