@@ -250,3 +250,26 @@ def test_rollout_gradient_has_no_factorisation_calls():
                                        jnp.ones(D), jnp.ones(D))
     text = str(jax.make_jaxpr(jax.value_and_grad(f))(params))
     assert "cholesky" not in text and "triangular_solve" not in text
+
+
+@pytest.mark.parametrize("E", [1, 3])
+def test_moment_match_inverts_all_its_matrices_in_one_batch(monkeypatch, E):
+    """One spd_inverse call per moment_match (first moments, diagonal and
+    off-diagonal pairs together: 2E + E(E-1)/2 matrices), not one per group:
+    each call is a chain of sweeps, i.e. of small kernels on a GPU. The
+    moments are those of a dense reference either way (tests above)."""
+    import softpeg_jax.gp.moments as mm
+
+    calls = []
+    real = mm.spd_inverse
+
+    def counting(A):
+        calls.append(A.shape)
+        return real(A)
+
+    monkeypatch.setattr(mm, "spd_inverse", counting)
+    X, Y, mask, ell, sf2, sn2, m, s, _ = random_problem(E, 9, 2, E)
+    model = make_gp_model(X, Y, mask, ell, sf2, sn2)
+    with jax.disable_jit():  # run the Python (a jit cache hit would skip it)
+        gp_moments(model, jnp.asarray(m), jnp.asarray(s))
+    assert calls == [(2 * E + E * (E - 1) // 2, 2, 2)]
