@@ -374,6 +374,26 @@ def test_compile_stages_script_rejects_unknown_primitives(capsys):
     assert "'wiggle'" in capsys.readouterr().err
 
 
+def test_count_kernels_counts_the_ops_of_each_scan_body(capsys):
+    """sweeps/count_kernels parses this JAX's optimised HLO: a scan whose body
+    has a matrix product gives one while body with at least that dot and no
+    free ops (tuples, parameters) counted; bad flags are refused by name."""
+    from sweeps import count_kernels
+
+    def f(x, w):
+        return jax.lax.scan(lambda c, _: (jnp.tanh(c @ w), None), x, None, length=3)[0]
+
+    x = jnp.ones((4, 4))
+    hlo = jax.jit(f).lower(x, x).compile().as_text()
+    (row,) = count_kernels.count_kernels(hlo)
+    assert row["kernels"] >= 1 and row["kernels"] == sum(row["ops"].values())
+    assert not set(row["ops"]) & count_kernels._FREE
+    assert "dot" in row["ops"] or any("fusion" in k for k in row["ops"])
+    with pytest.raises(SystemExit) as e:
+        count_kernels.main(["--dims", "full,huge"])
+    assert e.value.code == 2 and "'huge'" in capsys.readouterr().err
+
+
 def test_background_learn_stages_fall_back_one_by_one():
     """The loop takes each background learn stage up on its first call: a stage whose
     compilation failed (None) runs its own jit, the others their executables; the
