@@ -119,7 +119,7 @@ def spd_inverse(A: jnp.ndarray):
     for k in range(n):
         # Sweep on pivot k: S ← S − a aᵀ/d off row/column k; row and column k ← a/d;
         # S_kk ← −1/d. After all n sweeps, S = −A⁻¹. One elementwise expression
-        # of S and its column k, so each sweep is one fused kernel.
+        # of S and its column k, which XLA can fuse into one kernel per sweep.
         a = S[..., :, k]
         d = a[..., k]
         pivots.append(d)

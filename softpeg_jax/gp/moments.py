@@ -84,9 +84,9 @@ def moment_match(
     # ---- every D x D inverse of this call in one batched spd_inverse -------
     # Per output a, B_a = Λ_a^-½ Σ Λ_a^-½ + I (first moments); per pair (a, b)
     # (diagonal pairs first, then a < b), B_ab = D_ab^½ Σ D_ab^½ + I with
-    # D_ab = Λ_a⁻¹ + Λ_b⁻¹. One call instead of three: the sweeps of
-    # spd_inverse are a chain of small kernels whose count, not their size,
-    # sets the GPU time.
+    # D_ab = Λ_a⁻¹ + Λ_b⁻¹. One call instead of three: spd_inverse is a chain
+    # of n small kernels (its sweeps), and on a GPU at these sizes the number
+    # of kernels, not their size, is what costs (README "Benchmarks").
     il = 1.0 / lengthscales  # (E, D) Λ^-½
     iell2 = lengthscales ** -2  # (E, D) Λ⁻¹
     dh = jnp.concatenate([jnp.sqrt(2.0 * iell2), jnp.sqrt(iell2[iu] + iell2[ju])])  # (P, D) D_ab^½
