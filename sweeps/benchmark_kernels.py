@@ -123,7 +123,9 @@ def _profile(compiled, args, reps, top=25):
         print(f"    {us / 1e3 / reps:9.2f} ms/call {count[name] // reps:6d}x  {name[:110]}")
 
 
-def bench_rollout(spec, m0, s0, models, params, batch, horizon, reps):
+def rollout_vg(spec, m0, s0, horizon):
+    """``vg(model, params) -> (J, dJ/dparams)``: the benchmarked value-and-gradient
+    (target 0.5 and unit weights in every state dimension)."""
     target = jnp.ones(spec.state_dim) * 0.5
     weights = jnp.ones(spec.state_dim)
 
@@ -131,6 +133,11 @@ def bench_rollout(spec, m0, s0, models, params, batch, horizon, reps):
         return jax.value_and_grad(
             lambda q: expected_return_core(model, spec, q, m0, s0, horizon, target, weights))(p)
 
+    return vg
+
+
+def bench_rollout(spec, m0, s0, models, params, batch, horizon, reps):
+    vg = rollout_vg(spec, m0, s0, horizon)
     if batch == 1:
         one = jax.tree_util.tree_map(lambda a: a[0], (models, params))
         return _time(vg, one, reps)

@@ -5,8 +5,9 @@ background compiler lowers them (``LearnPipeline.lower_stages`` with
 ``PrimitivePrograms.plan_shapes``: ``act`` first, then ``gp:v``, ``policy:v``,
 the full variants first), then the random trials' two small programs
 (``start``, ``begin``; the random trials themselves run ``act``). Each is
-traced and lowered, then compiled alone, one after another, so every figure is that program's own cost on an idle host; the
-sweep compiles them side by side, and its log gives the wall times.
+traced and lowered, then compiled alone, one after another, so every figure
+is that program's own cost on an idle host; the sweep compiles them side by
+side, and its log gives the wall times.
 
     python -m sweeps.compile_stages --preset paper [--primitives fit,align,insertion]
         [--out compile.json]
@@ -28,10 +29,10 @@ from softpeg_jax.envs import default_params  # noqa: E402
 from softpeg_jax.sweep import PRESETS, _previous_policies, _session_keys, primitive_programs  # noqa: E402
 
 
-def _compiled(lowered, lower_s: float) -> dict:
+def _compiled(lowered, trace_lower_s: float) -> dict:
     t0 = time.perf_counter()
     lowered.compile()
-    return dict(lower_s=lower_s, compile_s=time.perf_counter() - t0, hlo_kb=len(lowered.as_text()) / 1e3)
+    return dict(trace_lower_s=trace_lower_s, compile_s=time.perf_counter() - t0, hlo_kb=len(lowered.as_text()) / 1e3)
 
 
 def _lowered(jitted, *args) -> tuple:
@@ -88,10 +89,10 @@ def main(argv=None) -> int:
     for p in prims:
         for r in primitive_rows(config, p):
             rows.append(r)
-            print(f"| {p} | {r['stage']} | {r['lower_s']:.2f} | {r['compile_s']:.2f} | {r['hlo_kb']:.0f} |",
+            print(f"| {p} | {r['stage']} | {r['trace_lower_s']:.2f} | {r['compile_s']:.2f} | {r['hlo_kb']:.0f} |",
                   flush=True)
         mine = [r for r in rows if r["primitive"] == p]
-        print(f"| {p} | **all** | {sum(r['lower_s'] for r in mine):.2f} | {sum(r['compile_s'] for r in mine):.2f} | |",
+        print(f"| {p} | **all** | {sum(r['trace_lower_s'] for r in mine):.2f} | {sum(r['compile_s'] for r in mine):.2f} | |",
               flush=True)
     if a.out:
         with open(a.out, "w") as f:

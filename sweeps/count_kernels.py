@@ -17,15 +17,12 @@ from __future__ import annotations
 
 import argparse
 import collections
-import importlib
 import re
 import sys
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
-
-import jax.numpy as jnp  # noqa: E402
 
 from sweeps import benchmark_kernels as bk  # noqa: E402
 
@@ -38,7 +35,7 @@ def _computations(hlo: str) -> dict[str, str]:
     comps = {}
     for block in re.split(r"\n(?=\S)", hlo):
         head = block.split("\n", 1)[0].split()
-        if head and head[0] not in ("HloModule",):
+        if head and head[0] != "HloModule":
             name = head[1] if head[0] == "ENTRY" else head[0]
             comps[name.lstrip("%")] = block
     return comps
@@ -71,16 +68,10 @@ def count_kernels(hlo: str) -> list[dict]:
 
 
 def rollout_hlo(dims: str, N: int, batch: int, horizon: int, n_basis: int = 10) -> str:
-    """The optimised HLO text of the batched rollout value-and-gradient."""
-    ro = importlib.import_module("softpeg_jax.pilco.rollout")
+    """The optimised HLO text of ``benchmark_kernels``' batched rollout value-and-gradient."""
     D, F = bk.DIMS[dims]
     spec, m0, s0, _, _, models, params = bk._problem(N + batch, N, D, F, batch, n_basis)
-    target, weights = jnp.ones(D) * 0.5, jnp.ones(D)
-
-    def vg(model, p):
-        return jax.value_and_grad(lambda q: ro.expected_return_core(model, spec, q, m0, s0, horizon, target,
-                                                                    weights))(p)
-
+    vg = bk.rollout_vg(spec, m0, s0, horizon)
     return jax.jit(jax.vmap(vg)).lower(models, params).compile().as_text()
 
 
