@@ -59,8 +59,11 @@ def _session_data(rng, N, D, F):
     return np.concatenate([x, u], 1), dx
 
 
-def _problem(seed, N, D, F, batch, n_basis):
+def _problem(seed, N, D, F, batch, n_basis, fill=1.0):
+    """``batch`` sessions of N rows, the first ``round(fill * N)`` of them in use
+    (the rest masked, as in the sweep's buffer before its last trial)."""
     rng = np.random.default_rng(seed)
+    in_use = np.arange(N) < round(fill * N)
     spec = PolicySpec(kind="rbf", state_dim=D, action_dim=F, n_basis=n_basis, u_max=(1.0,) * F, saturation="sin")
     m0 = jnp.zeros(D)
     s0 = 0.01 * jnp.eye(D)
@@ -70,7 +73,7 @@ def _problem(seed, N, D, F, batch, n_basis):
         Xs.append(X)
         Ys.append(Y)
         ell = rng.uniform(1.0, 3.0, size=(D, D + F))
-        models.append(make_gp_model(X, Y, np.ones(N, bool), ell, np.full(D, 0.1), np.full(D, 1e-4)))
+        models.append(make_gp_model(X, Y, in_use, ell, np.full(D, 0.1), np.full(D, 1e-4)))
         params.append(init_policy(jax.random.PRNGKey(seed * 1000 + b), spec, m0, s0 * 10))
     stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
     return spec, m0, s0, jnp.stack(Xs), jnp.stack(Ys), stack(models), stack(params)
@@ -170,6 +173,9 @@ def main(argv=None):
     ap.add_argument("--fit-steps", type=int, default=None, help="GP optimiser iterations (default 100)")
     ap.add_argument("--fit-restarts", type=int, default=2)
     ap.add_argument("--reps", type=int, default=None)
+    ap.add_argument("--fill", type=float, default=1.0,
+                    help="fraction of the N rows in use in the rollout's GP, from the front (the sweep's "
+                         "buffer is filled trial by trial; default 1)")
     ap.add_argument("--skip-fit", action="store_true")
     ap.add_argument("--skip-rollout", action="store_true")
     ap.add_argument("--pair-impl", choices=("xla", "pallas", "interpret"), default=None,
@@ -191,6 +197,8 @@ def main(argv=None):
         if a.block < 16 or a.block & (a.block - 1):
             ap.error(f"--block must be a power of two >= 16, got {a.block}")
         pair_sums.BLOCK = a.block
+    if not 0.0 < a.fill <= 1.0:
+        ap.error(f"--fill must be in (0, 1], got {a.fill}")
     sizes = [int(s) for s in (a.sizes or ("60" if a.quick else "60,180,330")).split(",")]
     batches = [int(s) for s in (a.batches or ("1,4" if a.quick else "1,60")).split(",")]
     fit_steps = a.fit_steps if a.fit_steps is not None else (20 if a.quick else 100)
@@ -198,7 +206,7 @@ def main(argv=None):
     cfg = GPFitConfig(n_restarts=a.fit_restarts, n_steps=fit_steps)
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, python {platform.python_version()}, "
-          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, pairs {pair_sums.pair_impl()} (N >= {pair_sums.FUSED_MIN_N}, tile {pair_sums.BLOCK}), float64, horizon {a.horizon}, H={a.n_basis}, fit: adam {fit_steps} steps x {a.fit_restarts} restarts")
+          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, pairs {pair_sums.pair_impl()} (N >= {pair_sums.FUSED_MIN_N}, tile {pair_sums.BLOCK}), float64, horizon {a.horizon}, H={a.n_basis}, rows in use {a.fill:g} N, fit: adam {fit_steps} steps x {a.fit_restarts} restarts")
     hdr = f"{'dims':<5} {'N':>4} {'batch':>5} | {'rollout v&g ms':>14} {'compile s':>9} | {'GP fit ms':>10} {'compile s':>9}"
     print(hdr)
     print("-" * len(hdr))
@@ -207,7 +215,7 @@ def main(argv=None):
         D, F = DIMS[dims]
         for N in sizes:
             for B in batches:
-                spec, m0, s0, X, Y, models, params = _problem(N + B, N, D, F, B, a.n_basis)
+                spec, m0, s0, X, Y, models, params = _problem(N + B, N, D, F, B, a.n_basis, a.fill)
                 row = dict(dims=dims, gp_inputs=D + F, outputs=D, N=N, batch=B)
                 if not a.skip_rollout:
                     t, c = bench_rollout(spec, m0, s0, models, params, B, a.horizon, reps)
@@ -220,7 +228,7 @@ def main(argv=None):
                 g = lambda k: f"{row[k]:9.2f}" if k in row else f"{'-':>9}"  # noqa: E731
                 print(f"{dims:<5} {N:>4} {B:>5} | {f('rollout_vg_s')} {g('rollout_compile_s')} | "
                       f"{f('fit_s')[4:]} {g('fit_compile_s')}", flush=True)
-    result = dict(device=dev.device_kind, platform=dev.platform, jax=jax.__version__, horizon=a.horizon,
+    result = dict(device=dev.device_kind, platform=dev.platform, jax=jax.__version__, horizon=a.horizon, fill=a.fill,
                   n_basis=a.n_basis, fit_steps=fit_steps, fit_restarts=a.fit_restarts, reps=reps, rows=rows)
     if a.out:
         with open(a.out, "w") as fh:

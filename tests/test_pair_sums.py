@@ -55,6 +55,44 @@ def test_fused_pair_sums_batch_under_vmap():
         np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-12)
 
 
+def test_fused_pair_sums_skip_the_tiles_of_dead_rows():
+    """Rows from n_live on are masked (a buffer filled from the front): the kernel
+    visits only the tiles below n_live, with bitwise the same sums, and a batch
+    of problems may each have its own n_live."""
+    N, live = 100, 37  # 4 tiles of 32 after padding; rows 37..99 masked
+    args = _pair_problem(5, N, 3, N - live)
+    blk = pair_sums.BLOCK
+
+    def vg(impl, n_live, *a):
+        f = lambda *a: sum(pair_sums.pair_sums(*a, impl=impl, n_live=n_live))  # noqa: E731
+        return jax.value_and_grad(f, argnums=tuple(range(7)))(*a)
+
+    all_rows = vg("interpret", None, *args)
+    skipped = vg("interpret", live, *args)
+    for a, b in zip(jax.tree.leaves(skipped), jax.tree.leaves(all_rows)):
+        np.testing.assert_array_equal(a, b)  # the skipped tiles held exact zeros
+    np.testing.assert_allclose(skipped[0], vg("xla", None, *args)[0], rtol=1e-12)
+    assert pair_sums.live_rows(jnp.arange(N) < live) == live and pair_sums.live_rows(jnp.zeros(N, bool)) == 0
+
+    # An n_live below a live row really drops the tiles past it: n_live = 5 keeps
+    # the first tile (rows 0..31) whole, as if rows 32.. were masked.
+    cut = _pair_problem(5, N, 3, N - live)
+    keep = jnp.arange(N) < blk
+    cut = (jnp.where(keep, cut[0], masked_offset(jnp.float64)), jnp.where(keep, cut[1], masked_offset(jnp.float64)),
+           *cut[2:])
+    np.testing.assert_allclose(vg("interpret", 5, *args)[0], vg("xla", None, *cut)[0], rtol=1e-12)
+
+    # Batched: each problem its own n_live (0: nothing live, the sums are 0).
+    probs = [_pair_problem(s, 40, 2, 40 - n) for s, n in zip(range(3), (40, 9, 0))]
+    batch = [jnp.stack(a) for a in zip(*probs)]
+    lives = jnp.array([40, 9, 0], jnp.int32)
+    got = jax.vmap(lambda n, *a: vg("interpret", n, *a))(lives, *batch)
+    ref = jax.vmap(lambda *a: vg("xla", None, *a))(*batch)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
+        np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-12)
+    assert float(got[0][2]) == 0.0
+
+
 def test_fused_pair_sums_in_float32_stay_finite_with_masked_rows():
     args = [jnp.asarray(a, jnp.float32) for a in _pair_problem(2, 20, 3, 4)]
     c, d = (jnp.where(jnp.arange(20) < 16, a, masked_offset(jnp.float32)) for a in args[:2])
@@ -66,8 +104,11 @@ def test_fused_pair_sums_in_float32_stay_finite_with_masked_rows():
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
-def test_moment_match_is_the_same_with_the_fused_kernel(monkeypatch):
+@pytest.mark.parametrize("filled", ["scattered", "front"])
+def test_moment_match_is_the_same_with_the_fused_kernel(monkeypatch, filled):
     X, Y, mask, ell, sf2, sn2, m, s, y_mean = random_problem(3, 37, 8, 3, mask_frac=0.2)
+    if filled == "front":  # a buffer filled from the front: the kernel skips the tiles past row 20
+        mask = np.arange(37) < 20
     model = make_gp_model(X, Y, mask, ell, sf2, sn2, y_mean)
 
     def run(impl, pad=False):

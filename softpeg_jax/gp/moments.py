@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .kernels import spd_inverse, symmetrise
-from .pair_sums import masked_offset, pair_sums, tile_padding
+from .pair_sums import live_rows, masked_offset, pair_sums, tile_padding
 from .regression import GPModel, make_gp_model, validate_gp_data
 from .validation import check_gaussian
 
@@ -125,11 +125,16 @@ def moment_match(
     # off-diagonal ones need only β_aᵀ Q_ab β_b, so iK (E, N, N) is read E times,
     # not E(E+1)/2 (and never gathered per pair). Q itself is never stored for
     # the backward pass (see pair_sums).
+    # A buffer filled from the front has its masked rows last: the fused kernel
+    # then visits only the tiles of rows below n_live (the dense path ignores it).
+    n_live = live_rows(mask)
+
     def same_pair(ia, dh_ab, Bi, hl, lk, b, iKa):
-        return pair_sums(*pair_factors(ia, ia, dh_ab, Bi, hl, lk, lk), b, b, iKa if with_var else None)
+        return pair_sums(*pair_factors(ia, ia, dh_ab, Bi, hl, lk, lk), b, b, iKa if with_var else None,
+                         n_live=n_live)
 
     def cross_pair(ia, ib, dh_ab, Bi, hl, lk_a, lk_b, b_a, b_b):
-        return pair_sums(*pair_factors(ia, ib, dh_ab, Bi, hl, lk_a, lk_b), b_a, b_b)[0]
+        return pair_sums(*pair_factors(ia, ib, dh_ab, Bi, hl, lk_a, lk_b), b_a, b_b, n_live=n_live)[0]
 
     iK_arg = iK.astype(dtype) if with_var else jnp.zeros((), dtype)
     diag_vals, trs = jax.vmap(same_pair, in_axes=(0, 0, 0, 0, 0, 0, 0 if with_var else None))(

@@ -50,7 +50,7 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plt
 
 __all__ = ["pair_sums", "pair_matrix", "PAIR_IMPL", "pair_impl", "masked_offset", "BLOCK", "FUSED_MIN_N",
-           "tile_padding"]
+           "tile_padding", "live_rows"]
 
 PAIR_IMPL: Optional[str] = None
 _IMPLS = ("xla", "pallas", "interpret")
@@ -97,7 +97,8 @@ def pair_matrix(c, d, U, V) -> jnp.ndarray:
     return jnp.exp(c[:, None] + d[None, :] + U @ V.T)
 
 
-def pair_sums(c, d, U, V, wa, wb, W=None, *, impl: Optional[str] = None) -> Tuple[jnp.ndarray, jnp.ndarray]:
+def pair_sums(c, d, U, V, wa, wb, W=None, *, impl: Optional[str] = None,
+              n_live=None) -> Tuple[jnp.ndarray, jnp.ndarray]:
     """``(Σ_ij wa_i Q_ij wb_j, Σ_ij W_ij Q_ij)`` for ``Q = pair_matrix(c, d, U, V)``.
 
     Args:
@@ -105,6 +106,13 @@ def pair_sums(c, d, U, V, wa, wb, W=None, *, impl: Optional[str] = None) -> Tupl
       U, V: (N, D) row / column factors of the rank-D exponent.
       wa, wb: (N,) row / column weights. W: (N, N) or ``None`` (then tr = 0).
       impl: ``"xla"``, ``"pallas"``, ``"interpret"`` or ``None`` (:func:`pair_impl` of N).
+      n_live: ``None`` or an integer scalar (may be traced) such that every row
+        ``i ≥ n_live`` is masked (``c_i`` and ``d_i`` = :func:`masked_offset`), as
+        in a buffer filled from the front. The fused kernel then skips the tiles
+        of those rows and columns (they are exactly 0), so its work follows the
+        rows in use rather than the capacity N; the dense path ignores it. A
+        value below the last unmasked row drops that row's terms: the caller
+        guarantees it (:func:`live_rows` of the mask does).
     Returns:
       s (), tr () in the inputs' dtype. Differentiable in every argument.
     """
@@ -115,10 +123,18 @@ def pair_sums(c, d, U, V, wa, wb, W=None, *, impl: Optional[str] = None) -> Tupl
         raise ValueError(f"pair_sums: need c, d (N,) and U, V (N, D); got {c.shape}, {d.shape}, {U.shape}, {V.shape}")
     if impl == "xla":
         return _dense_sums(c, d, U, V, wa, wb, W)
+    live = jnp.full((1,), U.shape[0] if n_live is None else n_live, jnp.int32)
     if W is None:
-        s, _ = _fused(impl == "interpret", False, c, d, U, V, wa, wb, jnp.zeros((), c.dtype))
+        s, _ = _fused(impl == "interpret", False, c, d, U, V, wa, wb, jnp.zeros((), c.dtype), live)
         return s, jnp.zeros((), s.dtype)
-    return _fused(impl == "interpret", True, c, d, U, V, wa, wb, W)
+    return _fused(impl == "interpret", True, c, d, U, V, wa, wb, W, live)
+
+
+def live_rows(mask) -> jnp.ndarray:
+    """The ``n_live`` of :func:`pair_sums` for a (N,) bool ``mask``: one past its
+    last True entry (int32 scalar; 0 if none)."""
+    n = mask.shape[-1]
+    return jnp.max(jnp.where(mask, jnp.arange(1, n + 1, dtype=jnp.int32), 0), axis=-1)
 
 
 @jax.checkpoint
@@ -131,8 +147,10 @@ def _dense_sums(c, d, U, V, wa, wb, W):
 # ---- the fused kernel ------------------------------------------------------
 
 
-def _row_pass_kernel(x_ref, y_ref, z_ref, *refs, n_cols: int, with_w: bool, w_transposed: bool):
-    """One row block: R1 = Σ_j exp(x yᵀ)_ij z_j, R2 = Σ_j W_ij exp(x yᵀ)_ij z2_j."""
+def _row_pass_kernel(live_ref, x_ref, y_ref, z_ref, *refs, with_w: bool, w_transposed: bool):
+    """One row block: R1 = Σ_j exp(x yᵀ)_ij z_j, R2 = Σ_j W_ij exp(x yᵀ)_ij z2_j,
+    over the column blocks that hold live rows (``j < live``); a block of dead
+    rows (``i ≥ live``) writes zeros without visiting any."""
     if with_w:
         w_ref, z2_ref, r1_ref, r2_ref = refs
     else:
@@ -157,29 +175,33 @@ def _row_pass_kernel(x_ref, y_ref, z_ref, *refs, n_cols: int, with_w: bool, w_tr
         return acc1, acc[1] + jnp.dot(w * q, z2_ref[cols, :], precision=_EXACT)
 
     zero = jnp.zeros((bm, k), x.dtype)
-    acc = jax.lax.fori_loop(0, n_cols // BLOCK, body, (zero, zero) if with_w else (zero,))
+    live = live_ref[0]
+    n_blocks = jnp.where(i0 < live, (live + (BLOCK - 1)) // BLOCK, 0)
+    acc = jax.lax.fori_loop(0, n_blocks, body, (zero, zero) if with_w else (zero,))
     r1_ref[...] = acc[0]
     if with_w:
         r2_ref[...] = acc[1]
 
 
-def _row_pass(interpret: bool, with_w: bool, w_transposed: bool, x, y, z, w=None, z2=None):
+def _row_pass(interpret: bool, with_w: bool, w_transposed: bool, live, x, y, z, w=None, z2=None):
     """The row pass over all row blocks.
 
-    Args: x, y, z, z2 (Np, K); w (Np, Np) (read transposed if ``w_transposed``);
+    Args: live (1,) int32, the rows in use (rows ≥ live give exactly 0 terms);
+    x, y, z, z2 (Np, K); w (Np, Np) (read transposed if ``w_transposed``);
     Np a multiple of :data:`BLOCK`. Returns ``(R1,)`` or ``(R1, R2)``, each (Np, K):
-    ``R1_i = Σ_j exp(x_i·y_j) z_j`` and ``R2_i = Σ_j w_ij exp(x_i·y_j) z2_j``.
+    ``R1_i = Σ_j exp(x_i·y_j) z_j`` and ``R2_i = Σ_j w_ij exp(x_i·y_j) z2_j``
+    (0 on rows ≥ live).
     """
     n, k = x.shape
     row_block = pl.BlockSpec((BLOCK, k), lambda i: (i, 0))
-    kernel = functools.partial(_row_pass_kernel, n_cols=n, with_w=with_w, w_transposed=w_transposed)
+    kernel = functools.partial(_row_pass_kernel, with_w=with_w, w_transposed=w_transposed)
     out = jax.ShapeDtypeStruct((n, k), x.dtype)
-    operands = (x, y, z, w, z2) if with_w else (x, y, z)
+    operands = (live, x, y, z, w, z2) if with_w else (live, x, y, z)
     call = pl.pallas_call(
         kernel,
         out_shape=(out, out) if with_w else (out,),
         grid=(n // BLOCK,),
-        in_specs=[row_block] + [_full_spec(a.shape) for a in operands[1:]],
+        in_specs=[_full_spec(live.shape), row_block] + [_full_spec(a.shape) for a in operands[2:]],
         out_specs=(row_block, row_block) if with_w else (row_block,),
         interpret=interpret,
         compiler_params=None if interpret else plt.CompilerParams(num_warps=_NUM_WARPS, num_stages=_NUM_STAGES),
@@ -232,42 +254,42 @@ def _pad_w(W, n):
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
-def _fused(interpret, with_w, c, d, U, V, wa, wb, W):
-    s, tr, _ = _fused_fwd_parts(interpret, with_w, c, d, U, V, wa, wb, W)
+def _fused(interpret, with_w, c, d, U, V, wa, wb, W, live):
+    s, tr, _ = _fused_fwd_parts(interpret, with_w, c, d, U, V, wa, wb, W, live)
     return s, tr
 
 
-def _fused_fwd_parts(interpret, with_w, c, d, U, V, wa, wb, W):
+def _fused_fwd_parts(interpret, with_w, c, d, U, V, wa, wb, W, live):
     n, dim = U.shape
     x, y = _exponent_operands(c, d, U, V)
     zb, zv = _weight_operands(wb, V)  # row pass: Σ_j Q_ij [wb_j V_j, wb_j], Σ_j W_ij Q_ij [V_j, 1]
     if with_w:
-        r1, r2 = _row_pass(interpret, True, False, x, y, zb, _pad_w(W, n), zv)
+        r1, r2 = _row_pass(interpret, True, False, live, x, y, zb, _pad_w(W, n), zv)
         tr = jnp.sum(r2[:n, dim])
     else:
-        (r1,) = _row_pass(interpret, False, False, x, y, zb)
+        (r1,) = _row_pass(interpret, False, False, live, x, y, zb)
         r2 = None
         tr = jnp.zeros((), r1.dtype)
     s = jnp.dot(wa, r1[:n, dim])
     return s, tr, (r1, r2)
 
 
-def _fused_fwd(interpret, with_w, c, d, U, V, wa, wb, W):
-    s, tr, (r1, r2) = _fused_fwd_parts(interpret, with_w, c, d, U, V, wa, wb, W)
-    return (s, tr), (c, d, U, V, wa, wb, W, r1, r2)
+def _fused_fwd(interpret, with_w, c, d, U, V, wa, wb, W, live):
+    s, tr, (r1, r2) = _fused_fwd_parts(interpret, with_w, c, d, U, V, wa, wb, W, live)
+    return (s, tr), (c, d, U, V, wa, wb, W, live, r1, r2)
 
 
 def _fused_bwd(interpret, with_w, res, cts):
-    c, d, U, V, wa, wb, W, r1, r2 = res
+    c, d, U, V, wa, wb, W, live, r1, r2 = res
     gs, gt = cts
     n, dim = U.shape
     x, y = _exponent_operands(c, d, U, V)
     za, zu = _weight_operands(wa, U)
     # Column pass: the row pass of the transposed problem (i <-> j).
     if with_w:
-        c1, c2 = _row_pass(interpret, True, True, y, x, za, _pad_w(W, n), zu)
+        c1, c2 = _row_pass(interpret, True, True, live, y, x, za, _pad_w(W, n), zu)
     else:
-        (c1,) = _row_pass(interpret, False, False, y, x, za)
+        (c1,) = _row_pass(interpret, False, False, live, y, x, za)
     r1, c1 = r1[:n], c1[:n]
     d_wa = gs * r1[:, dim]
     d_c = gs * wa * r1[:, dim]
@@ -284,7 +306,7 @@ def _fused_bwd(interpret, with_w, res, cts):
         d_W = gt * pair_matrix(c, d, U, V)  # dense; dead code unless W is differentiated
     else:
         d_W = jnp.zeros_like(W)
-    return d_c, d_d, d_U, d_V, d_wa, d_wb, d_W
+    return d_c, d_d, d_U, d_V, d_wa, d_wb, d_W, None  # live: an integer, no cotangent
 
 
 _fused.defvjp(_fused_fwd, _fused_bwd)
