@@ -19,7 +19,10 @@ matrix ``Q_ij = exp(c_i + d_j + U_i·V_j)`` (rank-D exponent; masked rows carry
   gradient w.r.t. the row-side inputs (c, U, wa) is made of R1 and R2, and a
   second row pass on the transposed problem (roles of i and j swapped) gives
   the column side (d, V, wb). So the value-and-gradient costs two sweeps over
-  the N² exponentials, and nothing N²-sized is stored.
+  the N² exponentials, and nothing N²-sized is stored. Given ``n_live`` (rows
+  from n_live on masked, as in a buffer filled from the front), a pass visits
+  only the tiles of rows and columns below it: its work follows the rows in
+  use, n_live², not the capacity N², without a new compilation per fill.
 * ``"interpret"``: the same kernel run by Pallas's interpreter (any backend;
   slow, for tests on the CPU).
 
