@@ -19,6 +19,14 @@ its largest stage compiled alone takes about 17 s. The GP models and plans
 between stages stay on the device (no host round trip), and each stage is
 dispatched asynchronously, so the device runs the stages back to back.
 
+The buffer of a session fills from the front, T rows a trial, at a fixed
+capacity. A pipeline may also hold *row buckets*: for a row count r below
+the capacity, stages ``gp:v@r`` (the GP fit on the buffer's first r rows)
+and ``policy:v@r`` (the same optimisation against that smaller GP). Called
+with ``rows`` (the rows filled so far), the pipeline runs the stages of the
+smallest bucket that holds them, else the full-capacity ones: the same
+trial, to rounding, at a cost that follows the data instead of the capacity.
+
 Given the plans' shapes, ``act`` is lowered first, so that its compilation
 (it holds the MJX step, one of the slowest to compile) starts while the
 planning stages are still being traced.
@@ -38,14 +46,23 @@ import jax
 __all__ = ["LearnPipeline", "MemoryEstimate", "stage_names"]
 
 
-def stage_names(variants: Sequence[str], act_first: bool = False) -> tuple[str, ...]:
+def stage_names(variants: Sequence[str], act_first: bool = False, buckets: Sequence[int] = ()) -> tuple[str, ...]:
     """The stages in lowering order: ``gp:v, policy:v`` per variant (the full
-    variants first: they take longest to compile), then ``act``; with
-    ``act_first``, ``act`` (given the plans' shapes, see
-    :meth:`LearnPipeline.lower_stages`) before them."""
+    variants first: they take longest to compile), the row buckets' (``gp:v@r,
+    policy:v@r``, smallest r first: the first trials use them) before the
+    full-capacity ones, then ``act``; with ``act_first``, ``act`` (given the
+    plans' shapes, see :meth:`LearnPipeline.lower_stages`) before them."""
     ordered = sorted(variants, key=lambda v: not v.startswith("full"))
-    planning = tuple(s for v in ordered for s in (f"gp:{v}", f"policy:{v}"))
+    suffixes = [f"@{r}" for r in sorted(buckets)] + [""]
+    planning = tuple(s for x in suffixes for v in ordered for s in (f"gp:{v}{x}", f"policy:{v}{x}"))
     return ("act",) + planning if act_first else planning + ("act",)
+
+
+def _parse(name: str) -> tuple[str, str, str]:
+    """``"policy:full@96"`` -> ``("policy", "full", "@96")``; ``"act"`` -> ``("act", "", "")``."""
+    kind, _, rest = name.partition(":")
+    v, at, r = rest.partition("@")
+    return kind, v, at + r
 
 
 def _shapes(tree) -> tuple:
@@ -70,7 +87,8 @@ class LearnPipeline:
 
     Args:
       variants: the variant names, in the order of the output dict.
-      stages: stage name (:func:`stage_names`) -> callable (jitted, lowered or compiled).
+      stages: stage name (:func:`stage_names`) -> callable (jitted, lowered or
+        compiled); the row buckets are those of the ``gp:v@r`` names.
       sharding: the sharding of every stage output's leading session axis
         (``None`` on one device); attached to the abstract intermediate
         arguments when lowering.
@@ -78,15 +96,24 @@ class LearnPipeline:
 
     def __init__(self, variants: Sequence[str], stages: Mapping[str, Any], sharding=None):
         self.variants = tuple(variants)
-        missing = set(stage_names(self.variants)) - set(stages)
+        self.buckets = tuple(sorted({int(_parse(n)[2][1:]) for n in stages if _parse(n)[2]}))
+        missing = set(stage_names(self.variants, buckets=self.buckets)) - set(stages)
         if missing:
             raise ValueError(f"LearnPipeline: missing stages {sorted(missing)}")
         self.stages = dict(stages)
         self.sharding = sharding
 
-    def __call__(self, sessions, env_params, prev):
-        st = self.stages
-        plans = {v: st[f"policy:{v}"](sessions[v], st[f"gp:{v}"](sessions[v])) for v in self.variants}
+    def suffix(self, rows: int | None) -> str:
+        """The stage-name suffix for a buffer with ``rows`` rows filled: ``"@r"`` of
+        the smallest bucket ``r >= rows``, ``""`` (full capacity) if none or ``rows`` is None."""
+        fits = [r for r in self.buckets if rows is not None and r >= rows]
+        return f"@{fits[0]}" if fits else ""
+
+    def __call__(self, sessions, env_params, prev, rows: int | None = None):
+        """One learning trial; ``rows``: the rows filled in every session's buffer
+        (the planning stages of :meth:`suffix`'s bucket run; default: full capacity)."""
+        st, x = self.stages, self.suffix(rows)
+        plans = {v: st[f"policy:{v}{x}"](sessions[v], st[f"gp:{v}{x}"](sessions[v])) for v in self.variants}
         return st["act"](sessions, plans, env_params, prev)
 
     def _abstract(self, tree) -> Any:
@@ -109,17 +136,21 @@ class LearnPipeline:
         gp, plans = {}, {}
         if plan_shapes is not None:
             plan_shapes = {v: self._abstract(plan_shapes[v]) for v in self.variants}
-        for name in stage_names(self.variants, act_first=plan_shapes is not None):
-            kind, _, v = name.partition(":")
+        for name in stage_names(self.variants, act_first=plan_shapes is not None, buckets=self.buckets):
+            kind, v, x = _parse(name)
             fn = self.stages[name]
             if kind == "gp":
                 lowered = fn.lower(sessions[v])
-                gp[v] = self._abstract(lowered.out_info)
+                gp[v, x] = self._abstract(lowered.out_info)
             elif kind == "policy":
-                lowered = fn.lower(sessions[v], gp[v])
-                plans[v] = self._abstract(lowered.out_info)
-                if plan_shapes is not None and _shapes(plans[v]) != _shapes(plan_shapes[v]):
-                    raise ValueError(f"LearnPipeline: stage {name} returns {_shapes(plans[v])}, "
+                lowered = fn.lower(sessions[v], gp[v, x])
+                plan = self._abstract(lowered.out_info)
+                first = plans.setdefault(v, plan)  # every bucket's plans: the same shapes (act takes any)
+                if _shapes(plan) != _shapes(first):
+                    raise ValueError(f"LearnPipeline: stage {name} returns {_shapes(plan)}, "
+                                     f"unlike the other buckets' policy:{v} ({_shapes(first)})")
+                if plan_shapes is not None and _shapes(plan) != _shapes(plan_shapes[v]):
+                    raise ValueError(f"LearnPipeline: stage {name} returns {_shapes(plan)}, "
                                      f"but act was lowered for plans {_shapes(plan_shapes[v])}")
             else:
                 act_plans = {v: plans[v] for v in self.variants} if plan_shapes is None else plan_shapes

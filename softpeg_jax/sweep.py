@@ -58,6 +58,13 @@ class SweepConfig:
         'sequential' (align starts where the learned fit ends, and so on).
       gp_restarts, gp_steps, opt_restarts, opt_steps, opt_learning_rate: budgets.
       checkpoint_every: trials between checkpoints (0: only at the end of a primitive).
+      row_buckets: the learning trials' GP fit and policy optimisation run on
+        the first r rows of the buffer, for the smallest of ``row_buckets``
+        equal steps r of the capacity (rounded up to the fused pair kernel's
+        tile) that holds the rows filled so far: their cost follows the data,
+        at the price of 2·V more programs to compile per extra bucket
+        (:func:`row_buckets`). 1: always the whole capacity. Results equal
+        to rounding.
       eval_runs: evaluation runs per session of the learned policies at the end.
       seed: master seed.
       float64: compute in float64 (needs ``jax_enable_x64``; the CLI sets it).
@@ -76,6 +83,7 @@ class SweepConfig:
     opt_steps: int = 50
     opt_learning_rate: float = 0.05
     checkpoint_every: int = 1
+    row_buckets: int = 1
     eval_runs: int = 10
     seed: int = 0
     float64: bool = True
@@ -106,6 +114,8 @@ class SweepConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"SweepConfig.{name} must be a positive integer, got {v!r}")
+        if not isinstance(self.row_buckets, int) or isinstance(self.row_buckets, bool) or self.row_buckets < 1:
+            raise ValueError(f"SweepConfig.row_buckets must be a positive integer, got {self.row_buckets!r}")
         if not isinstance(self.checkpoint_every, int) or self.checkpoint_every < 0:
             raise ValueError(f"SweepConfig.checkpoint_every must be >= 0, got {self.checkpoint_every!r}")
         if not self.opt_learning_rate > 0:
@@ -141,8 +151,16 @@ class SweepConfig:
         return cls(**kw)
 
 
+def row_buckets(capacity: int, n_buckets: int, tile: int = 32) -> tuple[int, ...]:
+    """The row counts r < ``capacity`` of :attr:`SweepConfig.row_buckets`: ``k/n`` of
+    the capacity for k = 1..n-1, rounded up to a multiple of ``tile`` (no padding
+    in the fused pair kernel), ascending, without repeats."""
+    rows = {-(-k * capacity // (n_buckets * tile)) * tile for k in range(1, n_buckets)}
+    return tuple(sorted(r for r in rows if r < capacity))
+
+
 PRESETS: dict[str, SweepConfig] = {
-    "paper": SweepConfig(),
+    "paper": SweepConfig(row_buckets=2),
     "quick": SweepConfig(
         n_seeds=4, n_learning_trials=5, gp_restarts=1, gp_steps=60, opt_restarts=1, opt_steps=30,
         eval_runs=4,
@@ -234,9 +252,15 @@ class PrimitivePrograms:
         # the learning trial: per variant GP fit and policy optimisation (chunked: the
         # memory is there), then the joint episodes; separate programs (see pipeline)
         stages = {"act": dist.shard_sessions(act, mesh, replicated_args=(2,), n_args=4)}
+        first = sweep.train_config(primitive, sweep.variants[0])
+        self.horizon, self.buckets = first.T, row_buckets(first.capacity, sweep.row_buckets)
         for v, t in self.trainers.items():
             stages[f"gp:{v}"] = dist.shard_sessions(per(t.fit_dynamics, (0,)), mesh, (), n_args=1)
             stages[f"policy:{v}"] = dist.shard_sessions(per(t.plan_from_model, (0, 0)), mesh, (), n_args=2)
+            for r in self.buckets:  # the first r rows: a GP of r points, and the same optimisation against it
+                fit_rows = functools.partial(t.fit_dynamics, rows=r)
+                stages[f"gp:{v}@{r}"] = dist.shard_sessions(per(fit_rows, (0,)), mesh, (), n_args=1)
+                stages[f"policy:{v}@{r}"] = stages[f"policy:{v}"]  # one jit; a program per GP shape
         self.learn = LearnPipeline(
             names, stages, None if mesh is None else NamedSharding(mesh, PartitionSpec(dist.AXIS)))
         self.evaluate = dist.shard_sessions(evaluate, mesh, replicated_args=(1,), n_args=4)
@@ -436,7 +460,7 @@ def run_sweep(
                         compiled.close()
                     return {}
                 t0 = time.perf_counter()
-                out = learn(sessions, env_params_in, prev_in)
+                out = learn(sessions, env_params_in, prev_in, rows=done * progs.horizon)
                 sessions = {v: o[0] for v, o in out.items()}
                 host = layout.get({v: o[1] for v, o in out.items()})
                 for v, hm in host.items():
@@ -646,7 +670,15 @@ class _BackgroundCompiler:
                 try:
                     for name, lowered in progs.learn.lower_stages(sess, env_params_in, prev_in,
                                                                   progs.plan_shapes(sess)):
-                        stages[name] = submit(primitive, f"learn.{name}", lowered, time.perf_counter() - t0)
+                        if not later and progs.learn.buckets and name.startswith(("gp:", "policy:")) \
+                                and "@" not in name:
+                            # with row buckets the first trials need only the buckets' stages:
+                            # the full-capacity ones compile after them, as later programs do
+                            lower_s = time.perf_counter() - t0
+                            concurrent.futures.wait(list(self._critical))
+                            stages[name] = self._submit(True, primitive, f"learn.{name}", lowered, lower_s)
+                        else:
+                            stages[name] = submit(primitive, f"learn.{name}", lowered, time.perf_counter() - t0)
                         if stages[name] is None:  # closed meanwhile
                             return None
                         t0 = time.perf_counter()

@@ -36,6 +36,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--variants", type=_csv(("low", "full", "low_pos", "full_pos")))
     p.add_argument("--protocol", choices=("direct", "sequential"))
     p.add_argument("--checkpoint-every", type=int, help="trials between checkpoints (0: per primitive)")
+    p.add_argument("--row-buckets", type=positive_int,
+                   help="fit and optimise on the buffer's filled part, in this many steps of its capacity "
+                        "(1: always all of it; paper preset: 2; results equal to rounding)")
     p.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
     g = p.add_argument_group("scale-out (never changes the results)")
     g.add_argument("--coordinator", help="multi-process: coordinator HOST:PORT (process 0's); "
@@ -88,6 +91,7 @@ def config_from_args(args: argparse.Namespace):
         "variants": args.variants,
         "protocol": args.protocol,
         "checkpoint_every": args.checkpoint_every,
+        "row_buckets": args.row_buckets,
         "float64": False if args.float32 else None,
     }
     return dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if v is not None})

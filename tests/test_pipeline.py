@@ -101,3 +101,41 @@ def test_pipeline_refuses_missing_stages():
     del stages["policy:full"]
     with pytest.raises(ValueError, match="missing stages.*policy:full"):
         LearnPipeline(VARIANTS, stages)
+
+
+def test_row_buckets_run_the_stages_of_the_smallest_bucket_that_holds_the_rows():
+    """Bucket stages ``gp:v@r`` fit on the first r rows; ``rows`` picks the smallest
+    r >= rows, else the full-capacity stages. Toy: the GP 'fit' sums the rows it sees."""
+    def gp(rows=None):
+        return jax.jit(lambda s: {"w": jnp.sum(s["x"][:, :rows], axis=-1, keepdims=True)})
+
+    def policy(s, model):
+        return {"p": model["w"][:, 0], "k": s["x"][:, 0]}
+
+    def act(sessions, plans, env_params, prev):
+        return {v: (sessions[v]["x"], plans[v]["p"]) for v in sessions}
+
+    stages = {"act": jax.jit(act)}
+    for v in VARIANTS:
+        stages[f"gp:{v}"], stages[f"policy:{v}"] = gp(), jax.jit(policy)
+        for r in (2, 1):
+            stages[f"gp:{v}@{r}"], stages[f"policy:{v}@{r}"] = gp(r), stages[f"policy:{v}"]
+    pipe = LearnPipeline(VARIANTS, stages)
+    assert pipe.buckets == (1, 2)
+    assert [pipe.suffix(n) for n in (None, 0, 1, 2, 3)] == ["", "@1", "@1", "@2", ""]
+    assert stage_names(VARIANTS, buckets=(2, 1))[:4] == ("gp:full@1", "policy:full@1", "gp:low@1", "policy:low@1")
+    sessions = {v: {"x": jnp.arange(12.0).reshape(3, 4)} for v in VARIANTS}
+    x = np.arange(12.0).reshape(3, 4)
+    for rows, seen in ((1, 1), (2, 2), (3, 4), (None, 4)):
+        out = pipe(sessions, 0.0, {v: () for v in VARIANTS}, rows=rows)
+        np.testing.assert_array_equal(np.asarray(out["low"][1]), x[:, :seen].sum(1))
+    # lowered stage by stage (the buckets first) and compiled, it gives the same
+    names = [n for n, _ in pipe.lower_stages(sessions, 0.0, {v: () for v in VARIANTS})]
+    assert names == list(stage_names(VARIANTS, buckets=(1, 2)))
+    compiled = pipe.lower(sessions, 0.0, {v: () for v in VARIANTS}).compile()
+    assert compiled.buckets == (1, 2)
+    np.testing.assert_array_equal(np.asarray(compiled(sessions, 0.0, {v: () for v in VARIANTS}, rows=2)["full"][1]),
+                                  x[:, :2].sum(1))
+    del stages["policy:low@2"]
+    with pytest.raises(ValueError, match="missing stages.*policy:low@2"):
+        LearnPipeline(VARIANTS, stages)

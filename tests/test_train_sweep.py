@@ -148,6 +148,39 @@ def test_random_trials_run_through_the_learn_pipelines_act_stage():
         assert np.all(np.asarray(session.policy.state_scale) != 1.0)
 
 
+def test_a_row_bucket_plans_the_trial_of_the_whole_capacity():
+    """``gp:v@r`` fits on the buffer's first r rows: with r >= the rows filled, the GP
+    (hyperparameters, moments) and the policy optimisation against it are those of
+    the full-capacity stages, to rounding; fewer rows than filled are refused at
+    trace time only if out of range, and the pipeline picks the bucket by rows."""
+    from softpeg_jax.gp import gp_moments
+    from softpeg_jax.sweep import row_buckets
+
+    progs = primitive_programs(TINY, "fit")
+    assert progs.buckets == () and row_buckets(45, 2) == (32,) and row_buckets(330, 4) == (96, 192, 256)
+    params = default_params()
+    keys = {v: jax.random.split(jax.random.PRNGKey(5), 2) for v in TINY.variants}
+    out = progs.init(keys, params, {v: () for v in TINY.variants})
+    for v in TINY.variants:
+        t, session = progs.trainers[v], out[v][0]
+        T = t.config.T
+        assert np.asarray(session.mask).sum(axis=1).tolist() == [T, T]  # 15 of 45 rows filled
+        full = jax.vmap(t.fit_dynamics)(session)
+        part = jax.vmap(lambda s: t.fit_dynamics(s, rows=32))(session)
+        assert part.X.shape[1] == 32 and full.X.shape[1] == 45
+        for name in ("lengthscales", "signal_var", "noise_var"):
+            np.testing.assert_allclose(getattr(part, name), getattr(full, name), rtol=1e-9, err_msg=name)
+        m, s = jnp.full(full.X.shape[-1], 0.1), 0.05 * jnp.eye(full.X.shape[-1])
+        for a, b in zip(jax.vmap(gp_moments, (0, None, None))(part, m, s),
+                        jax.vmap(gp_moments, (0, None, None))(full, m, s)):
+            np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-12)
+        plan_part = progs.learn.stages[f"policy:{v}"](session, part)
+        plan_full = progs.learn.stages[f"policy:{v}"](session, full)
+        np.testing.assert_allclose(plan_part.predicted, plan_full.predicted, rtol=1e-7)
+        with pytest.raises(ValueError, match="rows must be an int in"):
+            t.fit_dynamics(jax.tree_util.tree_map(lambda a: a[0], session), rows=46)
+
+
 def test_groups_of_one_program_must_share_env_and_trial_shape():
     low = primitive_programs(TINY, "fit").trainers["low"]
     longer = make_train(dataclasses.replace(low.config, n_random_trials=2), low.env)
@@ -341,6 +374,7 @@ def test_interrupted_precompiled_sweep_stops_its_background_threads(uninterrupte
         (["sweep", "--preset", "quick"], "--out"),
         (["sweep", "--out", "x", "--seeds", "0"], "positive integer"),
         (["sweep", "--out", "x", "--compile-workers", "0"], "positive integer"),
+        (["sweep", "--out", "x", "--row-buckets", "0"], "positive integer"),
         (["sweep", "--out", "x", "--primitives", "fit,wiggle"], "subset"),
         (["sweep", "--out", "x", "--variants", "low,medium"], "subset"),
         (["bogus"], "invalid choice"),
@@ -363,6 +397,8 @@ def test_bad_sweep_configs_are_rejected():
         SweepConfig(primitives=("align",), protocol="sequential")
     with pytest.raises(ValueError, match="unknown sweep config keys"):
         SweepConfig.from_json({"n_seedz": 3})
+    with pytest.raises(ValueError, match="row_buckets"):
+        SweepConfig(row_buckets=0)
 
 
 def test_compile_stages_script_rejects_unknown_primitives(capsys):

@@ -535,9 +535,23 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         X = jnp.concatenate([x, session.inputs[:, D:]], axis=-1)
         return jnp.where(session.mask[:, None], X, 0.0), session.targets / pol.state_scale
 
-    def fit_dynamics(session, key=None):
+    def fit_dynamics(session, key=None, rows=None):
         """GP dynamics on the session's data in normalised coordinates -> ``GPModel``
-        (default key: the one ``plan_trial`` uses)."""
+        (default key: the one ``plan_trial`` uses).
+
+        ``rows`` (static int): fit on the buffer's first ``rows`` rows only, a
+        GP of ``rows`` points. The buffer fills from the front, ``T`` rows a
+        trial, so with ``rows >= session.trial * T`` nothing is left out and
+        the model is the full-capacity one's, without its masked rows, to
+        rounding; its cost (and the policy optimisation's against it) follows
+        ``rows`` instead of the capacity. Which rows are filled is data, not
+        checked here: the caller picks ``rows`` from the trial count
+        (``softpeg_jax.pipeline.LearnPipeline``)."""
+        if rows is not None:
+            if not isinstance(rows, int) or not 0 < rows <= config.capacity:
+                raise ValueError(f"fit_dynamics: rows must be an int in [1, {config.capacity}], got {rows!r}")
+            session = session._replace(inputs=session.inputs[:rows], targets=session.targets[:rows],
+                                       mask=session.mask[:rows])
         X, Y = normalised_data(session)
         key = jax.random.split(session.key, 5)[1] if key is None else key
         return fit_gp(key, X, Y, session.mask, config.gp)[0]
