@@ -180,7 +180,10 @@ class PrimitivePrograms:
     :class:`~softpeg_jax.pipeline.LearnPipeline` of 2·V + 1 programs: per
     variant the GP fit and the policy optimisation (each one ``vmap`` over
     the sessions), then ``act``, every variant's episodes on one batched MJX
-    step (:func:`~softpeg_jax.pilco.episodes.run_episodes`). ``init`` runs the
+    step (:func:`~softpeg_jax.pilco.episodes.run_episodes`); with
+    ``row_buckets`` > 1 also the GP fit and policy optimisation of each row
+    bucket (``buckets``: their row counts; ``learn(..., rows=done * horizon)``
+    picks them). ``init`` runs the
     random trials through that same ``act`` program (with random plans),
     between two small programs (``start``: new sessions; ``begin``: the
     initial policies), so the MJX step is compiled once per primitive.
