@@ -669,19 +669,19 @@ class _BackgroundCompiler:
                 lowered = progs.evaluate.lower(*args)
             elif kind == "learn":  # stage by stage: each compiles as soon as it is lowered
                 progs, keys, sess, prev_in = self._inputs(pi, prev_shapes)
-                stages = {}
+                stages, first = {}, None
                 try:
                     for name, lowered in progs.learn.lower_stages(sess, env_params_in, prev_in,
                                                                   progs.plan_shapes(sess)):
+                        after = ()
                         if not later and progs.learn.buckets and name.startswith(("gp:", "policy:")) \
                                 and "@" not in name:
-                            # with row buckets the first trials need only the buckets' stages:
-                            # the full-capacity ones compile after them, as later programs do
-                            lower_s = time.perf_counter() - t0
-                            concurrent.futures.wait(list(self._critical))
-                            stages[name] = self._submit(True, primitive, f"learn.{name}", lowered, lower_s)
-                        else:
-                            stages[name] = submit(primitive, f"learn.{name}", lowered, time.perf_counter() - t0)
+                            # With row buckets the first trials need only act and the buckets'
+                            # stages (lowered before): the full-capacity ones compile after those.
+                            first = list(self._critical) if first is None else first
+                            after = first
+                        stages[name] = submit(primitive, f"learn.{name}", lowered, time.perf_counter() - t0,
+                                              after=after)
                         if stages[name] is None:  # closed meanwhile
                             return None
                         t0 = time.perf_counter()
@@ -699,10 +699,12 @@ class _BackgroundCompiler:
             self._progress(f"[{primitive}] background lowering of {kind} failed: {type(e).__name__}: {e}")
             return None
 
-    def _submit(self, later, primitive, kind, lowered, lower_s):
+    def _submit(self, later, primitive, kind, lowered, lower_s, after=()):
         """Queue a compilation (``None`` once closed). A later one first takes one of
         ``_later_slots`` here, in the lowering thread, so that at most that many are
-        queued or running and ``close`` can cancel the rest."""
+        queued or running and ``close`` can cancel the rest. ``after``: futures its
+        worker waits for before compiling (at a lower priority), without holding up
+        the lowering thread (which the loop may be waiting on)."""
         if later:
             while not self._later_slots.acquire(timeout=0.2):
                 if self._closed:
@@ -710,7 +712,7 @@ class _BackgroundCompiler:
         try:
             if self._closed:
                 raise RuntimeError("closed")
-            fut = self._pool.submit(self._compile, primitive, kind, lowered, lower_s, later)
+            fut = self._pool.submit(self._compile, primitive, kind, lowered, lower_s, later, tuple(after))
         except RuntimeError:  # closed, or the pool shut down meanwhile
             if later:
                 self._later_slots.release()
@@ -721,8 +723,14 @@ class _BackgroundCompiler:
             self._critical.append(fut)
         return fut
 
-    def _compile(self, primitive, kind, lowered, lower_s, later=False):
-        if later:
+    def _compile(self, primitive, kind, lowered, lower_s, later=False, after=()):
+        import concurrent.futures
+
+        if after:
+            concurrent.futures.wait(after)
+            if self._closed:
+                return None
+        if later or after:
             _deprioritise_this_thread()
         try:
             t0 = time.perf_counter()

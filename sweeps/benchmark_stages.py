@@ -23,13 +23,20 @@ peak, the sweep time the trial times imply, and the peak device memory.
 
     python -m sweeps.benchmark_stages --preset paper [--baseline e19e028]
         [--primitives fit,align,insertion] [--stages [gp_fit,policy_opt,episode,episodes]]
-        [--out stages.json]
+        [--row-buckets N] [--rows R] [--out stages.json]
+
+``--rows R`` times a trial whose buffers hold R rows: with row buckets
+(``--row-buckets N``, default the preset's) the planning stages of the
+smallest bucket that holds R, as the sweep runs them; the FLOP counts are
+then those of the bucket's rows.
 """
 
 from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import dataclasses
+import functools
 import json
 import os
 import platform
@@ -60,8 +67,9 @@ from softpeg_jax.envs import default_params  # noqa: E402
 from sweeps.flop_floor import gp_fit_flops, rollout_vg_flops  # noqa: E402
 
 
-def _time(fn, args, reps, what=""):
-    """(median seconds, compile seconds, output) of ``fn(*args)``; ``fn`` jitted or not.
+def _time(fn, args, reps, what="", **kwargs):
+    """(median seconds, compile seconds, output) of ``fn(*args, **kwargs)``; ``fn`` jitted or
+    not (``kwargs``: for a LearnPipeline's call only).
     Prints the compile time as soon as it is known (a run cut off by a time limit
     still tells where its time went)."""
     t0 = time.perf_counter()
@@ -76,26 +84,27 @@ def _time(fn, args, reps, what=""):
     compile_s = time.perf_counter() - t0
     if what:
         print(f"  ({what}: compiled in {compile_s:.1f} s)", flush=True)
-    out = jax.block_until_ready(compiled(*args))
+    out = jax.block_until_ready(compiled(*args, **kwargs))
     ts = []
     for _ in range(reps):
         t0 = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
+        jax.block_until_ready(compiled(*args, **kwargs))
         ts.append(time.perf_counter() - t0)
     return statistics.median(ts), compile_s, out
 
 
-def trial_flops(trainer, sweep) -> float:
-    """FLOPs of one learning trial of one session as implemented (capacity N)."""
+def trial_flops(trainer, sweep, rows=None) -> float:
+    """FLOPs of one learning trial of one session as implemented (N = ``rows``, default the capacity)."""
     c = trainer.config
     D, F = len(c.dims.state_idx), len(c.dims.action_idx)
-    n = c.capacity
+    n = c.capacity if rows is None else rows
     return (gp_fit_flops(n, D + F, D, sweep.gp_steps, sweep.gp_restarts)
             + sweep.opt_steps * sweep.opt_restarts * rollout_vg_flops(n, D, F, sweep.n_basis, c.T))
 
 
-def stage_programs(trainer):
-    """Vmapped stage functions of one variant: the calls ``learn_trial`` makes.
+def stage_programs(trainer, rows=None):
+    """Vmapped stage functions of one variant: the calls ``learn_trial`` makes
+    (the GP fit on the buffer's first ``rows`` rows if given).
 
     ``None`` for a package revision whose ``Trainer`` does not expose its stages
     (before ``fit_dynamics``/``improve_policy`` existed).
@@ -106,7 +115,8 @@ def stage_programs(trainer):
     def episode(s, env_params):
         return trainer.run_policy(s.policy, env_params, s.key)[1]
 
-    return (jax.vmap(trainer.fit_dynamics), jax.vmap(lambda s, m: trainer.improve_policy(s, m)[0]),
+    fit = trainer.fit_dynamics if rows is None else functools.partial(trainer.fit_dynamics, rows=rows)
+    return (jax.vmap(fit), jax.vmap(lambda s, m: trainer.improve_policy(s, m)[0]),
             jax.vmap(episode, in_axes=(0, None)))
 
 
@@ -148,6 +158,11 @@ def main(argv=None) -> int:
                     help="also time stages alone: a comma list of " + ", ".join(STAGES) + " (default all; "
                          "'episodes' = every variant's episodes on one batched MJX step, as in the "
                          "learn program)")
+    ap.add_argument("--row-buckets", type=int, default=None, metavar="N",
+                    help="SweepConfig.row_buckets (default: the preset's)")
+    ap.add_argument("--rows", type=int, default=None, metavar="R",
+                    help="time a trial with R rows filled: the planning stages of the bucket that holds "
+                         "them (default: the full capacity)")
     ap.add_argument("--reps", type=int, default=2)
     ap.add_argument("--peak-tflops", type=float, default=67.0, help="float64 peak for the fraction")
     ap.add_argument("--out", default=None, help="write the rows as JSON")
@@ -155,6 +170,12 @@ def main(argv=None) -> int:
     sweep = PRESETS[a.preset]
     if a.seeds:
         sweep = sweep.__class__(**{**sweep.__dict__, "n_seeds": a.seeds})
+    if a.row_buckets is not None:
+        if a.row_buckets < 1:
+            ap.error(f"--row-buckets must be >= 1, got {a.row_buckets}")
+        sweep = dataclasses.replace(sweep, row_buckets=a.row_buckets)
+    if a.rows is not None and a.rows < 1:
+        ap.error(f"--rows must be >= 1, got {a.rows}")
     prims = [p.strip() for p in a.primitives.split(",") if p.strip()]
     stages_wanted = [x.strip() for x in a.stages.split(",") if x.strip()]
     for x in stages_wanted:
@@ -189,15 +210,21 @@ def main(argv=None) -> int:
                   flush=True)
             # the sweep's own jitted program (same HLO: a persistent compilation cache
             # filled here serves `softpeg sweep --single-device`)
-            t, c, _ = _time(progs.learn, (sessions, env_params, prev), a.reps, f"{prim} learn")
-            flops = sum(trial_flops(tr, sweep) for tr in progs.trainers.values()) * sweep.n_seeds
+            bucket = getattr(progs.learn, "suffix", lambda r: "")(a.rows)  # "@r" or "" (full capacity)
+            rows_used = int(bucket[1:]) if bucket else None
+            if a.rows is not None:
+                print(f"  ({prim}: {a.rows} rows filled: stages {'gp:v' + bucket} and {'policy:v' + bucket})",
+                      flush=True)
+            t, c, _ = _time(progs.learn, (sessions, env_params, prev), a.reps, f"{prim} learn",
+                            **({} if a.rows is None else {"rows": a.rows}))
+            flops = sum(trial_flops(tr, sweep, rows_used) for tr in progs.trainers.values()) * sweep.n_seeds
             row = dict(version=version, primitive=prim, stage="learn", variant="all", time_s=t,
                        compile_s=c, flops=flops)
             rows.append(row)
             _print(row, a.peak_tflops)
             per_variant = set(stages_wanted) - {"episodes"}
             for v, tr in (progs.trainers.items() if per_variant else ()):
-                stages = stage_programs(tr)
+                stages = stage_programs(tr, rows_used)
                 if stages is None:
                     print(f"{a.label}: this revision does not expose the stages; learn row only")
                     break
@@ -208,12 +235,13 @@ def main(argv=None) -> int:
                 timed = []
                 if "gp_fit" in stages_wanted or "policy_opt" in stages_wanted:
                     t1, c1, model = _time(gp, (s,), a.reps)
-                    f_gp = gp_fit_flops(cfg.capacity, D + F, D, sweep.gp_steps, sweep.gp_restarts)
+                    n_rows = rows_used or cfg.capacity
+                    f_gp = gp_fit_flops(n_rows, D + F, D, sweep.gp_steps, sweep.gp_restarts)
                     if "gp_fit" in stages_wanted:
                         timed.append(("gp_fit", t1, c1, f_gp))
                 if "policy_opt" in stages_wanted:
                     f_opt = sweep.opt_steps * sweep.opt_restarts * rollout_vg_flops(
-                        cfg.capacity, D, F, sweep.n_basis, cfg.T)
+                        rows_used or cfg.capacity, D, F, sweep.n_basis, cfg.T)
                     t2, c2, _ = _time(opt, (s, model), a.reps)
                     timed.append(("policy_opt", t2, c2, f_opt))
                 if "episode" in stages_wanted:

@@ -326,6 +326,25 @@ def test_precompiled_sweep_gives_the_same_results(uninterrupted, tmp_path):
         assert json.dumps(pre[key], sort_keys=True) == json.dumps(results[key], sort_keys=True)
 
 
+@pytest.mark.slow  # a second set of compilations (about 90 s here); the parts are tested quickly below
+def test_precompiled_sweep_with_row_buckets_gives_the_same_trials(uninterrupted, tmp_path):
+    """Row buckets (TINY: capacity 45, bucket 32 holds both learning trials' data) with
+    ``precompile``: the random trials run as soon as act is compiled, the trials run
+    the bucket's stages, the full-capacity ones compile after them, and the errors
+    are those of the full-capacity sweep to rounding."""
+    _, results = uninterrupted
+    cfg = dataclasses.replace(TINY, variants=("low",), row_buckets=2)
+    lines = []
+    out = run_sweep(cfg, str(tmp_path / "rb"), progress=lines.append, precompile=2)
+    assert not any("refused" in line or "failed" in line for line in lines), lines
+    at = lambda text: next(i for i, line in enumerate(lines) if text in line)  # noqa: E731
+    assert at("learn.act: running") < at("random trials done") < at("learn.gp:low@32: running")
+    assert at("learn.policy:low@32 program compiled") < at("learn.policy:low program compiled")
+    assert not any("learn.gp:low: running" in line for line in lines)  # no trial needed the full capacity
+    np.testing.assert_allclose(np.asarray(out["results"]["fit"]["low"]["error"], float),
+                               np.asarray(results["results"]["fit"]["low"]["error"], float), rtol=1e-6)
+
+
 def test_resume_after_the_last_primitive_precompiles_the_evaluation(uninterrupted, tmp_path):
     """Interrupted during the evaluation, a resumed ``precompile`` run trains nothing and
     compiles the evaluation programs in the background; same evaluation."""
@@ -468,3 +487,32 @@ def test_background_learn_stages_fall_back_one_by_one():
 
     guarded = sw._BackgroundCompiler._guarded(fake, "fit", "learn.act", strict, lambda x: ("jit", x))
     assert guarded(4) == ("jit", 4) and "refused the arguments" in lines[-1]
+
+
+def test_a_deferred_compilation_waits_for_the_first_trials_stages():
+    """With row buckets the full-capacity stages compile after ``after`` (act and the
+    buckets' stages): the worker waits, the caller is not held up, and once closed
+    it compiles nothing."""
+    import concurrent.futures
+    import threading
+    import types
+
+    from softpeg_jax import sweep as sw
+
+    compiled = []
+    lowered = types.SimpleNamespace(compile=lambda: compiled.append(1) or "exe")
+    fake = types.SimpleNamespace(_finished_at={}, seconds={}, _progress=lambda s: None, _closed=False)
+    first = concurrent.futures.Future()
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        fut = pool.submit(sw._BackgroundCompiler._compile, fake, "fit", "learn.gp:low", lowered, 0.5, False,
+                          (first,))
+        threading.Event().wait(0.2)
+        assert not fut.done() and compiled == []  # waiting for the first stages
+        first.set_result("bucket exe")
+        assert fut.result(timeout=10) == "exe" and compiled == [1]
+        assert fake.seconds["fit/learn.gp:low_compile_s"] >= 0.5
+        closed, gate = types.SimpleNamespace(**{**vars(fake), "_closed": True}), concurrent.futures.Future()
+        fut = pool.submit(sw._BackgroundCompiler._compile, closed, "fit", "learn.gp:low", lowered, 0.5, False,
+                          (gate,))
+        gate.set_result(None)
+        assert fut.result(timeout=10) is None and compiled == [1]
