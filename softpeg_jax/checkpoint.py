@@ -134,9 +134,10 @@ class RunFolder:
         except (OSError, json.JSONDecodeError) as e:
             raise CheckpointError(f"{self.config_path} is unreadable or corrupt: {e}") from e
 
-    def check_config(self, config_json: dict) -> None:
-        """For --resume: the stored config must equal the requested one."""
-        stored = self.read_config()
+    def check_config(self, config_json: dict, defaults: dict | None = None) -> None:
+        """For --resume: the stored config must equal the requested one. ``defaults``:
+        the values of keys that a run folder of an older version does not store."""
+        stored = {**(defaults or {}), **self.read_config()}
         diff = sorted(k for k in set(stored) | set(config_json) if stored.get(k) != config_json.get(k))
         if diff:
             detail = ", ".join(f"{k}: stored {stored.get(k)!r} vs requested {config_json.get(k)!r}"

@@ -394,7 +394,7 @@ def run_sweep(
         progress = lambda s: None  # noqa: E731
     run = ckpt.RunFolder(out_dir)
     if resume:
-        run.check_config(config.to_json())
+        run.check_config(config.to_json(), defaults=SweepConfig().to_json())
     elif main:
         run.create(config.to_json())
     dist.barrier("softpeg-run-folder")

@@ -275,6 +275,14 @@ def test_resume_rejects_a_mismatched_config(uninterrupted, tmp_path):
     shutil.copytree(out_full, out)
     with pytest.raises(CheckpointError, match="n_seeds"):
         run_sweep(dataclasses.replace(TINY, n_seeds=3), out, resume=True, progress=lambda s: None)
+    # a run folder of an older version, without row_buckets: its default (1) is what it ran
+    stored = json.load(open(os.path.join(out, "config.json")))
+    del stored["row_buckets"]
+    with open(os.path.join(out, "config.json"), "w") as fh:
+        json.dump(stored, fh)
+    with pytest.raises(CheckpointError, match="row_buckets: stored 1 vs requested 2"):
+        run_sweep(dataclasses.replace(TINY, row_buckets=2), out, resume=True, progress=lambda s: None)
+    RunFolder(out).check_config(TINY.to_json(), defaults=SweepConfig().to_json())  # no error
     with pytest.raises(CheckpointError, match="not empty"):
         run_sweep(TINY, out, progress=lambda s: None)
 
