@@ -43,7 +43,7 @@ from typing import Any, Callable, Iterator, Mapping, NamedTuple, Sequence
 
 import jax
 
-__all__ = ["LearnPipeline", "MemoryEstimate", "stage_names"]
+__all__ = ["LearnPipeline", "MemoryEstimate", "stage_names", "stage_parts"]
 
 
 def stage_names(variants: Sequence[str], act_first: bool = False, buckets: Sequence[int] = ()) -> tuple[str, ...]:
@@ -58,8 +58,9 @@ def stage_names(variants: Sequence[str], act_first: bool = False, buckets: Seque
     return ("act",) + planning if act_first else planning + ("act",)
 
 
-def _parse(name: str) -> tuple[str, str, str]:
-    """``"policy:full@96"`` -> ``("policy", "full", "@96")``; ``"act"`` -> ``("act", "", "")``."""
+def stage_parts(name: str) -> tuple[str, str, str]:
+    """(kind, variant, bucket suffix) of a stage name: ``"policy:full@96"`` ->
+    ``("policy", "full", "@96")``, ``"gp:low"`` -> ``("gp", "low", "")``, ``"act"`` -> ``("act", "", "")``."""
     kind, _, rest = name.partition(":")
     v, at, r = rest.partition("@")
     return kind, v, at + r
@@ -96,7 +97,7 @@ class LearnPipeline:
 
     def __init__(self, variants: Sequence[str], stages: Mapping[str, Any], sharding=None):
         self.variants = tuple(variants)
-        self.buckets = tuple(sorted({int(_parse(n)[2][1:]) for n in stages if _parse(n)[2]}))
+        self.buckets = tuple(sorted({int(stage_parts(n)[2][1:]) for n in stages if stage_parts(n)[2]}))
         missing = set(stage_names(self.variants, buckets=self.buckets)) - set(stages)
         if missing:
             raise ValueError(f"LearnPipeline: missing stages {sorted(missing)}")
@@ -137,7 +138,7 @@ class LearnPipeline:
         if plan_shapes is not None:
             plan_shapes = {v: self._abstract(plan_shapes[v]) for v in self.variants}
         for name in stage_names(self.variants, act_first=plan_shapes is not None, buckets=self.buckets):
-            kind, v, x = _parse(name)
+            kind, v, x = stage_parts(name)
             fn = self.stages[name]
             if kind == "gp":
                 lowered = fn.lower(sessions[v])

@@ -32,7 +32,7 @@ from softpeg_jax.envs import primitives as P
 from softpeg_jax.gp import GPFitConfig
 from softpeg_jax.pilco.episodes import run_episodes
 from softpeg_jax.pilco.optimise import PolicyOptConfig
-from softpeg_jax.pipeline import LearnPipeline
+from softpeg_jax.pipeline import LearnPipeline, stage_parts
 from softpeg_jax.pilco.train import (
     LEARNED_PRIMITIVES,
     START_MODES,
@@ -182,7 +182,7 @@ class PrimitivePrograms:
     the sessions), then ``act``, every variant's episodes on one batched MJX
     step (:func:`~softpeg_jax.pilco.episodes.run_episodes`); with
     ``row_buckets`` > 1 also the GP fit and policy optimisation of each row
-    bucket (``buckets``: their row counts; ``learn(..., rows=done * horizon)``
+    bucket (``learn.buckets``: their row counts; ``learn(..., rows=done * horizon)``
     picks them). ``init`` runs the
     random trials through that same ``act`` program (with random plans),
     between two small programs (``start``: new sessions; ``begin``: the
@@ -256,11 +256,12 @@ class PrimitivePrograms:
         # memory is there), then the joint episodes; separate programs (see pipeline)
         stages = {"act": dist.shard_sessions(act, mesh, replicated_args=(2,), n_args=4)}
         first = sweep.train_config(primitive, sweep.variants[0])
-        self.horizon, self.buckets = first.T, row_buckets(first.capacity, sweep.row_buckets)
+        self.horizon = first.T
+        buckets = row_buckets(first.capacity, sweep.row_buckets)  # then self.learn.buckets
         for v, t in self.trainers.items():
             stages[f"gp:{v}"] = dist.shard_sessions(per(t.fit_dynamics, (0,)), mesh, (), n_args=1)
             stages[f"policy:{v}"] = dist.shard_sessions(per(t.plan_from_model, (0, 0)), mesh, (), n_args=2)
-            for r in self.buckets:  # the first r rows: a GP of r points, and the same optimisation against it
+            for r in buckets:  # the first r rows: a GP of r points, and the same optimisation against it
                 fit_rows = functools.partial(t.fit_dynamics, rows=r)
                 stages[f"gp:{v}@{r}"] = dist.shard_sessions(per(fit_rows, (0,)), mesh, (), n_args=1)
                 stages[f"policy:{v}@{r}"] = stages[f"policy:{v}"]  # one jit; a program per GP shape
@@ -673,9 +674,9 @@ class _BackgroundCompiler:
                 try:
                     for name, lowered in progs.learn.lower_stages(sess, env_params_in, prev_in,
                                                                   progs.plan_shapes(sess)):
+                        stage_kind, _, bucket = stage_parts(name)
                         after = ()
-                        if not later and progs.learn.buckets and name.startswith(("gp:", "policy:")) \
-                                and "@" not in name:
+                        if not later and progs.learn.buckets and stage_kind != "act" and not bucket:
                             # With row buckets the first trials need only act and the buckets'
                             # stages (lowered before): the full-capacity ones compile after those.
                             first = list(self._critical) if first is None else first

@@ -151,13 +151,12 @@ def test_random_trials_run_through_the_learn_pipelines_act_stage():
 def test_a_row_bucket_plans_the_trial_of_the_whole_capacity():
     """``gp:v@r`` fits on the buffer's first r rows: with r >= the rows filled, the GP
     (hyperparameters, moments) and the policy optimisation against it are those of
-    the full-capacity stages, to rounding; fewer rows than filled are refused at
-    trace time only if out of range, and the pipeline picks the bucket by rows."""
+    the full-capacity stages, to rounding; a ``rows`` beyond the capacity is refused."""
     from softpeg_jax.gp import gp_moments
     from softpeg_jax.sweep import row_buckets
 
     progs = primitive_programs(TINY, "fit")
-    assert progs.buckets == () and row_buckets(45, 2) == (32,) and row_buckets(330, 4) == (96, 192, 256)
+    assert progs.learn.buckets == () and row_buckets(45, 2) == (32,) and row_buckets(330, 4) == (96, 192, 256)
     params = default_params()
     keys = {v: jax.random.split(jax.random.PRNGKey(5), 2) for v in TINY.variants}
     out = progs.init(keys, params, {v: () for v in TINY.variants})
