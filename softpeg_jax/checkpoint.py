@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -130,9 +131,22 @@ class RunFolder:
             raise CheckpointError(f"{self.path} has no {CONFIG_FILE}: not a softpeg run folder")
         try:
             with open(self.config_path) as f:
-                return json.load(f)
+                config = json.load(f)
         except (OSError, json.JSONDecodeError) as e:
             raise CheckpointError(f"{self.config_path} is unreadable or corrupt: {e}") from e
+        if not isinstance(config, dict):
+            raise CheckpointError(f"{self.config_path} is corrupt: expected a JSON object of sweep settings, "
+                                  f"got {type(config).__name__}")
+        return config
+
+    def sweep_config(self):
+        """The run's :class:`~softpeg_jax.sweep.SweepConfig` (CheckpointError if it is not a valid one)."""
+        from softpeg_jax.sweep import SweepConfig
+
+        try:
+            return SweepConfig.from_json(self.read_config())
+        except (ValueError, TypeError) as e:
+            raise CheckpointError(f"{self.config_path} is not a valid sweep config: {e}") from e
 
     def check_config(self, config_json: dict, defaults: dict | None = None) -> None:
         """For --resume: the stored config must equal the requested one. ``defaults``:
@@ -203,20 +217,48 @@ class RunFolder:
             return None
         return self.manager.latest_step()
 
-    def restore_latest(self) -> dict | None:
+    def restore_latest(self, fallback: bool = False) -> dict | None:
         """The latest checkpoint as ``{progress, timing, sessions, metrics, policies}``.
 
         Arrays come back as name-keyed trees of numpy arrays (rebuild typed
         pytrees with :func:`from_tree`). ``None`` if there is no checkpoint.
 
-        Raises:
-          CheckpointError: the checkpoint is corrupt, truncated or of another format.
-        """
-        import orbax.checkpoint as ocp
+        Args:
+          fallback: if the latest checkpoint is damaged, restore the newest
+            older one that reads (with a warning naming the damaged step). For
+            read-only uses (restoring a policy); a resume must not fall back,
+            since its next saves would sit below the damaged step, which the
+            checkpoint manager would keep as the latest.
 
+        Raises:
+          CheckpointError: the checkpoint is corrupt, truncated or of another
+            format (the message lists older steps, if any).
+        """
         step = self.latest_step()
         if step is None:
             return None
+        try:
+            return self._restore_step(step)
+        except CheckpointError as e:
+            older = sorted((s for s in self.manager.all_steps() if s < step), reverse=True)
+            if not fallback:
+                if older:
+                    raise CheckpointError(
+                        f"{e}; older checkpoints {older} exist in {os.path.join(self.path, CHECKPOINT_DIR)}: "
+                        f"move the damaged folder {step} out of it to resume from step {older[0]}") from e
+                raise
+            for s in older:
+                try:
+                    state = self._restore_step(s)
+                except CheckpointError:
+                    continue
+                warnings.warn(f"{e}; restored the older checkpoint {s} instead")
+                return state
+            raise
+
+    def _restore_step(self, step: int) -> dict:
+        import orbax.checkpoint as ocp
+
         where = os.path.join(self.path, CHECKPOINT_DIR, str(step))
         try:
             restored = self.manager.restore(step, args=ocp.args.Composite(
@@ -295,44 +337,56 @@ def restore_policy(run_dir: str, primitive: str, variant: str = "low", session: 
     Uses the finished policy if the primitive completed, else the latest
     (partially trained) one of a primitive in progress.
 
+    A damaged latest checkpoint falls back to the newest older one that reads,
+    with a warning (see :meth:`RunFolder.restore_latest`).
+
     Raises:
-      CheckpointError: missing folder/checkpoint, primitive not trained, bad index.
-      ValueError: unknown primitive or variant.
+      CheckpointError: missing folder, config or checkpoint; an invalid config;
+        a primitive or variant the run did not train (or has not trained yet);
+        a session index out of range.
     """
+    import operator
+
     from softpeg_jax.pilco.train import policy_controller
-    from softpeg_jax.sweep import SweepConfig
 
     run = RunFolder(run_dir)
-    config = SweepConfig.from_json(run.read_config())
-    if primitive not in config.primitives:
-        raise CheckpointError(f"run {run.path} did not train primitive {primitive!r} "
-                              f"(it trained {list(config.primitives)})")
-    if variant not in config.variants:
-        raise CheckpointError(f"run {run.path} did not train variant {variant!r} "
-                              f"(it trained {list(config.variants)})")
-    if not isinstance(session, int) or not 0 <= session < config.n_seeds:
-        raise CheckpointError(f"session {session!r} out of range: the run has {config.n_seeds} sessions")
-    state = run.restore_latest()
-    if state is None:
-        raise CheckpointError(f"run folder {run.path} has no checkpoint yet")
-    pi = config.primitives.index(primitive)
-    if primitive in state["policies"]:
-        tree = state["policies"][primitive][variant]
-    elif state["progress"]["primitive"] == pi and variant in state["sessions"]:
-        tree = state["sessions"][variant]["policy"]
-    else:
-        raise CheckpointError(f"primitive {primitive!r} has not been trained yet in {run.path}")
+    try:
+        config = run.sweep_config()
+        if primitive not in config.primitives:
+            raise CheckpointError(f"run {run.path} did not train primitive {primitive!r} "
+                                  f"(it trained {list(config.primitives)})")
+        if variant not in config.variants:
+            raise CheckpointError(f"run {run.path} did not train variant {variant!r} "
+                                  f"(it trained {list(config.variants)})")
+        try:
+            index = None if isinstance(session, (bool, np.bool_)) else operator.index(session)
+        except TypeError:
+            index = None
+        if index is None or not 0 <= index < config.n_seeds:
+            raise CheckpointError(f"session {session!r} out of range: the run has {config.n_seeds} sessions "
+                                  f"(an integer in [0, {config.n_seeds}))")
+        state = run.restore_latest(fallback=True)
+        if state is None:
+            raise CheckpointError(f"run folder {run.path} has no checkpoint yet")
+        pi = config.primitives.index(primitive)
+        if primitive in state["policies"]:
+            tree = state["policies"][primitive][variant]
+        elif state["progress"]["primitive"] == pi and variant in state["sessions"]:
+            tree = state["sessions"][variant]["policy"]
+        else:
+            raise CheckpointError(f"primitive {primitive!r} has not been trained yet in {run.path}")
+    finally:
+        run.close()
     tcfg = config.train_config(primitive, variant)
     pspec, dims = tcfg.policy_spec, tcfg.dims
     params_all = from_tree(policy_template(tcfg, config.n_seeds), tree,
                            f"policies.{primitive}.{variant}")
-    params = jax.tree_util.tree_map(lambda a: a[session], params_all)
+    params = jax.tree_util.tree_map(lambda a: a[index], params_all)
     default = jnp.asarray(tcfg.spec.default_action)
     controller = policy_controller(pspec, dims, default, params)
     policy = jax.jit(lambda obs: controller(jnp.asarray(obs))[0])
-    run.close()
     return RestoredPolicy(policy=policy, params=params, primitive=primitive, variant=variant,
-                          session=session, train_config=tcfg)
+                          session=index, train_config=tcfg)
 
 
 def policy_template(tcfg, n_seeds: int) -> Any:

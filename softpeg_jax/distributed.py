@@ -65,6 +65,10 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
         num_processes = int(env["JAX_NUM_PROCESSES"])
     if process_id is None and env.get("JAX_PROCESS_ID"):
         process_id = int(env["JAX_PROCESS_ID"])
+    if num_processes is not None and num_processes < 1:
+        raise ValueError(f"num_processes must be >= 1, got {num_processes}")
+    if process_id is not None and not 0 <= process_id < (num_processes or 1):
+        raise ValueError(f"need 0 <= process_id < num_processes, got {process_id} of {num_processes or 1}")
     if coordinator is None and num_processes in (None, 1):
         return False
     if coordinator is None or num_processes is None or process_id is None:

@@ -16,9 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .gp.kernels import spd_inverse, symmetrise
-from .gp.validation import check_gaussian, check_psd, check_shape, concrete
+from .gp.validation import check_finite, check_gaussian, check_psd, check_shape, concrete
 
-__all__ = ["reward", "expected_reward", "weight_sqrt"]
+__all__ = ["reward", "expected_reward", "weight_sqrt", "check_reward_args"]
 
 _JITTER = 1e-12
 
@@ -30,6 +30,21 @@ def weight_sqrt(weights) -> jnp.ndarray:
         return jnp.diag(jnp.sqrt(jnp.maximum(weights, 0.0)))
     lam, V = jnp.linalg.eigh(symmetrise(weights))
     return (V * jnp.sqrt(jnp.maximum(lam, 0.0))) @ V.T
+
+
+def check_reward_args(target, weights, dim: int) -> None:
+    """Check a reward's target x_d (D,) (finite) and weights W: (D,) finite and
+    >= 0, or (D, D) symmetric PSD. Values only when concrete; raises ValueError."""
+    check_shape("target", target, (dim,))
+    check_finite("target", target)
+    if np.ndim(weights) == 1:
+        check_shape("weights", weights, (dim,))
+        w = concrete(weights)
+        if w is not None and not (np.all(np.isfinite(w)) and np.all(w >= 0)):
+            raise ValueError(f"weights (diagonal) must be finite and >= 0, got {w.tolist()}")
+    else:
+        check_shape("weights", weights, (dim, dim))
+        check_psd("weights", weights)
 
 
 def reward(x, target, weights) -> jnp.ndarray:
@@ -69,13 +84,5 @@ def expected_reward(m, s, target, weights) -> Tuple[jnp.ndarray, jnp.ndarray]:
     m = jnp.asarray(m)
     D = m.shape[0] if m.ndim == 1 else -1
     check_gaussian("m", m, "s", s, D)
-    check_shape("target", target, (D,))
-    if np.ndim(weights) == 1:
-        check_shape("weights", weights, (D,))
-        w = concrete(weights)
-        if w is not None and not np.all(w >= 0):
-            raise ValueError("weights (diagonal) must be >= 0")
-    else:
-        check_shape("weights", weights, (D, D))
-        check_psd("weights", weights)
+    check_reward_args(target, weights, D)
     return expected_reward_core(m, jnp.asarray(s), jnp.asarray(target), jnp.asarray(weights))

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import numbers
 import os
 import time
@@ -107,6 +108,8 @@ class SweepConfig:
         for v in self.variants:
             if v not in VARIANTS:
                 raise ValueError(f"unknown variant {v!r}; expected some of {VARIANTS}")
+        if len(set(self.variants)) != len(self.variants):
+            raise ValueError(f"duplicate variants in {self.variants}")
         if self.protocol not in START_MODES:
             raise ValueError(f"unknown protocol {self.protocol!r}; expected one of {START_MODES}")
         for name in ("n_seeds", "n_random_trials", "n_learning_trials", "n_basis", "gp_restarts",
@@ -418,6 +421,7 @@ def run_sweep(
 
     start_pi = 0 if state is None else int(state["progress"]["primitive"])
     compiled = None
+    progs = None  # stays None when a resumed run had finished every primitive (evaluation left)
 
     def start_background():
         return _BackgroundCompiler(config, parallel, mesh, layout, env_params_in, policies, start_pi,
@@ -507,7 +511,8 @@ def run_sweep(
     if mesh is not None:
         results["parallel"] = {
             "n_devices": int(mesh.size), "n_processes": int(jax.process_count()),
-            "padded_sessions": int(layout.n_pad), "session_chunk": progs.session_chunk,
+            "padded_sessions": int(layout.n_pad),
+            "session_chunk": parallel.session_chunk if progs is None else progs.session_chunk,
             "remat": bool(parallel.remat),
         }
     if main:
@@ -530,11 +535,26 @@ def report_interrupted(out_dir: str, progress: Callable[[str], None] = _log,
     Args:
       out_dir: run folder. device: the device kind the run trained on (default:
         recorded in the checkpoint, else "unrecorded").
+    A run that trained every primitive but stopped before writing its outputs
+    (interrupted during the evaluation) is reported in full, without
+    ``"partial"``. A finished run is refused: its ``results.json`` (with the
+    run's timing and layout, which a report cannot rebuild) is never overwritten.
+
     Raises:
-      CheckpointError: no or unreadable checkpoint. ValueError: no primitive finished.
+      CheckpointError: no or unreadable checkpoint. ValueError: no primitive
+      finished, or the run is complete (its results.json is there).
     """
     run = ckpt.RunFolder(out_dir)
     config = SweepConfig.from_json(run.read_config())
+    if os.path.isfile(os.path.join(run.path, "results.json")):
+        with open(os.path.join(run.path, "results.json")) as f:
+            try:
+                written = json.load(f)
+            except json.JSONDecodeError:
+                written = None
+        if isinstance(written, dict) and "partial" not in written:
+            raise ValueError(f"run {out_dir} is complete: its results are in {run.path}/results.json "
+                             "and table.md (--report is for interrupted runs; it would overwrite them)")
     if config.float64 != bool(jax.config.jax_enable_x64):
         raise ValueError(f"run {out_dir} is float64={config.float64}; set jax_enable_x64 to match")
     state = run.restore_latest()

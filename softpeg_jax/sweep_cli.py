@@ -118,8 +118,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"softpeg sweep: error: {e}", file=sys.stderr)
             return 2
         print(report.markdown_table(results))
-        print(f"wrote {args.out}/results.json, table.md, fig4.png (finished primitives: "
-              f"{','.join(results['partial']['finished'])})")
+        finished = results["partial"]["finished"] if "partial" in results else list(results["results"])
+        print(f"wrote {args.out}/results.json, table.md, fig4.png (finished primitives: {','.join(finished)})")
         return 0
     precompile = _precompile(args)
     try:

@@ -109,6 +109,8 @@ def spd_inverse(A: jnp.ndarray):
     The derivative is analytic (``d A⁻¹ = −A⁻¹ dA A⁻¹``, ``d ½log|A| =
     ½ tr(A⁻¹ dA)``), so reverse mode stores only ``A⁻¹``.
     """
+    if A.ndim < 2 or A.shape[-1] != A.shape[-2]:
+        raise ValueError(f"spd_inverse needs (..., n, n) square matrices, got shape {A.shape}")
     n = A.shape[-1]
     if n > SWEEP_MAX:
         L = jnp.linalg.cholesky(A)

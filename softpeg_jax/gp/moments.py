@@ -27,7 +27,7 @@ import numpy as np
 
 from .kernels import spd_inverse, symmetrise
 from .pair_sums import live_rows, masked_offset, pair_sums, tile_padding
-from .regression import GPModel, make_gp_model, validate_gp_data
+from .regression import GPModel, make_gp_model, validate_gp_data, validate_gp_model
 from .validation import check_gaussian
 
 __all__ = ["moment_match", "gp_moments", "predict_moments", "pad_for_pair_sums"]
@@ -167,7 +167,6 @@ def pad_for_pair_sums(model: GPModel) -> GPModel:
                           iK=rows(model.iK, (1, 2)))
 
 
-@jax.jit
 def gp_moments(model: GPModel, m: jnp.ndarray, s: jnp.ndarray):
     """Exact moments of the GP prediction at x̃ ~ N(m, s).
 
@@ -178,7 +177,18 @@ def gp_moments(model: GPModel, m: jnp.ndarray, s: jnp.ndarray):
       added), io (D, E) = s⁻¹cov[x̃, f].
     For an all-masked model this is the prior: mean = y_mean,
     cov = diag(signal_var), io = 0.
+    Raises:
+      ValueError: shapes that do not match; for concrete inputs also
+        non-positive hyperparameters, a non-finite m or a non-PSD s. Under
+        ``jit``/``vmap`` only the shapes are checked (once, when tracing).
     """
+    validate_gp_model(model)
+    check_gaussian("m", m, "s", s, np.shape(model.X)[1])
+    return _gp_moments(model, jnp.asarray(m), jnp.asarray(s))
+
+
+@jax.jit
+def _gp_moments(model: GPModel, m: jnp.ndarray, s: jnp.ndarray):
     mean, cov, io = moment_match(
         model.X, model.mask, model.beta, model.lengthscales, model.signal_var, m, s, iK=model.iK
     )
@@ -201,4 +211,4 @@ def predict_moments(X, Y, mask, lengthscales, signal_var, noise_var, m, s):
     validate_gp_data(X, Y, mask, lengthscales, signal_var, noise_var)
     check_gaussian("m", m, "s", s, np.shape(X)[1])
     model = make_gp_model(X, Y, mask, lengthscales, signal_var, noise_var)
-    return gp_moments(model, jnp.asarray(m), jnp.asarray(s))
+    return _gp_moments(model, jnp.asarray(m), jnp.asarray(s))

@@ -36,6 +36,7 @@ __all__ = [
     "nlml",
     "fit_gp",
     "validate_gp_data",
+    "validate_gp_model",
     "masked_mean_std",
 ]
 
@@ -168,6 +169,33 @@ def validate_gp_data(X, Y, mask, lengthscales=None, signal_var=None, noise_var=N
         check_positive("noise_var", noise_var)
 
 
+def validate_gp_model(model: "GPModel") -> None:
+    """Shape checks (always) and value checks (concrete fields) of a :class:`GPModel`.
+
+    Shapes: X (N, D), mask (N,) bool, beta (E, N), iK (E, N, N), lengthscales
+    (E, D), signal_var, noise_var and y_mean (E,). Values: positive finite
+    lengthscales, signal and noise variances.
+    """
+    if not isinstance(model, GPModel):
+        raise TypeError(f"expected a GPModel, got {type(model).__name__}")
+    if np.ndim(model.X) != 2:
+        raise ValueError(f"gp_model.X must be (N, D), got shape {np.shape(model.X)}")
+    N, D = np.shape(model.X)
+    if np.ndim(model.beta) != 2 or np.shape(model.beta)[1] != N:
+        raise ValueError(f"gp_model.beta must be (E, N={N}), got shape {np.shape(model.beta)}")
+    E = np.shape(model.beta)[0]
+    check_shape("gp_model.mask", model.mask, (N,))
+    if jnp.asarray(model.mask).dtype != jnp.bool_:
+        raise ValueError(f"gp_model.mask must be boolean, got dtype {jnp.asarray(model.mask).dtype}")
+    check_shape("gp_model.iK", model.iK, (E, N, N))
+    check_shape("gp_model.lengthscales", model.lengthscales, (E, D))
+    check_shape("gp_model.y_mean", model.y_mean, (E,))
+    check_positive("gp_model.lengthscales", model.lengthscales)
+    for name in ("signal_var", "noise_var"):
+        check_shape(f"gp_model.{name}", getattr(model, name), (E,))
+        check_positive(f"gp_model.{name}", getattr(model, name))
+
+
 # --------------------------------------------------------------------------
 # factorisation and prediction
 # --------------------------------------------------------------------------
@@ -189,7 +217,13 @@ def make_gp_model(X, Y, mask, lengthscales, signal_var, noise_var, y_mean=None) 
       signal_var: (E,). noise_var: (E,). y_mean: (E,) prior mean, default 0.
     Returns:
       :class:`GPModel`. Masked rows of X are replaced by 0 (they may hold garbage).
+    Raises:
+      ValueError: shapes that do not match, a non-boolean mask, non-positive
+        hyperparameters or non-finite valid rows (values only when concrete).
     """
+    validate_gp_data(X, Y, mask, lengthscales, signal_var, noise_var)
+    if y_mean is not None:
+        check_shape("y_mean", y_mean, (np.shape(Y)[1],))
     X = jnp.asarray(X)
     dtype = jnp.result_type(X, Y, lengthscales, signal_var, noise_var)
     X = X.astype(dtype)
@@ -214,6 +248,9 @@ def predict(model: GPModel, x: jnp.ndarray) -> Tuple[jnp.ndarray, jnp.ndarray]:
     Args: model: GPModel. x: (D,).
     Returns: mean (E,) (incl. y_mean), var (E,) latent variance (no noise), >= 0.
     """
+    validate_gp_model(model)
+    x = jnp.asarray(x)
+    check_shape("x", x, (np.shape(model.X)[1],))
 
     def one(ell, sf2, b, iK):
         k = se_kernel(model.X, x[None, :].astype(model.X.dtype), ell, sf2)[:, 0]
@@ -232,6 +269,8 @@ def nlml(X, y, mask, lengthscales, signal_var, noise_var) -> jnp.ndarray:
 
     Args: X (N, D), y (N,), mask (N,), lengthscales (D,), signal_var (),
       noise_var (). Masked rows contribute exactly nothing (log 1 = 0).
+      Wrong shapes and (when concrete) non-positive hyperparameters raise
+      ``ValueError``; for E outputs, ``vmap`` over them.
     Returns: scalar ``½ yᵀ(K+σ²I)⁻¹y + ½ log|K+σ²I| + ½ n log 2π``.
 
     The derivative (w.r.t. X, y and the three hyperparameters; forward and
@@ -243,6 +282,16 @@ def nlml(X, y, mask, lengthscales, signal_var, noise_var) -> jnp.ndarray:
     triangular solves). Integer arguments are promoted to the floating type
     of the others (default float) first.
     """
+    if np.ndim(X) != 2:
+        raise ValueError(f"X must be (N, D), got shape {np.shape(X)}")
+    N, D = np.shape(X)
+    check_shape("y", y, (N,))
+    check_shape("mask", mask, (N,))
+    check_shape("lengthscales", lengthscales, (D,))
+    check_shape("signal_var", signal_var, ())
+    check_shape("noise_var", noise_var, ())
+    for name, v in (("lengthscales", lengthscales), ("signal_var", signal_var), ("noise_var", noise_var)):
+        check_positive(name, v)
     dtype = jnp.result_type(X, y, lengthscales, signal_var, noise_var, float)
     cast = lambda a: jnp.asarray(a, dtype)  # noqa: E731
     return _nlml(cast(X), cast(y), jnp.asarray(mask, bool), cast(lengthscales), cast(signal_var),

@@ -21,10 +21,10 @@ import numpy as np
 
 from ..gp.kernels import symmetrise
 from ..gp.moments import gp_moments, pad_for_pair_sums
-from ..gp.regression import GPModel
-from ..gp.validation import check_gaussian, check_psd, check_shape
+from ..gp.regression import GPModel, validate_gp_model
+from ..gp.validation import check_gaussian, check_shape
 from ..policy import PolicySpec, policy_moments_core, policy_weights_core, validate_policy_params
-from ..reward import expected_reward_core
+from ..reward import check_reward_args, expected_reward_core
 
 __all__ = ["Trajectory", "propagate", "rollout", "expected_return", "validate_rollout_inputs"]
 
@@ -56,18 +56,14 @@ def validate_rollout_inputs(gp_model: GPModel, spec: PolicySpec, policy_params, 
     """Shape checks (always) and value checks (concrete inputs) for propagate/rollout."""
     D, F = spec.state_dim, spec.action_dim
     validate_policy_params(spec, policy_params)
+    validate_gp_model(gp_model)
     check_shape("gp_model.X", gp_model.X, (None, D + F))
     check_shape("gp_model.beta", gp_model.beta, (D, np.shape(gp_model.X)[0]))
-    check_shape("gp_model.lengthscales", gp_model.lengthscales, (D, D + F))
     check_gaussian("m", m, "s", s, D)
+    if (target is None) != (weights is None):
+        raise ValueError("pass the reward's target and weights together")
     if target is not None:
-        check_shape("target", target, (D,))
-    if weights is not None:
-        if np.ndim(weights) == 1:
-            check_shape("weights", weights, (D,))
-        else:
-            check_shape("weights", weights, (D, D))
-            check_psd("weights", weights)
+        check_reward_args(target, weights, D)
 
 
 _propagate_jit = jax.jit(propagate_core, static_argnames=("spec",))
@@ -108,6 +104,12 @@ def rollout_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights
 _rollout_jit = jax.jit(rollout_core, static_argnames=("spec", "horizon"))
 
 
+def check_horizon(horizon) -> None:
+    """A rollout horizon T: a positive int (not a bool); raises ValueError."""
+    if isinstance(horizon, (bool, np.bool_)) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
+        raise ValueError(f"horizon must be a positive int, got {horizon!r}")
+
+
 def rollout(gp_model: GPModel, spec: PolicySpec, policy_params, m0, s0, horizon: int, target, weights) -> Trajectory:
     """Predicted state distributions and expected rewards over ``horizon`` steps (lax.scan).
 
@@ -115,8 +117,7 @@ def rollout(gp_model: GPModel, spec: PolicySpec, policy_params, m0, s0, horizon:
       target (D,), weights (D, D) or (D,) of the reward.
     Returns: :class:`Trajectory` with T+1 entries (index 0 = initial state).
     """
-    if not isinstance(horizon, (int, np.integer)) or horizon < 1:
-        raise ValueError(f"horizon must be a positive int, got {horizon!r}")
+    check_horizon(horizon)
     validate_rollout_inputs(gp_model, spec, policy_params, m0, s0, target, weights)
     m0 = jnp.asarray(m0)
     return _rollout_jit(gp_model, spec, policy_params, m0, jnp.asarray(s0, m0.dtype), int(horizon),

@@ -100,10 +100,11 @@ class TrainConfig:
         if self.start not in START_MODES:
             raise ValueError(f"unknown start mode {self.start!r}; expected one of {START_MODES}")
         for name in ("n_random_trials", "n_learning_trials", "n_basis"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value < (1 if name != "n_learning_trials" else 0):
-                raise ValueError(f"TrainConfig.{name} must be a positive integer, got {value!r}")
-        if self.horizon is not None and (not isinstance(self.horizon, int) or self.horizon < 1):
+            value, low = getattr(self, name), (1 if name != "n_learning_trials" else 0)
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+                raise ValueError(f"TrainConfig.{name} must be an integer >= {low}, got {value!r}")
+        if self.horizon is not None and (not isinstance(self.horizon, int) or isinstance(self.horizon, bool)
+                                         or self.horizon < 1):
             raise ValueError(f"TrainConfig.horizon must be a positive integer, got {self.horizon!r}")
         if self.saturation not in ("sin", "sin3"):
             raise ValueError(f"unknown saturation {self.saturation!r}; expected 'sin' or 'sin3'")

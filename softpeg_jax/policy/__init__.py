@@ -63,14 +63,16 @@ class PolicySpec:
             raise ValueError(f"PolicySpec.kind must be 'rbf' or 'linear', got {self.kind!r}")
         if self.saturation not in SATURATIONS:
             raise ValueError(f"PolicySpec.saturation must be one of {SATURATIONS}, got {self.saturation!r}")
-        if self.state_dim < 1 or self.action_dim < 1 or self.n_basis < 1:
-            raise ValueError("PolicySpec: state_dim, action_dim, n_basis must be >= 1")
+        for name in ("state_dim", "action_dim", "n_basis"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, (bool, np.bool_)) or v < 1:
+                raise ValueError(f"PolicySpec.{name} must be an integer >= 1, got {v!r}")
         if len(self.u_max) != self.action_dim:
             raise ValueError(f"PolicySpec.u_max must have action_dim={self.action_dim} entries, got {len(self.u_max)}")
         if not all(u > 0 and np.isfinite(u) for u in self.u_max):
             raise ValueError("PolicySpec.u_max entries must be finite and > 0")
-        if not self.noise_var > 0:
-            raise ValueError("PolicySpec.noise_var must be > 0")
+        if not (self.noise_var > 0 and np.isfinite(self.noise_var)):
+            raise ValueError(f"PolicySpec.noise_var must be finite and > 0, got {self.noise_var!r}")
 
 
 def validate_policy_params(spec: PolicySpec, params) -> None:

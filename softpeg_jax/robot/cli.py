@@ -6,6 +6,7 @@ Top-level imports stay light (argparse only); backends and jax load in :func:`ru
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 BACKENDS = ("sim", "rosbridge", "replay")
@@ -19,6 +20,8 @@ def _floats(n: int, what: str):
             raise argparse.ArgumentTypeError(f"{what}: expected {n} comma-separated numbers, got {text!r}") from None
         if len(vals) != n:
             raise argparse.ArgumentTypeError(f"{what}: expected {n} comma-separated numbers, got {len(vals)}")
+        if not all(math.isfinite(v) for v in vals):
+            raise argparse.ArgumentTypeError(f"{what}: expected finite numbers, got {text!r}")
         return vals
     return parse
 
@@ -28,8 +31,8 @@ def _positive_float(text: str) -> float:
         v = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {v}")
+    if not (v > 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"expected a finite positive number, got {v}")
     return v
 
 
@@ -180,9 +183,9 @@ def run(args: argparse.Namespace) -> int:
         jax.config.update("jax_enable_x64", True)  # the policies and GPs are float64
         from softpeg_jax.robot.interface import ConnectionFailed, RobotError
 
-        safety = _safety(args)
         # everything that can be checked without the arm is checked before connecting
         try:
+            safety = _safety(args)
             job = (_prepare_graph if args.robot_command == "run" else _prepare_learn)(args)
         except (RobotError, ValueError, FileNotFoundError) as e:
             return _err(str(e))
@@ -219,6 +222,11 @@ def _check_run_args(args) -> str | None:
         return f"--session must be >= 0, got {args.session}"
     if args.backend == "replay" and not args.replay_log:
         return "--backend replay needs --replay LOG (a robot_log.jsonl or its folder)"
+    if args.backend == "replay" and args.out:
+        source = args.replay_log if os.path.isdir(args.replay_log) else os.path.dirname(args.replay_log) or "."
+        if os.path.realpath(args.out) == os.path.realpath(source):
+            return (f"--out {args.out} is the folder of the log being replayed; "
+                    "choose another --out (the replay would append to its own source)")
     for h in args.horizon:
         name, _, t = h.partition("=")
         if name not in ("fit", "align", "insertion") or not t.isdigit() or int(t) < 1:
@@ -254,14 +262,31 @@ def _prepare_graph(args):
         try:
             pols = skills.restore_run_policies(args.run_dir, cfg.variant, session=args.session)
         except (CheckpointError, ValueError, FileNotFoundError) as e:
-            hint = " (train that variant, or drop --position-only)" if args.position_only else \
-                " (train that variant, or pass --position-only for the *_pos policies)"
-            raise ValueError(f"cannot restore the {cfg.variant} policies from {args.run_dir}: {e}{hint}") from None
+            raise ValueError(f"cannot restore the {cfg.variant} policies from {args.run_dir}: {e}"
+                             f"{_restore_hint(args, cfg.variant)}") from None
     for p, lp in pols.items():
         if abs(lp.control_hz - args.rate) > 1e-9:
             print(f"softpeg robot: note: {p} policy was trained at {lp.control_hz:g} Hz, running at {args.rate:g} Hz",
                   file=sys.stderr)
     return lambda backend, safety: _run_graph(args, backend, safety, cfg, pols)
+
+
+def _restore_hint(args, variant: str) -> str:
+    """What to change when a run folder lacks the skill graph's policies (from its config)."""
+    from softpeg_jax.checkpoint import CheckpointError, RunFolder
+    from softpeg_jax.robot.skills import LEARNED
+
+    try:
+        config = RunFolder(args.run_dir).sweep_config()
+    except CheckpointError:
+        return ""
+    missing = [p for p in LEARNED if p not in config.primitives]
+    if missing:
+        return f" (the skill graph needs {', '.join(LEARNED)}; the run did not train {', '.join(missing)})"
+    if variant not in config.variants:
+        return (" (train that variant, or drop --position-only)" if args.position_only else
+                " (train that variant, or pass --position-only for the *_pos policies)")
+    return ""
 
 
 def _run_graph(args, backend, safety, cfg, pols) -> int:

@@ -12,7 +12,8 @@ the learner only ever talk to it. What it guarantees:
   runner then goes back to the pre-condition, through :meth:`recover_motion`,
   which moves with the box check relaxed to the recovery box).
 - **Watchdog**: a pose older than ``stale_periods`` control periods (2 by
-  default) or a dropped connection stops the arm and raises
+  default), one stamped that far in the future or with a non-finite time
+  stamp, or a dropped connection stops the arm and raises
   :class:`~.interface.StalePose` / :class:`~.interface.ConnectionLost`. Every
   command checks first; on a real-time backend a background thread also checks
   every half period, so the arm stops even if the main loop hangs (it also
@@ -20,6 +21,11 @@ the learner only ever talk to it. What it guarantees:
 - **Stop on exit**: used as a context manager it stops the arm on any exception,
   including ``KeyboardInterrupt`` (Ctrl-C), and on normal exit.
 - Everything (ticks, clamps, trips, exceptions) goes to the :class:`~.runlog.RunLog`.
+
+:class:`SafetyConfig` refuses limits that would void these guarantees: a
+non-finite or non-positive limit (a NaN ``v_max`` would pass NaN commands
+on), a control period over :data:`MAX_PERIOD_S` or a watchdog limit over
+:data:`MAX_STALE_S`.
 """
 
 from __future__ import annotations
@@ -40,6 +46,11 @@ from .interface import (
 )
 from .runlog import RunLog
 
+# Bounds on the timing limits: a slower control loop, or a watchdog that waits
+# longer than this, would not protect the arm (a typo such as --rate 1e-3).
+MAX_PERIOD_S = 5.0
+MAX_STALE_S = 10.0
+
 
 @dataclass(frozen=True)
 class SafetyConfig:
@@ -54,16 +65,45 @@ class SafetyConfig:
     servo_tol: float = 1e-3
 
     def __post_init__(self):
-        if self.period <= 0:
-            raise ValueError(f"control period must be > 0, got {self.period}")
-        if self.stale_periods <= 0:
-            raise ValueError(f"stale_periods must be > 0, got {self.stale_periods}")
-        if min(self.v_max) <= 0 or min(self.a_max) <= 0:
-            raise ValueError(f"v_max and a_max must be > 0, got {self.v_max}, {self.a_max}")
-        if len(self.box_low) != 3 or len(self.box_high) != 3 or any(
+        def finite_positive(name, values):
+            vals = np.asarray(values, dtype=np.float64).ravel()
+            if vals.size == 0 or not np.all(np.isfinite(vals)) or not np.all(vals > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {values}")
+
+        finite_positive("control period", self.period)
+        finite_positive("stale_periods", self.stale_periods)
+        finite_positive("servo_gain", self.servo_gain)
+        finite_positive("servo_tol", self.servo_tol)
+        for name, v in (("v_max", self.v_max), ("a_max", self.a_max)):
+            if len(v) != 2:
+                raise ValueError(f"{name} needs 2 values (ydot, zdot), got {v}")
+            finite_positive(name, v)
+        if self.period > MAX_PERIOD_S:
+            raise ValueError(f"control period {self.period} s is longer than {MAX_PERIOD_S} s "
+                             f"(control rate below {1 / MAX_PERIOD_S:g} Hz)")
+        if self.stale_after > MAX_STALE_S:
+            raise ValueError(f"watchdog limit stale_periods * period = {self.stale_after} s exceeds "
+                             f"{MAX_STALE_S} s: the watchdog would not protect the arm")
+        if len(self.box_low) != 3 or len(self.box_high) != 3 or not np.all(
+                np.isfinite(np.asarray(self.box_low + self.box_high, dtype=np.float64))) or any(
             lo >= hi for lo, hi in zip(self.box_low, self.box_high)
         ):
-            raise ValueError(f"workspace box needs 3 low < high pairs, got {self.box_low} / {self.box_high}")
+            raise ValueError(f"workspace box needs 3 finite low < high pairs, got {self.box_low} / {self.box_high}")
+
+    def pose_problem(self, pose: Pose | None, now: float) -> str | None:
+        """Why ``pose`` cannot be trusted at backend time ``now`` (None if it can):
+        missing, a non-finite time stamp, older than :attr:`stale_after`, or stamped
+        more than :attr:`stale_after` in the future (a clock or driver fault)."""
+        if pose is None:
+            return "no pose received"
+        t = float(pose.t)
+        if not np.isfinite(t):
+            return f"pose time stamp {t} is not finite"
+        if now - t > self.stale_after:
+            return f"pose is {now - t:.3f} s old (limit {self.stale_after:.3f} s)"
+        if t - now > self.stale_after:
+            return f"pose is stamped {t - now:.3f} s in the future (limit {self.stale_after:.3f} s)"
+        return None
 
     @property
     def stale_after(self) -> float:
@@ -153,12 +193,10 @@ class SafeRobot:
                 raise ConnectionLost("connection to the arm dropped; arm stopped")
             pose = self.backend.latest_pose()
             now = self.now()
-            if pose is None or now - pose.t > self.config.stale_after:
-                age = None if pose is None else now - pose.t
-                self._trip("stale pose", age=age)
-                raise StalePose(
-                    "no pose received" if pose is None else
-                    f"pose is {age:.3f} s old (limit {self.config.stale_after:.3f} s); arm stopped")
+            problem = self.config.pose_problem(pose, now)
+            if problem is not None:
+                self._trip("stale pose", problem=problem)
+                raise StalePose(f"{problem}; arm stopped")
             if self._check_box and not self.config.inside(pose):
                 self.stop(reason="workspace exit", pose=pose.to_json())
                 raise WorkspaceExit(f"pose {pose.as_array().round(4).tolist()} left the workspace box; arm stopped")
@@ -179,8 +217,11 @@ class SafeRobot:
             v_max = np.asarray(self.config.v_max)
             cmd = np.clip(raw, -v_max, v_max)
             dt = self.config.period if self._s.last_cmd_t is None else min(now - self._s.last_cmd_t, self.config.period)
-            dv = np.asarray(self.config.a_max) * max(dt, 0.0)
+            dv = np.asarray(self.config.a_max) * (dt if dt > 0 else 0.0)  # a non-finite clock gives dv = 0
             cmd = np.clip(cmd, self._s.last_cmd - dv, self._s.last_cmd + dv)
+            if not np.all(np.isfinite(cmd)):  # the limits are checked finite; this is the last line of defence
+                self.stop(reason="non-finite clamped command", cmd_raw=raw.tolist(), cmd=cmd.tolist())
+                raise RobotError(f"clamped velocity command {cmd.tolist()} is not finite; arm stopped")
             if not np.allclose(cmd, raw):
                 self.log.event(now, "clamp", cmd_raw=raw.tolist(), cmd=cmd.tolist())
             self.backend.send_velocity(float(cmd[0]), float(cmd[1]))
@@ -244,8 +285,7 @@ class SafeRobot:
                 if not self.backend.connected:
                     reason = "connection lost"
                 else:
-                    pose = self.backend.latest_pose()
-                    if pose is None or now - pose.t > self.config.stale_after:
+                    if self.config.pose_problem(self.backend.latest_pose(), now) is not None:
                         reason = "stale pose"
                     elif self._s.last_cmd_t is not None and now - self._s.last_cmd_t > self.config.stale_after:
                         reason = "no command refresh"
