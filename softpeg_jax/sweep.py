@@ -537,8 +537,10 @@ def report_interrupted(out_dir: str, progress: Callable[[str], None] = _log,
         recorded in the checkpoint, else "unrecorded").
     A run that trained every primitive but stopped before writing its outputs
     (interrupted during the evaluation) is reported in full, without
-    ``"partial"``. A finished run is refused: its ``results.json`` (with the
-    run's timing and layout, which a report cannot rebuild) is never overwritten.
+    ``"partial"``. Every report's results carry ``"reported_from_checkpoint":
+    true``. A finished run is refused: the ``results.json`` that the run itself
+    wrote (with its timing and layout, which a report cannot rebuild) is never
+    overwritten; an earlier report's is.
 
     Raises:
       CheckpointError: no or unreadable checkpoint. ValueError: no primitive
@@ -552,7 +554,7 @@ def report_interrupted(out_dir: str, progress: Callable[[str], None] = _log,
                 written = json.load(f)
             except json.JSONDecodeError:
                 written = None
-        if isinstance(written, dict) and "partial" not in written:
+        if isinstance(written, dict) and not {"partial", "reported_from_checkpoint"} & set(written):
             raise ValueError(f"run {out_dir} is complete: its results are in {run.path}/results.json "
                              "and table.md (--report is for interrupted runs; it would overwrite them)")
     if config.float64 != bool(jax.config.jax_enable_x64):
@@ -574,6 +576,7 @@ def report_interrupted(out_dir: str, progress: Callable[[str], None] = _log,
     if len(done) < len(config.primitives):
         results["partial"] = {"finished": list(done), "planned": list(config.primitives)}
     results["config"] = config.to_json()
+    results["reported_from_checkpoint"] = True
     run.write_outputs(results)
     run.close()
     return results

@@ -231,3 +231,50 @@ def test_fit_gp_validation():
         fit_gp(jax.random.PRNGKey(0), Xb, Y, mask, CFG)
     with pytest.raises(ValueError, match="optimiser"):
         GPFitConfig(optimiser="sgd")
+
+
+def test_kernels_validate_their_inputs():
+    """The functional kernels check shapes always and values when concrete (a client's review:
+    nlml of an (N, 1) y returned an (N, N) array; negative lengthscales went through)."""
+    from softpeg_jax.gp import gp_moments
+    from softpeg_jax.gp.kernels import spd_inverse
+
+    X, Y, mask = _data()
+    ell, sf2, sn2 = np.ones((E, D)), np.ones(E), np.full(E, 0.01)
+    with pytest.raises(ValueError, match="y must have shape"):
+        nlml(X, Y[:, :1], mask, ell[0], 1.0, 0.1)
+    with pytest.raises(ValueError, match="lengthscales"):
+        nlml(X, Y[:, 0], mask, -ell[0], 1.0, 0.1)
+    with pytest.raises(ValueError, match="noise_var"):
+        nlml(X, Y[:, 0], mask, ell[0], 1.0, 0.0)
+    assert np.ndim(nlml(X, Y[:, 0], mask, ell[0], 1.0, 0.1)) == 0
+    with pytest.raises(ValueError, match="lengthscales"):
+        make_gp_model(X, Y, mask, -ell, sf2, sn2)
+    with pytest.raises(ValueError, match="noise_var"):
+        make_gp_model(X, Y, mask, ell, sf2, np.zeros(E))
+    with pytest.raises(ValueError, match="mask must be boolean"):
+        make_gp_model(X, Y, mask.astype(int), ell, sf2, sn2)
+    Xb = X.copy()
+    Xb[mask.argmax()] = np.nan
+    with pytest.raises(ValueError, match="valid"):
+        make_gp_model(Xb, Y, mask, ell, sf2, sn2)
+    model = make_gp_model(X, Y, mask, ell, sf2, sn2)
+    with pytest.raises(ValueError, match="x must have shape"):
+        predict(model, np.zeros(D + 1))
+    assert predict(model, [0.0] * D)[0].shape == (E,)  # a list is an array
+    with pytest.raises(ValueError, match="positive semi-definite"):
+        gp_moments(model, np.zeros(D), -np.eye(D))
+    with pytest.raises(ValueError, match="NaN"):
+        gp_moments(model, np.full(D, np.nan), np.eye(D))
+    with pytest.raises(ValueError, match="m must have shape"):
+        gp_moments(model, np.zeros(D + 1), np.eye(D + 1))
+    with pytest.raises(ValueError, match="signal_var"):
+        gp_moments(model._replace(signal_var=-model.signal_var), np.zeros(D), np.eye(D))
+    with pytest.raises(ValueError, match="gp_model.iK"):
+        gp_moments(model._replace(iK=model.iK[:, :-1]), np.zeros(D), np.eye(D))
+    with pytest.raises(ValueError, match="square"):
+        spd_inverse(jnp.ones((3, 2)))
+    # under jit only the shapes are checked, at trace time; the values are not looked at
+    out = jax.jit(gp_moments)(model, jnp.zeros(D), jnp.eye(D))
+    np.testing.assert_allclose(out[0], gp_moments(model, np.zeros(D), np.eye(D))[0], rtol=1e-12)
+

@@ -115,6 +115,32 @@ def test_watchdog_stops_on_stale_pose(tmp_path):
     assert events(tmp_path / "l.jsonl", "watchdog")[0]["reason"] == "stale pose"
 
 
+class StampedPose(KinematicBackend):
+    """Mocap whose poses carry a bad time stamp (NaN, or ahead of the clock)."""
+
+    def __init__(self, stamp):
+        super().__init__()
+        self.stamp = stamp
+
+    def latest_pose(self):
+        p = self.arm.pose()
+        return Pose(self.stamp(p.t), p.y, p.z, p.alpha)
+
+
+@pytest.mark.parametrize("stamp, message", [(lambda t: float("nan"), "not finite"),
+                                            (lambda t: t + 100.0, "in the future")])
+def test_watchdog_stops_on_a_bad_pose_stamp(tmp_path, stamp, message):
+    """A NaN stamp, or one far ahead of the backend's clock, never looks fresh."""
+    b = StampedPose(stamp)
+    with pytest.raises(StalePose, match=message):
+        with RunLog(tmp_path / "l.jsonl") as log, SafeRobot(b, CFG, log) as r:
+            r.send_velocity(0.01, 0.0)
+    assert not [c for c in b.sent if c[1] != 0.0]  # nothing but stops reached the arm
+    b = StampedPose(lambda t: t + 0.1)  # a small lead (within the limit) is fine
+    with RunLog(tmp_path / "m.jsonl") as log, SafeRobot(b, CFG, log) as r:
+        assert r.send_velocity(0.01, 0.0)[0] == pytest.approx(0.01)
+
+
 class Dropping(KinematicBackend):
     def __init__(self):
         super().__init__()
@@ -251,5 +277,27 @@ def test_replay_missing_log_is_a_clear_error(tmp_path):
 def test_bad_safety_config_is_rejected():
     with pytest.raises(ValueError, match="box"):
         SafetyConfig(box_low=(0, 0, 0), box_high=(1, -1, 1))
+    with pytest.raises(ValueError, match="box"):
+        SafetyConfig(box_low=(-1, float("nan"), -1))
     with pytest.raises(ValueError, match="period"):
         SafetyConfig(period=0)
+    nan, inf = float("nan"), float("inf")
+    for bad, name in ((dict(v_max=(nan, 0.03)), "v_max"), (dict(v_max=(inf, inf)), "v_max"),
+                      (dict(a_max=(0.3, nan)), "a_max"), (dict(v_max=(0.03,)), "v_max"),
+                      (dict(period=nan), "period"), (dict(stale_periods=inf), "stale_periods"),
+                      (dict(period=1e300), "period"), (dict(stale_periods=1000.0), "watchdog"),
+                      (dict(servo_gain=nan), "servo_gain")):
+        with pytest.raises(ValueError, match=name):
+            SafetyConfig(**bad)
+
+
+def test_a_nan_limit_cannot_reach_the_arm(tmp_path):
+    """The limits are checked when the config is built; even a config smuggled past
+    that check (object.__setattr__) never sends a NaN: the clamped command is checked."""
+    cfg = SafetyConfig()
+    object.__setattr__(cfg, "a_max", (float("nan"), 0.3))
+    b = KinematicBackend(KinematicArm(y=0.0, z=0.05))
+    with pytest.raises(RobotError, match="not finite"):
+        with RunLog(tmp_path / "l.jsonl") as log, SafeRobot(b, cfg, log) as r:
+            r.send_velocity(0.5, 0.5)
+    assert all(np.isfinite(c[1:]).all() for c in b.sent) and b.sent[-1][1:] == (0.0, 0.0)

@@ -6,6 +6,7 @@ All tests run at the default 5 Hz so the one PegEnv (and its jitted step) is sha
 from __future__ import annotations
 
 import json
+import os
 
 import jax
 import jax.numpy as jnp
@@ -97,9 +98,33 @@ def test_cli_run_errors(tmp_path, capsys):
                  ["robot", "run", "--backend", "ros"],
                  ["robot", "learn", "--primitive", "screw", "--backend", "sim", "--out", "x"],
                  ["robot", "learn", "--primitive", "fit", "--backend", "sim", "--out", "x", "--random-trials", "0"],
-                 ["robot", "run", "--backend", "sim", "--workspace", "1,2,3"]):
-        with pytest.raises(SystemExit):
+                 ["robot", "run", "--backend", "sim", "--workspace", "1,2,3"],
+                 ["robot", "run", "--backend", "sim", "--v-max", "nan,0.03"],
+                 ["robot", "run", "--backend", "sim", "--a-max", "0.3,inf"],
+                 ["robot", "run", "--backend", "sim", "--stale-periods", "inf"]):
+        with pytest.raises(SystemExit) as exc:
             cli.main(argv)
+        assert exc.value.code == 2, argv
+    capsys.readouterr()
+    # values that parse but make no safe config: a clear message and exit code 2, no traceback
+    for flags, message in ((["--workspace", "0.06,-0.06,-0.03,0.1,-0.8,0.8"], "workspace box"),
+                           (["--v-max=0,0.03"], "v_max"), (["--rate", "1e-6"], "control period")):
+        assert cli.main(["robot", "run", "--backend", "sim", "--untrained", *flags]) == 2, flags
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err, err
+
+
+def test_a_replay_refuses_to_write_into_its_own_source(tmp_path, capsys):
+    src = tmp_path / "src"
+    src.mkdir()
+    (src / "robot_log.jsonl").write_text("{}\n")
+    before = (src / "robot_log.jsonl").read_bytes()
+    for replay in (src, src / "robot_log.jsonl"):
+        rc = cli.main(["robot", "run", "--backend", "replay", "--replay", str(replay), "--untrained",
+                       "--out", str(src)])
+        assert rc == 2
+        assert "being replayed" in capsys.readouterr().err
+    assert (src / "robot_log.jsonl").read_bytes() == before and sorted(os.listdir(src)) == ["robot_log.jsonl"]
 
 
 def _trial_bytes(d):

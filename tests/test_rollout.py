@@ -129,3 +129,12 @@ def test_rollout_validation(setup):
         rollout(model, bad, init_policy(jax.random.PRNGKey(0), bad, M0, S0), M0, S0, T, TARGET, W)
     with pytest.raises(ValueError, match="target"):
         rollout(model, SPEC, params, M0, S0, T, jnp.zeros(3), W)
+    # as expected_reward does: negative or NaN reward weights, a NaN target, a bool horizon
+    with pytest.raises(ValueError, match="weights"):
+        rollout(model, SPEC, params, M0, S0, T, TARGET, -jnp.ones(D))
+    with pytest.raises(ValueError, match="target contains NaN"):
+        rollout(model, SPEC, params, M0, S0, T, jnp.full(D, jnp.nan), W)
+    with pytest.raises(ValueError, match="horizon"):
+        rollout(model, SPEC, params, M0, S0, True, TARGET, W)
+    with pytest.raises(ValueError, match="signal_var"):
+        rollout(model._replace(signal_var=-model.signal_var), SPEC, params, M0, S0, T, TARGET, W)

@@ -304,6 +304,56 @@ def test_corrupt_checkpoint_gives_a_clear_error(uninterrupted, tmp_path):
         restore_policy(out, "fit", "low")
 
 
+def test_a_damaged_latest_checkpoint(uninterrupted, tmp_path):
+    """restore_policy falls back to the newest older step that reads (with a warning);
+    a resume refuses, naming the older steps (its later saves would sit below the
+    damaged one); and neither touches a file."""
+    out_full, _ = uninterrupted
+    out = str(tmp_path / "damaged")
+    shutil.copytree(out_full, out)
+    ckdir = os.path.join(out, "checkpoints")
+    good = max(int(d) for d in os.listdir(ckdir) if d.isdigit())
+    os.makedirs(os.path.join(ckdir, str(good + 10_000)))  # a step folder with nothing in it
+    before = sorted(os.listdir(ckdir))
+    with pytest.warns(UserWarning, match=f"restored the older checkpoint {good}"):
+        restored = restore_policy(out, "fit", "low", session=np.int64(1))
+    assert restored.session == 1 and isinstance(restored.session, int)
+    with pytest.raises(CheckpointError, match=f"older checkpoints \\[{good}"):
+        run_sweep(TINY, out, resume=True, progress=lambda s: None)
+    assert sorted(os.listdir(ckdir)) == before
+    with pytest.raises(CheckpointError, match="session True"):
+        restore_policy(out_full, "fit", "low", session=True)
+    with open(os.path.join(out, "config.json"), "w") as fh:
+        json.dump([1, 2], fh)
+    with pytest.raises(CheckpointError, match="JSON object"):
+        restore_policy(out, "fit", "low")
+    with open(os.path.join(out, "config.json"), "w") as fh:
+        json.dump({"n_seeds": 0}, fh)
+    with pytest.raises(CheckpointError, match="not a valid sweep config"):
+        restore_policy(out, "fit", "low")
+
+
+def test_a_finished_run_is_resumed_and_reported_without_damage(uninterrupted, tmp_path, capsys):
+    """--resume of a run whose every primitive had finished (interrupted in the
+    evaluation) under the default scale-out layout (a client's review: it crashed on
+    the layout record); --report of a finished run is refused and leaves its files."""
+    from softpeg_jax import distributed as dist
+
+    out_full, results = uninterrupted
+    out = str(tmp_path / "done")
+    shutil.copytree(out_full, out)
+    os.remove(os.path.join(out, "results.json"))
+    resumed = run_sweep(TINY, out, resume=True, progress=lambda s: None, parallel=dist.Parallel())
+    assert resumed["parallel"]["session_chunk"] is None and resumed["parallel"]["n_devices"] == 1
+    assert json.dumps(resumed["evaluation"], sort_keys=True) == json.dumps(results["evaluation"], sort_keys=True)
+    written = open(os.path.join(out, "results.json"), "rb").read()
+    with pytest.raises(ValueError, match="is complete"):
+        report_interrupted(out, progress=lambda s: None)
+    assert cli.main(["sweep", "--out", out, "--report"]) == 2
+    assert "is complete" in capsys.readouterr().err
+    assert open(os.path.join(out, "results.json"), "rb").read() == written
+
+
 def test_precompiled_sweep_gives_the_same_results(uninterrupted, tmp_path):
     """``precompile=2`` compiles the learn pipeline's stages and the evaluation programs
     ahead of time, two at once in background threads; the loop runs those executables,
@@ -425,6 +475,8 @@ def test_bad_sweep_configs_are_rejected():
         SweepConfig.from_json({"n_seedz": 3})
     with pytest.raises(ValueError, match="row_buckets"):
         SweepConfig(row_buckets=0)
+    with pytest.raises(ValueError, match="duplicate variants"):
+        SweepConfig(variants=("low", "low"))
 
 
 def test_compile_stages_script_rejects_unknown_primitives(capsys):
