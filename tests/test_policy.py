@@ -153,6 +153,12 @@ def test_policy_validation(rbf_setup):
         PolicySpec(saturation="tanh")
     with pytest.raises(ValueError, match="kind"):
         PolicySpec(kind="mlp")
+    with pytest.raises(ValueError, match="noise_var"):
+        PolicySpec(noise_var=float("inf"))
+    with pytest.raises(ValueError, match="state_dim"):
+        PolicySpec(state_dim=2.5)
+    with pytest.raises(ValueError, match="n_basis"):
+        PolicySpec(n_basis=True)
     with pytest.raises(ValueError, match="positive semi-definite"):
         policy_moments(spec, params, m, -s)
     with pytest.raises(ValueError, match="centres"):

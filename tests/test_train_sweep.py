@@ -59,6 +59,10 @@ def test_variant_dims_follow_the_paper():
         variant_dims("fit", "medium")
     with pytest.raises(ValueError, match="primitive"):
         TrainConfig(primitive="wiggle")
+    with pytest.raises(ValueError, match="n_basis"):
+        TrainConfig(n_basis=True)
+    with pytest.raises(ValueError, match="horizon"):
+        TrainConfig(horizon=True)
 
 
 def test_one_jitted_call_trains_seeds_by_variants_and_matches_unbatched():
