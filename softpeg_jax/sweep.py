@@ -408,7 +408,11 @@ def run_sweep(
     env_params = default_params()
     env_params_in = layout.replicate(env_params)
     n_trials = config.n_random_trials + config.n_learning_trials
-    state = run.restore_latest() if resume else None
+    try:
+        state = run.restore_latest() if resume else None
+    except ckpt.CheckpointError:
+        run.close()  # stop orbax's background threads before the error propagates
+        raise
     if resume and state is None:
         progress(f"no checkpoint in {out_dir} yet; starting from the beginning")
     policies: dict[str, dict[str, Any]] = (
