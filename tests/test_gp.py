@@ -274,6 +274,8 @@ def test_kernels_validate_their_inputs():
         gp_moments(model._replace(iK=model.iK[:, :-1]), np.zeros(D), np.eye(D))
     with pytest.raises(ValueError, match="square"):
         spd_inverse(jnp.ones((3, 2)))
+    with pytest.raises(ValueError, match="at least one row"):
+        make_gp_model(X[:0], Y[:0], mask[:0], ell, sf2, sn2)
     # under jit only the shapes are checked, at trace time; the values are not looked at
     out = jax.jit(gp_moments)(model, jnp.zeros(D), jnp.eye(D))
     np.testing.assert_allclose(out[0], gp_moments(model, np.zeros(D), np.eye(D))[0], rtol=1e-12)

@@ -147,6 +147,8 @@ def validate_gp_data(X, Y, mask, lengthscales=None, signal_var=None, noise_var=N
     if np.ndim(X) != 2:
         raise ValueError(f"X must be (N, D), got shape {np.shape(X)}")
     N, D = np.shape(X)
+    if N == 0 or D == 0:
+        raise ValueError(f"X must have at least one row and one column, got shape {np.shape(X)}")
     if np.ndim(Y) != 2 or np.shape(Y)[0] != N:
         raise ValueError(f"Y must be (N={N}, E), got shape {np.shape(Y)}")
     E = np.shape(Y)[1]
