@@ -331,14 +331,18 @@ class RestoredPolicy(NamedTuple):
         return self.train_config.spec
 
 
-def restore_policy(run_dir: str, primitive: str, variant: str = "low", session: int = 0) -> RestoredPolicy:
+def restore_policy(run_dir: str, primitive: str, variant: str = "low", session: int = 0,
+                   fallback: bool = False) -> RestoredPolicy:
     """Load session ``session``'s policy for ``primitive``/``variant`` from a run folder.
 
     Uses the finished policy if the primitive completed, else the latest
     (partially trained) one of a primitive in progress.
 
-    A damaged latest checkpoint falls back to the newest older one that reads,
-    with a warning (see :meth:`RunFolder.restore_latest`).
+    A damaged latest checkpoint is an error that lists the older steps; with
+    ``fallback=True`` the newest older one that reads is used instead, with a
+    warning (see :meth:`RunFolder.restore_latest`). The default refuses
+    because an older step may hold a policy still in training, which should
+    not reach an arm unnoticed.
 
     Raises:
       CheckpointError: missing folder, config or checkpoint; an invalid config;
@@ -365,7 +369,7 @@ def restore_policy(run_dir: str, primitive: str, variant: str = "low", session: 
         if index is None or not 0 <= index < config.n_seeds:
             raise CheckpointError(f"session {session!r} out of range: the run has {config.n_seeds} sessions "
                                   f"(an integer in [0, {config.n_seeds}))")
-        state = run.restore_latest(fallback=True)
+        state = run.restore_latest(fallback=fallback)
         if state is None:
             raise CheckpointError(f"run folder {run.path} has no checkpoint yet")
         pi = config.primitives.index(primitive)

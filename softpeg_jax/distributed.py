@@ -67,9 +67,10 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
         process_id = int(env["JAX_PROCESS_ID"])
     if num_processes is not None and num_processes < 1:
         raise ValueError(f"num_processes must be >= 1, got {num_processes}")
-    if process_id is not None and not 0 <= process_id < (num_processes or 1):
-        raise ValueError(f"need 0 <= process_id < num_processes, got {process_id} of {num_processes or 1}")
     if coordinator is None and num_processes in (None, 1):
+        if process_id not in (None, 0):
+            raise ValueError(f"process_id {process_id} given for a single-process run "
+                             "(pass --coordinator and --num-processes for a multi-process one)")
         return False
     if coordinator is None or num_processes is None or process_id is None:
         raise ValueError(

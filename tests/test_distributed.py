@@ -56,8 +56,10 @@ def test_initialize_and_parallel_validation(monkeypatch):
         monkeypatch.delenv(k, raising=False)
     assert dist.initialize() is False
     assert dist.initialize(num_processes=1) is False
-    with pytest.raises(ValueError, match="process_id"):
+    with pytest.raises(ValueError, match="single-process"):
         dist.initialize(num_processes=1, process_id=-1)  # was silently ignored
+    with pytest.raises(ValueError, match="--num-processes"):
+        dist.initialize("127.0.0.1:1234", process_id=3)
     with pytest.raises(ValueError, match="num_processes"):
         dist.initialize(num_processes=0)
     with pytest.raises(ValueError, match="--num-processes"):

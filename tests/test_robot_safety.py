@@ -136,6 +136,7 @@ def test_watchdog_stops_on_a_bad_pose_stamp(tmp_path, stamp, message):
         with RunLog(tmp_path / "l.jsonl") as log, SafeRobot(b, CFG, log) as r:
             r.send_velocity(0.01, 0.0)
     assert not [c for c in b.sent if c[1] != 0.0]  # nothing but stops reached the arm
+    assert "clock" in CFG.pose_problem(Pose(0.0, 0.0, 0.0, 0.0), float("nan"))  # a failed clock
     b = StampedPose(lambda t: t + 0.1)  # a small lead (within the limit) is fine
     with RunLog(tmp_path / "m.jsonl") as log, SafeRobot(b, CFG, log) as r:
         assert r.send_velocity(0.01, 0.0)[0] == pytest.approx(0.01)

@@ -243,6 +243,8 @@ def test_report_of_finished_primitives_equals_the_run(uninterrupted, tmp_path):
         assert rep["evaluation"]["fit"][v] == results["evaluation"]["fit"][v]
     assert "Interrupted run" not in open(os.path.join(out, "table.md")).read()
     assert report_interrupted(out, progress=lambda s: None)["device"] == jax.devices()[0].device_kind
+    # the CLI prints a full (not partial) report too: it once failed on the missing "partial" key
+    assert cli.main(["sweep", "--out", out, "--report"]) == 0
     with pytest.raises(CheckpointError, match="does not exist"):
         report_interrupted(str(tmp_path / "nowhere"))
 
@@ -309,9 +311,9 @@ def test_corrupt_checkpoint_gives_a_clear_error(uninterrupted, tmp_path):
 
 
 def test_a_damaged_latest_checkpoint(uninterrupted, tmp_path):
-    """restore_policy falls back to the newest older step that reads (with a warning);
-    a resume refuses, naming the older steps (its later saves would sit below the
-    damaged one); and neither touches a file."""
+    """restore_policy refuses by default and, with ``fallback=True``, uses the newest
+    older step that reads (with a warning); a resume refuses, naming the older steps
+    (its later saves would sit below the damaged one); and none touches a file."""
     out_full, _ = uninterrupted
     out = str(tmp_path / "damaged")
     shutil.copytree(out_full, out)
@@ -319,8 +321,10 @@ def test_a_damaged_latest_checkpoint(uninterrupted, tmp_path):
     good = max(int(d) for d in os.listdir(ckdir) if d.isdigit())
     os.makedirs(os.path.join(ckdir, str(good + 10_000)))  # a step folder with nothing in it
     before = sorted(os.listdir(ckdir))
+    with pytest.raises(CheckpointError, match=f"older checkpoints \\[{good}"):
+        restore_policy(out, "fit", "low")
     with pytest.warns(UserWarning, match=f"restored the older checkpoint {good}"):
-        restored = restore_policy(out, "fit", "low", session=np.int64(1))
+        restored = restore_policy(out, "fit", "low", session=np.int64(1), fallback=True)
     assert restored.session == 1 and isinstance(restored.session, int)
     with pytest.raises(CheckpointError, match=f"older checkpoints \\[{good}"):
         run_sweep(TINY, out, resume=True, progress=lambda s: None)

@@ -222,7 +222,7 @@ def _check_run_args(args) -> str | None:
         return f"--session must be >= 0, got {args.session}"
     if args.backend == "replay" and not args.replay_log:
         return "--backend replay needs --replay LOG (a robot_log.jsonl or its folder)"
-    if args.backend == "replay" and args.out:
+    if args.backend == "replay" and args.out and os.path.exists(args.replay_log):
         source = args.replay_log if os.path.isdir(args.replay_log) else os.path.dirname(args.replay_log) or "."
         if os.path.realpath(args.out) == os.path.realpath(source):
             return (f"--out {args.out} is the folder of the log being replayed; "

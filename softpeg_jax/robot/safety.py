@@ -92,8 +92,10 @@ class SafetyConfig:
 
     def pose_problem(self, pose: Pose | None, now: float) -> str | None:
         """Why ``pose`` cannot be trusted at backend time ``now`` (None if it can):
-        missing, a non-finite time stamp, older than :attr:`stale_after`, or stamped
+        a non-finite clock, a missing pose, a non-finite time stamp, older than :attr:`stale_after`, or stamped
         more than :attr:`stale_after` in the future (a clock or driver fault)."""
+        if not np.isfinite(now):
+            return f"the backend clock gave {now}"
         if pose is None:
             return "no pose received"
         t = float(pose.t)
