@@ -536,9 +536,6 @@ def report_interrupted(out_dir: str, progress: Callable[[str], None] = _log,
     folder and returns the results. A later ``--resume`` of the run is unaffected
     (it reads only config and checkpoints) and overwrites these files at the end.
 
-    Args:
-      out_dir: run folder. device: the device kind the run trained on (default:
-        recorded in the checkpoint, else "unrecorded").
     A run that trained every primitive but stopped before writing its outputs
     (interrupted during the evaluation) is reported in full, without
     ``"partial"``. Every report's results carry ``"reported_from_checkpoint":
@@ -546,12 +543,16 @@ def report_interrupted(out_dir: str, progress: Callable[[str], None] = _log,
     wrote (with its timing and layout, which a report cannot rebuild) is never
     overwritten; an earlier report's is.
 
+    Args:
+      out_dir: run folder. device: the device kind the run trained on (default:
+        recorded in the checkpoint, else "unrecorded").
+
     Raises:
       CheckpointError: no or unreadable checkpoint. ValueError: no primitive
       finished, or the run is complete (its results.json is there).
     """
     run = ckpt.RunFolder(out_dir)
-    config = SweepConfig.from_json(run.read_config())
+    config = run.sweep_config()
     if os.path.isfile(os.path.join(run.path, "results.json")):
         with open(os.path.join(run.path, "results.json")) as f:
             try:

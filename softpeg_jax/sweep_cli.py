@@ -108,10 +108,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.report:
         try:
-            from softpeg_jax.sweep import SweepConfig, report_interrupted
+            from softpeg_jax.sweep import report_interrupted
 
             # the run's own precision (its config), whatever --float32 says
-            cfg = SweepConfig.from_json(RunFolder(args.out).read_config())
+            cfg = RunFolder(args.out).sweep_config()
             jax.config.update("jax_enable_x64", cfg.float64)
             results = report_interrupted(args.out)
         except (ValueError, CheckpointError) as e:
