@@ -516,7 +516,8 @@ def run_sweep(
         results["parallel"] = {
             "n_devices": int(mesh.size), "n_processes": int(jax.process_count()),
             "padded_sessions": int(layout.n_pad),
-            "session_chunk": parallel.session_chunk if progs is None else progs.session_chunk,
+            # the learning programs' chunk, or (a resume with only the evaluation left) the evaluation's
+            "session_chunk": _evaluation_chunk(parallel) if progs is None else progs.session_chunk,
             "remat": bool(parallel.remat),
         }
     if main:
@@ -945,11 +946,15 @@ def _evaluation_config(config: SweepConfig) -> SweepConfig:
     return config
 
 
+def _evaluation_chunk(parallel) -> int | None:
+    """The evaluation programs' session chunk: ``"auto"`` resolves to no chunking."""
+    return None if parallel.session_chunk == "auto" else parallel.session_chunk
+
+
 def _evaluation_programs(seq: SweepConfig, primitive: str, parallel, mesh) -> PrimitivePrograms:
     if parallel is None:
         return primitive_programs(seq, primitive)
-    chunk = None if parallel.session_chunk == "auto" else parallel.session_chunk
-    return primitive_programs(seq, primitive, mesh, chunk, parallel.remat)
+    return primitive_programs(seq, primitive, mesh, _evaluation_chunk(parallel), parallel.remat)
 
 
 def _evaluation_keys(config: SweepConfig, pi: int) -> dict[str, jax.Array]:

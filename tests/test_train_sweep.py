@@ -351,7 +351,8 @@ def test_a_finished_run_is_resumed_and_reported_without_damage(uninterrupted, tm
     out = str(tmp_path / "done")
     shutil.copytree(out_full, out)
     os.remove(os.path.join(out, "results.json"))
-    resumed = run_sweep(TINY, out, resume=True, progress=lambda s: None, parallel=dist.Parallel())
+    resumed = run_sweep(TINY, out, resume=True, progress=lambda s: None, parallel=dist.Parallel(session_chunk="auto"))
+    # the chunk the evaluation used ("auto" resolves to none), not the raw setting
     assert resumed["parallel"]["session_chunk"] is None and resumed["parallel"]["n_devices"] == 1
     assert json.dumps(resumed["evaluation"], sort_keys=True) == json.dumps(results["evaluation"], sort_keys=True)
     written = open(os.path.join(out, "results.json"), "rb").read()
