@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import sys
 
 # sub-command name -> module providing add_parser(subparsers) and run(args)
 COMMANDS: dict[str, str] = {
-    "scripted": "softpeg_jax.envs.scripted_cli",
+    "scripted": "softpeg_jax.scripted_cli",
     "sweep": "softpeg_jax.sweep_cli",
     "robot": "softpeg_jax.robot.cli",
 }
@@ -28,6 +29,28 @@ def positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
     if value <= 0:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def seed_int(text: str) -> int:
+    """argparse type: a PRNG seed, an integer in [0, 2**62)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer seed, got {text!r}") from None
+    if not 0 <= value < 2**62:
+        raise argparse.ArgumentTypeError(f"expected a seed in [0, 2**62), got {value}")
+    return value
+
+
+def nonnegative_float(text: str) -> float:
+    """argparse type: a finite number >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
     return value
 
 

@@ -121,6 +121,8 @@ class SweepConfig:
             raise ValueError(f"SweepConfig.row_buckets must be a positive integer, got {self.row_buckets!r}")
         if not isinstance(self.checkpoint_every, int) or self.checkpoint_every < 0:
             raise ValueError(f"SweepConfig.checkpoint_every must be >= 0, got {self.checkpoint_every!r}")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed < 2**62:
+            raise ValueError(f"SweepConfig.seed must be an integer in [0, 2**62), got {self.seed!r}")
         if not self.opt_learning_rate > 0:
             raise ValueError(f"SweepConfig.opt_learning_rate must be > 0, got {self.opt_learning_rate}")
 

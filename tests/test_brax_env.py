@@ -21,6 +21,8 @@ def test_sizes_and_validation():
         PegPrimitiveEnv("approach")
     with pytest.raises(ValueError, match="variant"):
         PegPrimitiveEnv("fit", "tiny")
+    with pytest.raises(ValueError, match="horizon"):
+        PegPrimitiveEnv("fit", horizon=2.7)  # was silently 2
 
 
 @pytest.fixture(scope="module")

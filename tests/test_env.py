@@ -44,7 +44,7 @@ def test_validate_params():
 
 def test_config_validation():
     with pytest.raises(ValueError, match="solref"):
-        PegConfig(timestep=0.003)
+        PegConfig(timestep=0.0025)  # 20 substeps, but below 2 x the 4 ms solref
     with pytest.raises(ValueError, match="arm_force_limit"):
         PegConfig(arm_force_limit=-1.0)
 
@@ -163,3 +163,45 @@ def test_observation_noise_and_reference_point(env, rollout):
     o = np.asarray(clean)
     np.testing.assert_allclose(o[:2], [tip[1] - float(p.hole_y), tip[2]], atol=1e-9)
     np.testing.assert_allclose(o[2], st.data.qpos[pm.WRIST_A])
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(arm_force_limit=float("nan")), "arm_force_limit"), (dict(control_hz=float("nan")), "control_hz"),
+    (dict(arm_kp=-1.0), "arm_kp"), (dict(solver_iterations=0), "solver_iterations"),
+    (dict(gripper_width=-0.01), "gripper_width"), (dict(settle_substeps=-5), "settle_substeps"),
+    (dict(timestep=0.0015), "whole number of timesteps"), (dict(rigid_stiffness=(1.0, 1.0, -1.0)), "rigid_stiffness"),
+    (dict(start_noise=-1e-3), "start_noise"),
+])
+def test_config_rejects_non_finite_negative_and_inexact_periods(kw, match):
+    with pytest.raises(ValueError, match=match):
+        PegConfig(**kw)
+
+
+def test_env_functions_check_params_and_mode(env):
+    """Every env function goes through apply_params, which checks one parameter
+    set: shapes always, values when concrete (before: NaN or negative physics)."""
+    p = default_params()
+    batched = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (4,) + x.shape), p)
+    with pytest.raises(ValueError, match="friction must be finite"):
+        env.model(p.replace(friction=jnp.asarray(jnp.nan)), 1)
+    with pytest.raises(ValueError, match="wrist_stiffness must be > 0"):
+        env.model(p.replace(wrist_stiffness=jnp.array([1000.0, 0.0, 0.4])), 1)
+    with pytest.raises(ValueError, match="wrist_damping must be >= 0"):
+        env.step(env.place(jnp.zeros(5), 1), jnp.zeros(2), p.replace(wrist_damping=-p.wrist_damping))
+    with pytest.raises(ValueError, match="batch shape"):
+        env.model(batched, 1)
+    with pytest.raises(ValueError, match="different batch shapes.*clearance"):
+        validate_params(p.replace(clearance=jnp.ones(3) * 1e-3))
+    with pytest.raises(ValueError, match="different batch shapes"):
+        validate_params(batched.replace(friction=jnp.ones(3)))
+    assert validate_params(batched) is batched
+    for mode in (2, -1):
+        with pytest.raises(ValueError, match="wrist mode"):
+            env.model(p, mode)
+        with pytest.raises(ValueError, match="wrist mode"):
+            env.set_mode(None, mode)
+    with pytest.raises(ValueError, match="horizon"):
+        env.run_primitive(None, p, "fit", lambda o: jnp.zeros(2), horizon=-3)
+    # traced parameters: only the shapes are looked at
+    m = jax.jit(lambda q: env.model(q, 1).jnt_stiffness)(p)
+    np.testing.assert_allclose(np.asarray(m)[list(pm.WRIST_DOFS)], np.asarray(p.wrist_stiffness))

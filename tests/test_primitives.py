@@ -121,3 +121,32 @@ def test_asymmetric_action_bounds_rejected():
 
     with pytest.raises(ValueError, match="symmetric"):
         dataclasses.replace(INSERTION, action_low=(-0.02, -0.04), action_high=(0.02, 0.02))
+
+
+def test_conditions_refuse_observations_that_are_not_six_wide():
+    """JAX clamps out-of-range indices: a low-dim [z, ż] given to success() read
+    index 1 as z and answered silently (a client's review)."""
+    from softpeg_jax.envs.primitives import ALIGN, FIT, INSERTION
+
+    for f, spec, obs in ((precondition, INSERTION, [0.0005, -0.012]), (success, INSERTION, [-0.015, 0.0]),
+                         (success, FIT, [0.0]), (transition, FIT, [0.0] * 5), (error, FIT, [0.0] * 2),
+                         (reward, FIT, [0.0] * 3), (lambda s, o: project_obs(s, o), ALIGN, [1.0, 2.0, 3.0])):
+        with pytest.raises(ValueError, match=r"trailing shape \(6,\)"):
+            f(spec, jnp.asarray(obs))
+    assert bool(success(INSERTION, jnp.asarray([0.0, -0.015, 0.0, 0.0, 0.0, 0.0])))
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("low_state_idx", (7,), "low_state_idx"), ("success_idx", (9,), "success_idx"),
+    ("low_action_idx", (2,), "low_action_idx"), ("low_state_idx", (0, 0), "distinct"),
+    ("mode", 7, "mode"), ("horizon", 0, "horizon"), ("horizon", 2.5, "horizon"),
+    ("target", (0.0,) * 5, "target"), ("success_tol", float("nan"), "success_tol"),
+    ("op_low", (1.0,) * 6, "op_low"), ("reward_weights", (-1.0,) + (0.0,) * 5, "reward_weights"),
+])
+def test_primitive_spec_rejects_bad_fields(field, value, match):
+    import dataclasses
+
+    from softpeg_jax.envs.primitives import FIT
+
+    with pytest.raises(ValueError, match=match):
+        dataclasses.replace(FIT, **{field: value})

@@ -74,6 +74,22 @@ def test_scripted_cli_prints_success_rate(capsys):
     assert float(lines[-1].split("=")[1]) >= 5 / 6
 
 
+def test_scripted_cli_rejects_bad_flags(capsys):
+    """A NaN jitter used to run the whole graph and report success_rate=0; a huge
+    seed overflowed inside JAX; a negative jitter was reported in metres."""
+    from softpeg_jax import cli
+
+    for flags, what in ((["--jitter-mm", "nan"], "--jitter-mm"), (["--jitter-mm", "-1"], "--jitter-mm"),
+                        (["--seed", "99999999999999999999999"], "--seed"), (["--episodes", "0"], "--episodes")):
+        with pytest.raises(SystemExit) as e:
+            cli.main(["scripted", *flags])
+        assert e.value.code == 2 and what in capsys.readouterr().err
+    with pytest.raises(ValueError, match="jitter_m"):
+        jittered_params(jax.random.PRNGKey(0), 2, float("nan"))
+    with pytest.raises(ValueError, match="n_episodes"):
+        run_scripted(jax.random.PRNGKey(0), 2.5)
+
+
 @pytest.mark.slow
 def test_scripted_200_episodes():
     ok = np.asarray(run_scripted(jax.random.PRNGKey(0), 200, 0.003))

@@ -52,3 +52,10 @@ def test_missing_controller_raises():
     ctrls = {k: v for k, v in SCRIPTED.items() if k != "align"}
     with pytest.raises(ValueError, match="align"):
         run_skill_graph(env, None, jax.random.PRNGKey(0), ctrls)
+
+
+def test_max_attempts_must_be_a_positive_integer():
+    env = make_peg_env()
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="max_attempts"):
+            run_skill_graph(env, None, jax.random.PRNGKey(0), SCRIPTED, max_attempts=bad)

@@ -47,9 +47,9 @@ class PegPrimitiveEnv(Env):
         self.primitive = primitive
         self.peg = make_peg_env(config)
         self.params = validate_params(params if params is not None else default_params(config))
-        self.horizon = int(self.spec.horizon if horizon is None else horizon)
-        if self.horizon < 1:
-            raise ValueError("horizon must be >= 1")
+        self.horizon = self.spec.horizon if horizon is None else horizon
+        if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 1:
+            raise ValueError(f"horizon must be a positive integer (control steps), got {self.horizon!r}")
 
     def _obs(self, es, key):
         o = self.peg.observe(es, self.params, key)

@@ -34,6 +34,8 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from softpeg_jax.gp.validation import concrete
+
 # qpos / qvel indices
 ARM_Y, ARM_Z, WRIST_Y, WRIST_Z, WRIST_A = 0, 1, 2, 3, 4
 WRIST_DOFS = (WRIST_Y, WRIST_Z, WRIST_A)
@@ -101,17 +103,40 @@ class PegConfig:
     settle_substeps: int = 25
 
     def __post_init__(self):
-        if self.control_hz <= 0 or self.timestep <= 0:
-            raise ValueError("PegConfig: control_hz and timestep must be > 0")
-        if self.substeps < 1:
-            raise ValueError("PegConfig: timestep longer than one control period")
-        if min(self.limit_solref[0], self.contact_solref[0]) < 2 * self.timestep:
-            raise ValueError("PegConfig: solref timeconst must be >= 2 * timestep")
-        for f in ("peg_length", "gripper_height", "peg_mass", "gripper_mass", "arm_mass",
-                  "wrist_range_y", "wrist_range_z", "wrist_range_a", "arm_force_limit",
-                  "action_limit"):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            vals = v if isinstance(v, tuple) else (v,)
+            if any(isinstance(x, bool) or not isinstance(x, (int, float)) or not np.isfinite(x) for x in vals):
+                raise ValueError(f"PegConfig.{f.name} must be finite number(s), got {v!r}")
+        for f in ("control_hz", "timestep", "peg_length", "gripper_height", "gripper_width", "peg_mass",
+                  "gripper_mass", "arm_mass", "wrist_range_y", "wrist_range_z", "wrist_range_a",
+                  "arm_kp", "arm_force_limit", "arm_windup", "action_limit", "surface_half_len"):
             if getattr(self, f) <= 0:
                 raise ValueError(f"PegConfig.{f} must be > 0, got {getattr(self, f)}")
+        for f in ("arm_kd", "start_height"):
+            if getattr(self, f) < 0:
+                raise ValueError(f"PegConfig.{f} must be >= 0, got {getattr(self, f)}")
+        if self.start_noise < 0:
+            raise ValueError(f"PegConfig.start_noise must be >= 0, got {self.start_noise}")
+        if min(self.rigid_stiffness) <= 0 or min(self.rigid_damping) < 0 or len(self.rigid_stiffness) != 3 \
+                or len(self.rigid_damping) != 3:
+            raise ValueError("PegConfig: rigid_stiffness must be 3 values > 0 and rigid_damping 3 values >= 0, "
+                             f"got {self.rigid_stiffness} / {self.rigid_damping}")
+        if len(self.contact_solref) != 2 or len(self.limit_solref) != 2 or len(self.limit_solimp) != 3:
+            raise ValueError("PegConfig: contact_solref and limit_solref take 2 values, limit_solimp 3")
+        for f in ("solver_iterations", "ls_iterations"):
+            if not isinstance(getattr(self, f), int) or getattr(self, f) < 1:
+                raise ValueError(f"PegConfig.{f} must be an integer >= 1, got {getattr(self, f)!r}")
+        if not isinstance(self.settle_substeps, int) or self.settle_substeps < 0:
+            raise ValueError(f"PegConfig.settle_substeps must be an integer >= 0, got {self.settle_substeps!r}")
+        if self.substeps < 1:
+            raise ValueError("PegConfig: timestep longer than one control period")
+        if abs(self.substeps * self.timestep * self.control_hz - 1.0) > 1e-6:
+            raise ValueError(
+                f"PegConfig: the control period 1/control_hz = {1 / self.control_hz:g} s is not a whole number "
+                f"of timesteps ({self.timestep:g} s): {self.substeps} substeps would make it {self.dt:g} s")
+        if min(self.limit_solref[0], self.contact_solref[0]) < 2 * self.timestep:
+            raise ValueError("PegConfig: solref timeconst must be >= 2 * timestep")
 
     @property
     def substeps(self) -> int:
@@ -178,39 +203,71 @@ def default_params(config: PegConfig | None = None, dtype=None) -> PegParams:
     )
 
 
+_VECTOR_FIELDS = {"wrist_stiffness": 3, "wrist_damping": 3, "obs_noise": 6}
+_PARAM_FIELDS = ("wrist_stiffness", "wrist_damping", "clearance", "friction", "hole_y",
+                 "hole_depth", "peg_width", "obs_noise")
+_PARAM_BOUNDS = (  # (field, test, text) on concrete values; every field must also be finite
+    ("wrist_stiffness", lambda a: a > 0, "> 0"),
+    ("wrist_damping", lambda a: a >= 0, ">= 0"),
+    ("clearance", lambda a: a > 0, "> 0"),
+    ("friction", lambda a: a >= 0, ">= 0"),
+    ("hole_depth", lambda a: a > 0, "> 0"),
+    ("peg_width", lambda a: a > 0, "> 0"),
+    ("obs_noise", lambda a: a >= 0, ">= 0"),
+)
+
+
+def params_batch_shape(params: PegParams) -> tuple[int, ...]:
+    """The leading (vmap) axes shared by every field of ``params``; () for one
+    parameter set. Raises ValueError naming the field whose shape is wrong
+    (a vector field without its trailing (3,) / (6,), or batch axes that differ
+    between fields). Shapes only: works on tracers."""
+    batch = {}
+    for name in _PARAM_FIELDS:
+        x = getattr(params, name, None)
+        if x is None:
+            raise ValueError(f"PegParams.{name} is missing")
+        shape = tuple(np.shape(x))
+        n = _VECTOR_FIELDS.get(name)
+        if n is not None:
+            if not shape or shape[-1] != n:
+                raise ValueError(f"PegParams.{name} must have trailing shape ({n},), got {shape}")
+            shape = shape[:-1]
+        batch[name] = shape
+    if len(set(batch.values())) > 1:
+        raise ValueError("PegParams fields have different batch shapes: "
+                         + ", ".join(f"{k} {v}" for k, v in batch.items()))
+    return batch["wrist_stiffness"]
+
+
 def validate_params(params: PegParams) -> PegParams:
-    """Python-boundary check of concrete parameters; raises ValueError naming the field.
+    """Check parameters; raises ValueError naming the field. Returns ``params``.
 
-    Works on single or batched (leading vmap axes) parameters. Returns ``params``.
+    Shapes always (:func:`params_batch_shape`: single or batched parameters,
+    the same leading axes on every field); values (finite, the bounds of
+    :class:`PegParams`) for concrete fields (skipped for tracers, inside
+    ``jit``/``vmap``).
     """
-    def arr(name):
-        try:
-            return np.asarray(getattr(params, name), dtype=np.float64)
-        except Exception as e:  # tracer or missing
-            raise ValueError(f"PegParams.{name}: cannot validate ({e})") from None
-
-    shapes = {"wrist_stiffness": 3, "wrist_damping": 3, "obs_noise": 6}
-    for name in ("wrist_stiffness", "wrist_damping", "clearance", "friction", "hole_y",
-                 "hole_depth", "peg_width", "obs_noise"):
-        a = arr(name)
-        if not np.all(np.isfinite(a)):
+    params_batch_shape(params)
+    for name in _PARAM_FIELDS:
+        a = concrete(getattr(params, name))
+        if a is not None and not np.all(np.isfinite(np.asarray(a, dtype=np.float64))):
             raise ValueError(f"PegParams.{name} must be finite, got {a}")
-        if name in shapes and (a.ndim == 0 or a.shape[-1] != shapes[name]):
-            raise ValueError(f"PegParams.{name} must have trailing shape ({shapes[name]},), got {a.shape}")
-    checks = [
-        ("wrist_stiffness", lambda a: a > 0, "> 0"),
-        ("wrist_damping", lambda a: a >= 0, ">= 0"),
-        ("clearance", lambda a: a > 0, "> 0"),
-        ("friction", lambda a: a >= 0, ">= 0"),
-        ("hole_depth", lambda a: a > 0, "> 0"),
-        ("peg_width", lambda a: a > 0, "> 0"),
-        ("obs_noise", lambda a: a >= 0, ">= 0"),
-    ]
-    for name, ok, text in checks:
-        a = arr(name)
-        if not np.all(ok(a)):
+    for name, ok, text in _PARAM_BOUNDS:
+        a = concrete(getattr(params, name))
+        if a is not None and not np.all(ok(np.asarray(a, dtype=np.float64))):
             raise ValueError(f"PegParams.{name} must be {text}, got {a}")
     return params
+
+
+def check_mode(mode) -> None:
+    """Raise ValueError unless a concrete wrist ``mode`` is 0 (rigid) or 1 (soft)
+    (an integer array of any shape; tracers: only the dtype is checked)."""
+    if not jnp.issubdtype(jnp.result_type(mode), jnp.integer) and jnp.result_type(mode) != bool:
+        raise ValueError(f"wrist mode must be an integer 0 (rigid) or 1 (soft), got dtype {jnp.result_type(mode)}")
+    a = concrete(mode)
+    if a is not None and not np.all((a == MODE_RIGID) | (a == MODE_SOFT)):
+        raise ValueError(f"wrist mode must be 0 (rigid) or 1 (soft), got {a}")
 
 
 def mjcf_xml(config: PegConfig) -> str:
@@ -283,7 +340,16 @@ GEOM_ARM, GEOM_GRIPPER, GEOM_PEG = 3, 4, 5
 
 def apply_params(config: PegConfig, model: mjx.Model, params: PegParams, mode: jax.Array) -> mjx.Model:
     """Return ``model`` with geometry, friction and wrist stiffness/damping set
-    from ``params`` and the wrist ``mode`` (0 rigid, 1 soft). Pure; vmappable."""
+    from ``params`` and the wrist ``mode`` (0 rigid, 1 soft). Pure; vmappable.
+
+    ``params`` is ONE parameter set (vmap over a batch); checked by
+    :func:`validate_params` (values only when concrete), as is ``mode``.
+    """
+    if params_batch_shape(params) != ():
+        raise ValueError(f"PegParams has batch shape {params_batch_shape(params)}: the env functions take one "
+                         "parameter set (vmap over the batch)")
+    validate_params(params)
+    check_mode(mode)
     dtype = model.geom_size.dtype
     c = config
     w = params.peg_width.astype(dtype)

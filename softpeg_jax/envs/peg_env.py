@@ -106,7 +106,9 @@ class PegEnv:
         return state.replace(step=state.step + 1)
 
     def set_mode(self, state: EnvState, mode) -> EnvState:
-        """Switch the wrist to rigid (0) or soft (1) mode (takes effect next step)."""
+        """Switch the wrist to rigid (0) or soft (1) mode (takes effect next step).
+        ValueError for another concrete mode (a traced one is not looked at)."""
+        pm.check_mode(mode)
         return state.replace(mode=jnp.asarray(mode, jnp.int32))
 
     # ----------------------------------------------------------------- state
@@ -229,7 +231,10 @@ class PegEnv:
         if name not in PRIMITIVES:
             raise ValueError(f"unknown primitive {name!r}; expected one of {tuple(PRIMITIVES)}")
         spec = PRIMITIVES[name]
-        T = int(spec.horizon if horizon is None else horizon)
+        T = spec.horizon if horizon is None else horizon
+        if not isinstance(T, (int, np.integer)) or isinstance(T, bool) or T < 1:
+            raise ValueError(f"horizon must be a positive integer (control steps), got {T!r}")
+        T = int(T)
         state = self.set_mode(state, spec.mode)
         keys = (jax.random.split(key, T + 1) if key is not None else None)
         lim = self.config.action_limit

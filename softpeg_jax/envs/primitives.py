@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 
 import jax.numpy as jnp
+import numpy as np
 
 FULL_STATE_IDX = (0, 1, 2, 3, 4, 5)
 FULL_ACTION_IDX = (0, 1)
@@ -91,13 +92,42 @@ class PrimitiveSpec:
     full_action_idx: tuple[int, ...] = FULL_ACTION_IDX
 
     def __post_init__(self):
+        def fail(what):
+            raise ValueError(f"primitive {self.name!r}: {what}")
+
+        if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 1:
+            fail(f"horizon must be a positive integer, got {self.horizon!r}")
+        if self.mode not in (0, 1) or isinstance(self.mode, bool):
+            fail(f"mode must be 0 (rigid) or 1 (soft), got {self.mode!r}")
+        sizes = {"target": 6, "reward_weights": 6, "precondition_mean": 6, "op_low": 6, "op_high": 6,
+                 "init_mean": 6, "init_std": 6, "place_mean": 5, "place_std": 5, "action_low": 2,
+                 "action_high": 2, "default_action": 2}
+        for name, n in sizes.items():
+            v = getattr(self, name)
+            if len(v) != n or not all(isinstance(x, (int, float)) and np.isfinite(x) for x in v):
+                fail(f"{name} must be {n} finite numbers, got {v!r}")
+        for name, bound in (("low_state_idx", 6), ("full_state_idx", 6), ("success_idx", 6),
+                            ("transition_idx", 6), ("precondition_idx", 6), ("low_action_idx", 2),
+                            ("full_action_idx", 2)):
+            v = getattr(self, name)
+            if not v or len(set(v)) != len(v) or not all(
+                    isinstance(i, int) and not isinstance(i, bool) and 0 <= i < bound for i in v):
+                fail(f"{name} must be distinct indices in 0..{bound - 1}, got {v!r}")
+        if not (isinstance(self.important_idx, int) and 0 <= self.important_idx < 6):
+            fail(f"important_idx must be an index in 0..5, got {self.important_idx!r}")
+        for name in ("success_tol", "transition_tol", "precondition_tol"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                fail(f"{name} must be finite and > 0, got {v!r}")
+        if min(self.reward_weights) < 0 or min(self.init_std) < 0 or min(self.place_std) < 0:
+            fail("reward_weights, init_std and place_std must be >= 0")
+        if any(lo >= hi for lo, hi in zip(self.op_low, self.op_high)):
+            fail(f"op_low must be below op_high, got {self.op_low} / {self.op_high}")
         # The learned policies squash with u_max*sin(.), symmetric about 0: an
         # asymmetric box would silently cap one direction at the smaller bound.
         if tuple(-a for a in self.action_low) != tuple(self.action_high) or min(self.action_high) <= 0:
-            raise ValueError(
-                f"primitive {self.name!r}: action bounds must be symmetric and positive "
-                f"(action_low == -action_high > 0), got {self.action_low} / {self.action_high}"
-            )
+            fail("action bounds must be symmetric and positive "
+                 f"(action_low == -action_high > 0), got {self.action_low} / {self.action_high}")
 
     def state_idx(self, variant: str) -> tuple[int, ...]:
         """State indices of variant 'low' or 'full'."""
@@ -198,8 +228,18 @@ def get_spec(name: str) -> PrimitiveSpec:
     return PRIMITIVES[name]
 
 
-def _dist(obs, ref, idx):
+def _full_obs(obs, what: str = "obs") -> jnp.ndarray:
+    """``obs`` as an array of trailing shape (6,) [y, z, alpha, ydot, zdot, alphadot];
+    ValueError otherwise (JAX would clamp out-of-range indices silently)."""
     obs = jnp.asarray(obs)
+    if obs.shape[-1:] != (6,):
+        raise ValueError(f"{what} must have trailing shape (6,) [y, z, alpha, ydot, zdot, alphadot], "
+                         f"got {obs.shape}")
+    return obs
+
+
+def _dist(obs, ref, idx):
+    obs = _full_obs(obs)
     i = jnp.asarray(idx)
     return jnp.linalg.norm(obs[..., i] - jnp.asarray(ref, obs.dtype)[i], axis=-1)
 
@@ -215,8 +255,9 @@ def success(spec: PrimitiveSpec, obs) -> jnp.ndarray:
 
 
 def error(spec: PrimitiveSpec, obs) -> jnp.ndarray:
-    """True where obs leaves the operating box [op_low, op_high] (or is not finite)."""
-    obs = jnp.asarray(obs)
+    """True where obs leaves the operating box [op_low, op_high] (or is not finite).
+    obs (..., 6) -> bool (...)."""
+    obs = _full_obs(obs)
     lo = jnp.asarray(spec.op_low, obs.dtype)
     hi = jnp.asarray(spec.op_high, obs.dtype)
     inside = jnp.all((obs >= lo) & (obs <= hi), axis=-1)
@@ -230,7 +271,7 @@ def transition(spec: PrimitiveSpec, obs) -> jnp.ndarray:
 
 def reward(spec: PrimitiveSpec, obs) -> jnp.ndarray:
     """Saturating reward exp(-1/2 (x - x_d)^T W (x - x_d)); obs (..., 6) -> (...)."""
-    obs = jnp.asarray(obs)
+    obs = _full_obs(obs)
     e = obs - jnp.asarray(spec.target, obs.dtype)
     return jnp.exp(-0.5 * jnp.sum(jnp.asarray(spec.reward_weights, obs.dtype) * e * e, axis=-1))
 
@@ -248,4 +289,4 @@ def embed_action(spec: PrimitiveSpec, u_low, variant: str = "low") -> jnp.ndarra
 
 def project_obs(spec: PrimitiveSpec, obs, variant: str = "low") -> jnp.ndarray:
     """State of the variant's system: obs (..., 6) -> (..., len(state_idx))."""
-    return jnp.asarray(obs)[..., jnp.asarray(spec.state_idx(variant))]
+    return _full_obs(obs)[..., jnp.asarray(spec.state_idx(variant))]

@@ -1,4 +1,4 @@
-"""Skill graph approach -> contact -> fit -> align -> insertion as ONE lax.scan.
+"""Skill graph approach -> contact -> fit -> align -> insertion as one lax.scan over control steps.
 
 The graph is a small state machine carried through a fixed-length scan over
 control steps (``max_attempts * sum(horizons)``), so the env step is compiled
@@ -12,10 +12,15 @@ with ``lax.switch`` and the node's wrist mode is applied. Node bookkeeping
   * when a node has run its horizon: transition (or, for insertion, success)
     -> next node, provided the next node's pre-condition holds; otherwise the
     attempt fails -> back to approach,
-  * approach is the initialiser: it always runs its horizon (lift, move over
-    the start point, descend) and hands over to contact; a new attempt starts
-    there. After ``max_attempts`` failed attempts (or insertion success) the
-    state is frozen.
+  * approach is the initialiser: the error condition never aborts it; it
+    runs its horizon (lift, move over the start point, descend) and, like
+    every node, hands over to contact only if its transition and contact's
+    pre-condition hold, else the attempt fails. Every attempt starts at
+    approach. After ``max_attempts`` failed attempts (or insertion success)
+    the state is frozen.
+
+The scan over the graph's control steps follows ``env.reset``'s own settling
+scan: two top-level scans in all.
 """
 
 from __future__ import annotations
@@ -82,8 +87,8 @@ def run_skill_graph(env: PegEnv, params: PegParams, key: jax.Array,
     missing = [n for n in P.ORDER if n not in controllers]
     if missing:
         raise ValueError(f"controllers missing for primitives {missing}")
-    if max_attempts < 1:
-        raise ValueError("max_attempts must be >= 1")
+    if not isinstance(max_attempts, int) or isinstance(max_attempts, bool) or max_attempts < 1:
+        raise ValueError(f"max_attempts must be a positive integer, got {max_attempts!r}")
     specs = [P.PRIMITIVES[n] for n in P.ORDER]
     n_nodes = len(specs)
     horizons = jnp.asarray([s.horizon for s in specs], jnp.int32)

@@ -56,10 +56,22 @@ def _axes(keys: tuple[str, ...]):
     return parse
 
 
+def _finite_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return v
+
+
 def _common(p: argparse.ArgumentParser, positive_int) -> None:
+    from softpeg_jax.cli import seed_int
+
     p.add_argument("--backend", choices=BACKENDS, required=True)
     p.add_argument("--rate", type=_positive_float, default=5.0, help="control rate, Hz (paper's UR5: 5)")
-    p.add_argument("--seed", type=int, default=0, help="sim backend start noise / random trials")
+    p.add_argument("--seed", type=seed_int, default=0, help="sim backend start noise / random trials")
     p.add_argument("--obs-noise", action="store_true", help="sim backend: add the model's observation noise")
     s = p.add_argument_group("safety (always on)")
     s.add_argument("--v-max", type=_floats(2, "--v-max"), default=(0.03, 0.03), help="m/s per axis: ydot,zdot")
@@ -84,7 +96,7 @@ def _common(p: argparse.ArgumentParser, positive_int) -> None:
     r.add_argument("--cmd-axes", type=_axes(("y", "z")), default={}, help="task frame -> twist frame, e.g. y=+x,z=+z")
     r.add_argument("--hole", type=_floats(3, "--hole"), default=(0.0, 0.0, 0.0),
                    help="hole centre in the mocap frame x,y,z (m)")
-    r.add_argument("--alpha-offset", type=float, default=0.0, help="rad subtracted from the measured alpha")
+    r.add_argument("--alpha-offset", type=_finite_float, default=0.0, help="rad subtracted from the measured alpha")
     r.add_argument("--ros-version", type=int, choices=(1, 2), default=1)
 
 

@@ -1,7 +1,8 @@
 """Sim backend: the MJX peg-in-hole model (``softpeg_jax.envs``) behind the robot interface.
 
 One environment, stepped one control period at a time (``PegConfig(control_hz)``,
-the runner's rate by default): a velocity command is held for the period, as a
+the runner's rate by default, with the longest physics timestep of at most
+2 ms that divides the period): a velocity command is held for the period, as a
 real velocity controller would hold it. The pose is the observation's
 positions ``[y, z, alpha]`` of the peg tip relative to the hole (optionally
 with the model's observation noise); the clock is simulated time, so a run is
@@ -10,6 +11,8 @@ rigid/soft mode. ``move_to`` servos on the pose (as over ROS).
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -102,7 +105,9 @@ def env_for(control_hz: float):
     from softpeg_jax.envs.peg_env import make_peg_env
 
     if control_hz not in _ENVS:
-        _ENVS[control_hz] = make_peg_env(PegConfig(control_hz=control_hz))
+        # the longest physics timestep of at most the default's that divides the control period
+        substeps = math.ceil(1.0 / (control_hz * PegConfig.timestep) - 1e-9)
+        _ENVS[control_hz] = make_peg_env(PegConfig(control_hz=control_hz, timestep=1.0 / (control_hz * substeps)))
     return _ENVS[control_hz]
 
 
