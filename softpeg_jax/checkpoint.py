@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import tempfile
 import warnings
 from typing import Any, Callable, NamedTuple
 
@@ -121,10 +122,27 @@ class RunFolder:
                     f"run folder {self.path} is not empty; pass --resume to continue it "
                     "or choose another --out"
                 )
-        os.makedirs(self.path, exist_ok=True)
+        try:
+            os.makedirs(self.path, exist_ok=True)
+        except OSError as e:
+            raise CheckpointError(f"cannot create the run folder {self.path}: {e}") from e
+        self.check_writable()
         _write_json(self.config_path, config_json)
 
+    def check_writable(self) -> None:
+        """CheckpointError unless a file can be created in the folder: checked before
+        any training or evaluation, so a read-only folder fails at once, not when
+        the first checkpoint or the results are written."""
+        try:
+            fd, probe = tempfile.mkstemp(dir=self.path, prefix=".softpeg-write-check.")
+            os.close(fd)
+            os.unlink(probe)
+        except OSError as e:
+            raise CheckpointError(f"run folder {self.path} is not writable: {e}") from e
+
     def read_config(self) -> dict:
+        if os.path.exists(self.path) and not os.path.isdir(self.path):
+            raise CheckpointError(f"run folder {self.path} exists and is not a folder")
         if not os.path.isdir(self.path):
             raise CheckpointError(f"run folder {self.path} does not exist")
         if not os.path.isfile(self.config_path):

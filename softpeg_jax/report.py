@@ -1,7 +1,8 @@
 """Fig. 4 plot, markdown table and the statistical comparison of a sweep's results.
 
 Works on the ``results.json`` document (plain lists), so it can re-plot any
-finished run: ``python -m sweeps.fig4 --from-run DIR``.
+finished run: ``plot_fig4(json.load(open("DIR/results.json")), "fig.png")``
+(``softpeg sweep --out DIR --report`` rewrites the outputs of an interrupted one).
 """
 
 from __future__ import annotations
@@ -94,8 +95,12 @@ def summarise(results: dict) -> dict:
     return out
 
 
+# results.json stays in SI units (m, rad); the table and the plot show mm and degrees
+DISPLAY = {"m": (1e3, "mm"), "rad": (180.0 / math.pi, "deg")}
+
+
 def _fmt(mean_std: tuple[float, float], unit: str) -> str:
-    scale, u = (1e3, "mm") if unit == "m" else (1.0, "rad")
+    scale, u = DISPLAY.get(unit, (1.0, unit))
     m, s = mean_std
     return f"{m * scale:.2f} ± {s * scale:.2f} {u}"
 
@@ -116,7 +121,7 @@ def markdown_table(results: dict) -> str:
                   f"{', '.join(part['planned'])}.", ""]
     trials = [t for t in TABLE_TRIALS if t <= int(cfg.get("n_learning_trials", 20))]
     head = ["primitive", "variant"] + [f"error @ trial {t}" for t in trials] + [
-        "trials to converge (median)", "converged", "success @ last trial", "eval success",
+        "trials to converge (median of the converged)", "converged", "success @ last trial", "eval success",
         "eval chain success", "eval skill graph"]
     lines.append("| " + " | ".join(head) + " |")
     lines.append("|" + "---|" * len(head))
@@ -173,12 +178,13 @@ def plot_fig4(results: dict, path: str) -> None:
     colors = {"low": "tab:blue", "full": "tab:red", "low_pos": "tab:cyan", "full_pos": "tab:orange"}
     for ax, primitive in zip(axes[0], prims):
         for v, r in results["results"][primitive].items():
-            err = np.asarray(r["error"], float)
+            scale = DISPLAY.get(UNITS.get(primitive, ""), (1.0, ""))[0]
+            err = np.asarray(r["error"], float) * scale
             t = np.arange(1, err.shape[1] + 1)
             mean, std = np.nanmean(err, 0), np.nanstd(err, 0)
             ax.errorbar(t, mean, yerr=std, color=colors.get(v), marker="o", ms=3, capsize=2,
                         label=VARIANT_LABEL.get(v, v))
-        unit = UNITS.get(primitive, "")
+        unit = DISPLAY.get(UNITS.get(primitive, ""), (1.0, UNITS.get(primitive, "")))[1]
         ax.set_title(primitive)
         ax.set_xlabel("trial")
         ax.set_ylabel(f"{STATE_NAME.get(primitive, '')} error [{unit}]")

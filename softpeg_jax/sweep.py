@@ -310,10 +310,17 @@ class PrimitivePrograms:
         return {v: jax.eval_shape(jax.vmap(t.random_plan), sessions[v]) for v, t in self.trainers.items()}
 
 
-@functools.lru_cache(maxsize=16)
 def primitive_programs(config: SweepConfig, primitive: str, mesh=None, session_chunk=None,
                        remat: bool = False) -> PrimitivePrograms:
-    """Cached :class:`PrimitivePrograms` (a resumed or repeated sweep reuses compilations)."""
+    """Cached :class:`PrimitivePrograms` (a resumed or repeated sweep reuses compilations,
+    also one that differs only in the settings the programs do not depend on:
+    ``seed``, ``eval_runs``, ``checkpoint_every``, which are inputs or host-side)."""
+    key = dataclasses.replace(config, seed=0, eval_runs=1, checkpoint_every=1)
+    return _cached_programs(key, primitive, mesh, session_chunk, remat)
+
+
+@functools.lru_cache(maxsize=16)
+def _cached_programs(config: SweepConfig, primitive: str, mesh, session_chunk, remat: bool) -> PrimitivePrograms:
     return PrimitivePrograms(config, primitive, _env(), mesh=mesh, session_chunk=session_chunk,
                              remat=remat)
 
@@ -401,6 +408,8 @@ def run_sweep(
     run = ckpt.RunFolder(out_dir)
     if resume:
         run.check_config(config.to_json(), defaults=SweepConfig().to_json())
+        if main:
+            run.check_writable()
     elif main:
         run.create(config.to_json())
     dist.barrier("softpeg-run-folder")
@@ -574,6 +583,13 @@ def report_interrupted(out_dir: str, progress: Callable[[str], None] = _log,
     if not done:
         raise ValueError(f"run {out_dir} has not finished any primitive yet "
                          f"(it is at trial {state['progress']['trial']} of {config.primitives[0]})")
+    missing = [p for p in done if p not in state["policies"] or p not in state["metrics"]]
+    if missing:
+        raise ckpt.CheckpointError(
+            f"the checkpoint of {out_dir} holds no results of {', '.join(missing)}, which its config.json "
+            f"lists as finished (primitives {list(config.primitives)}): the config does not match the "
+            "checkpoint (edited by hand?)")
+    run.check_writable()  # before the evaluation, not after it
     sub = dataclasses.replace(config, primitives=done)
     policies = ckpt.policies_from_tree(state["policies"], config)
     evaluation = evaluate_policies(sub, _env(), default_params(), policies, progress)

@@ -114,9 +114,12 @@ def run(args: argparse.Namespace) -> int:
             cfg = RunFolder(args.out).sweep_config()
             jax.config.update("jax_enable_x64", cfg.float64)
             results = report_interrupted(args.out)
-        except (ValueError, CheckpointError) as e:
+        except (ValueError, CheckpointError, OSError) as e:
             print(f"softpeg sweep: error: {e}", file=sys.stderr)
             return 2
+        except KeyboardInterrupt:
+            print(f"softpeg sweep: interrupted; {args.out} is unchanged", file=sys.stderr)
+            return 130
         print(report.markdown_table(results))
         finished = results["partial"]["finished"] if "partial" in results else list(results["results"])
         print(f"wrote {args.out}/results.json, table.md, fig4.png (finished primitives: {','.join(finished)})")
@@ -130,9 +133,14 @@ def run(args: argparse.Namespace) -> int:
         cfg = config_from_args(args)
         results = run_sweep(cfg, args.out, resume=args.resume, parallel=parallel,
                             precompile=precompile)
-    except (ValueError, CheckpointError) as e:
+    except (ValueError, CheckpointError, OSError) as e:
         print(f"softpeg sweep: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"softpeg sweep: interrupted; the checkpoints in {args.out} are kept: continue with "
+              f"`softpeg sweep --out {args.out} --resume` (the same flags), or write a table of the "
+              "finished primitives with --report", file=sys.stderr)
+        return 130
     if not dist.is_main_process():
         return 0
     print(report.markdown_table(results))

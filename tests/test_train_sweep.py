@@ -193,6 +193,18 @@ def test_groups_of_one_program_must_share_env_and_trial_shape():
         init_groups([low, longer], [key, key], default_params(), [(), ()])
     with pytest.raises(ValueError, match="PegEnv"):
         learn_groups([low, other_env], [None, None], default_params(), [(), ()])
+    with pytest.raises(ValueError, match="keys has 1 entries for 2 trainers"):  # zip used to drop a group
+        init_groups([low, low], [key], default_params(), [(), ()])
+    with pytest.raises(ValueError, match="prevs has 1 entries"):
+        learn_groups([low, low], [None, None], default_params(), [()])
+    # a sequential align needs fit's learned policy (was an IndexError deep in the episode)
+    seq_align = make_train(TrainConfig(primitive="align", start="sequential", n_random_trials=1,
+                                       n_learning_trials=1), low.env)
+    with pytest.raises(ValueError, match=r"prev must hold their 1 learned policies, got 0"):
+        seq_align.init(jax.random.PRNGKey(0), default_params())
+    # the programs do not depend on the seed or the evaluation budget: one compilation serves them
+    assert primitive_programs(dataclasses.replace(TINY, seed=5, eval_runs=3, checkpoint_every=0), "fit") \
+        is primitive_programs(TINY, "fit")
 
 
 def test_sweep_writes_the_run_folder(uninterrupted):
@@ -272,6 +284,60 @@ def test_restore_gives_the_same_actions(uninterrupted):
         restore_policy(out, "fit", "low", session=5)
     with pytest.raises(CheckpointError, match="align"):
         restore_policy(out, "align", "low")
+
+
+def test_unwritable_or_mismatched_run_folders_fail_before_any_work(uninterrupted, tmp_path, monkeypatch, capsys):
+    """A read-only folder failed only when the first checkpoint or the results were
+    written (after a whole trial or the evaluation), with a traceback; a config.json
+    whose primitives do not match the checkpoint crashed --report with a KeyError."""
+    from softpeg_jax import checkpoint as ckpt
+
+    out_full, _ = uninterrupted
+    out = str(tmp_path / "ro")
+    shutil.copytree(out_full, out)
+    os.remove(os.path.join(out, "results.json"))
+    before = {f: open(os.path.join(out, f), "rb").read() for f in ("config.json", "table.md")}
+
+    def refuse(*a, **k):
+        raise PermissionError(13, "Permission denied")
+
+    with monkeypatch.context() as m:
+        m.setattr(ckpt.tempfile, "mkstemp", refuse)
+        with pytest.raises(CheckpointError, match="not writable"):
+            run_sweep(TINY, out, resume=True, progress=lambda s: None)
+        with pytest.raises(CheckpointError, match="not writable"):
+            report_interrupted(out, progress=lambda s: None)
+        assert cli.main(["sweep", "--out", out, "--report"]) == 2
+        assert "not writable" in capsys.readouterr().err
+    assert {f: open(os.path.join(out, f), "rb").read() for f in before} == before
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    with pytest.raises(CheckpointError, match="cannot create the run folder"):
+        run_sweep(TINY, str(blocker / "run"), progress=lambda s: None)
+    with pytest.raises(CheckpointError, match="exists and is not a folder"):
+        report_interrupted(str(blocker))
+    stored = json.load(open(os.path.join(out, "config.json")))
+    stored["primitives"] = ["align"]
+    with open(os.path.join(out, "config.json"), "w") as fh:
+        json.dump(stored, fh)
+    with pytest.raises(CheckpointError, match="holds no results of align"):
+        report_interrupted(out, progress=lambda s: None)
+    # the outputs get the permissions open() would give them, not mkstemp's 0600
+    umask = os.umask(0o022)
+    os.umask(umask)
+    assert os.stat(os.path.join(out_full, "results.json")).st_mode & 0o777 == 0o666 & ~umask
+
+
+def test_an_interrupted_cli_sweep_says_how_to_resume(monkeypatch, tmp_path, capsys):
+    import softpeg_jax.sweep as sweep_module
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sweep_module, "run_sweep", interrupted)
+    out = str(tmp_path / "run")
+    assert cli.main(["sweep", "--preset", "quick", "--out", out]) == 130
+    assert f"softpeg sweep --out {out} --resume" in capsys.readouterr().err
 
 
 def test_resume_rejects_a_mismatched_config(uninterrupted, tmp_path):

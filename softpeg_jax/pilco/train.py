@@ -342,6 +342,15 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
     prev_names = config.previous_primitives()
     prev_cfgs = tuple(dataclasses.replace(config, primitive=p, start="direct") for p in prev_names)
 
+    def checked_prev(prev) -> tuple:
+        """``prev`` as a tuple, one learned policy per earlier primitive of the protocol."""
+        prev = tuple(prev)
+        if len(prev) != len(prev_names):
+            raise ValueError(
+                f"{config.primitive} under the {config.start} protocol starts where {list(prev_names)} end: "
+                f"prev must hold their {len(prev_names)} learned policies, got {len(prev)}")
+        return prev
+
     # -- episodes -----------------------------------------------------------------
     #
     # A trial's whole episode — settling at the reset, the earlier learned
@@ -434,7 +443,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         Returns ``(final EnvState, obs (T+1, 6), actions (T, F), ends (len(prev), 6))``
         (see :func:`~softpeg_jax.pilco.episodes.run_episodes`).
         """
-        group = EpisodeGroup(episode, final, _one(k_start), _one(k_ep), _one(tuple(prev)), _one(ctrl_args))
+        group = EpisodeGroup(episode, final, _one(k_start), _one(k_ep), _one(checked_prev(prev)), _one(ctrl_args))
         return _unone(run_episodes(env, env_params, [group])[0])
 
     def record(session, obs, actions, learned, predicted, gp_info, nan):
@@ -481,7 +490,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
 
     def random_group(k_start, k_ep, prev):
         """The :class:`EpisodeGroup` of B random trials (keys (B, ...), batched ``prev``)."""
-        return EpisodeGroup(episode, random_controller, k_start, k_ep, tuple(prev), None)
+        return EpisodeGroup(episode, random_controller, k_start, k_ep, checked_prev(prev), None)
 
     def finish_random(session, key, obs, actions):
         """Append a random trial's episode -> (Session, TrialMetrics)."""
@@ -614,13 +623,14 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         """The :class:`EpisodeGroup` of B sessions' trials of the batched :class:`TrialPlan`
         ``plan``, learned or random (one program runs both: the MJX step is
         compiled once for the random and the learning trials)."""
-        return EpisodeGroup(episode, plan_final, plan.k_start, plan.k_ep, tuple(prev), (plan.policy, plan.learned))
+        return EpisodeGroup(episode, plan_final, plan.k_start, plan.k_ep, checked_prev(prev),
+                            (plan.policy, plan.learned))
 
     def episode_group(k_start, k_ep, prev, policy):
         """The :class:`EpisodeGroup` of B sessions running ``policy`` (batched
         :class:`TrainedPolicy`) from keys ``k_start``, ``k_ep`` (B, ...) after the
         earlier primitives' policies ``prev`` (tuple of batched policies)."""
-        return EpisodeGroup(episode, policy_final, k_start, k_ep, tuple(prev), policy)
+        return EpisodeGroup(episode, policy_final, k_start, k_ep, checked_prev(prev), policy)
 
     def learn_trial(session, env_params, prev=()):
         """Fit GP → optimise policy → run it → append data → metrics
@@ -675,8 +685,14 @@ def _unone(tree):
     return jax.tree_util.tree_map(lambda a: a[0], tree)
 
 
-def _shared_env(trainers: Sequence[Trainer]):
-    """The groups' one env; their trials must also line up (same T and trial counts)."""
+def _shared_env(trainers: Sequence[Trainer], **per_group):
+    """The groups' one env; their trials must also line up (same T and trial counts),
+    and every list in ``per_group`` must hold one entry per trainer."""
+    if not trainers:
+        raise ValueError("no trainers (groups) given")
+    for name, items in per_group.items():
+        if len(items) != len(trainers):
+            raise ValueError(f"{name} has {len(items)} entries for {len(trainers)} trainers (one per group)")
     env = trainers[0].env
     if any(t.env is not env for t in trainers):
         raise ValueError("the trainers of one program must share one PegEnv (make_train(config, env))")
@@ -705,7 +721,7 @@ def init_groups(trainers: Sequence[Trainer], keys, env_params, prevs):
       (``random_split`` → episode of ``random_group`` → ``finish_random``) →
       ``start_policy``.
     """
-    env = _shared_env(trainers)
+    env = _shared_env(trainers, keys=keys, prevs=prevs)
     started = [jax.vmap(t.new_session)(k) for t, k in zip(trainers, keys)]
 
     def random_trial(sessions, _):
@@ -732,7 +748,7 @@ def learn_groups(trainers: Sequence[Trainer], sessions, env_params, prevs, plan_
 
     Returns per group ``(Session, TrialMetrics)`` batched over the group's sessions.
     """
-    _shared_env(trainers)
+    _shared_env(trainers, sessions=sessions, prevs=prevs)
     if plan_trial is None:
         plan_trial = lambda g, t, s: jax.vmap(t.plan_trial)(s)  # noqa: E731
     plans = [plan_trial(g, t, s) for g, (t, s) in enumerate(zip(trainers, sessions))]
@@ -749,7 +765,7 @@ def act_groups(trainers: Sequence[Trainer], sessions, plans, env_params, prevs):
     :func:`init_groups` does in one program).
     Returns per group ``(Session, TrialMetrics)`` batched over the group's sessions.
     """
-    env = _shared_env(trainers)
+    env = _shared_env(trainers, sessions=sessions, plans=plans, prevs=prevs)
     groups = [t.trial_group(p, pr) for t, p, pr in zip(trainers, plans, prevs)]
     episodes = run_episodes(env, env_params, groups)
     return [jax.vmap(t.finish_trial)(s, p, ep[1], ep[2]) for t, s, p, ep in zip(trainers, sessions, plans, episodes)]
