@@ -202,6 +202,8 @@ def test_env_functions_check_params_and_mode(env):
             env.set_mode(None, mode)
     with pytest.raises(ValueError, match="horizon"):
         env.run_primitive(None, p, "fit", lambda o: jnp.zeros(2), horizon=-3)
+    with pytest.raises(ValueError, match="action contains NaN"):
+        env.step(env.place(jnp.zeros(5), 1), jnp.array([jnp.nan, 0.0]), p)
     # traced parameters: only the shapes are looked at
     m = jax.jit(lambda q: env.model(q, 1).jnt_stiffness)(p)
     np.testing.assert_allclose(np.asarray(m)[list(pm.WRIST_DOFS)], np.asarray(p.wrist_stiffness))

@@ -88,6 +88,8 @@ def test_scripted_cli_rejects_bad_flags(capsys):
         jittered_params(jax.random.PRNGKey(0), 2, float("nan"))
     with pytest.raises(ValueError, match="n_episodes"):
         run_scripted(jax.random.PRNGKey(0), 2.5)
+    with pytest.raises(ValueError, match="batch of n_episodes = 3"):
+        run_scripted(jax.random.PRNGKey(0), 3, params=jittered_params(jax.random.PRNGKey(1), 2, 0.001))
 
 
 @pytest.mark.slow

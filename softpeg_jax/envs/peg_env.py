@@ -19,6 +19,7 @@ from mujoco import mjx
 
 from softpeg_jax.envs import model as pm
 from softpeg_jax.envs.model import PegConfig, PegParams
+from softpeg_jax.gp.validation import check_finite
 
 
 @struct.dataclass
@@ -100,6 +101,7 @@ class PegEnv:
         action = jnp.asarray(action)
         if action.shape != (2,):
             raise ValueError(f"action must have shape (2,) [ydot_d, zdot_d], got {action.shape}")
+        check_finite("action", action)  # concrete actions only: inside jit a NaN command gives a NaN state
         lim = self.config.action_limit
         action = jnp.clip(action.astype(state.arm_target.dtype), -lim, lim)
         state = self._physics(state, action, params, self.config.substeps)

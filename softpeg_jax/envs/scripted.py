@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from softpeg_jax.envs import primitives as P
-from softpeg_jax.envs.model import PegConfig, default_params, validate_params
+from softpeg_jax.envs.model import PegConfig, default_params, params_batch_shape, validate_params
 from softpeg_jax.envs.peg_env import make_peg_env
 from softpeg_jax.envs.skill_graph import run_skill_graph
 
@@ -114,6 +114,9 @@ def run_scripted(key, n_episodes: int, jitter_m: float = 0.003, config: PegConfi
         params = jittered_params(k_p, n_episodes, jitter_m, config)
     else:
         validate_params(params)
+        if params_batch_shape(params) != (n_episodes,):
+            raise ValueError(f"params must be a batch of n_episodes = {n_episodes} parameter sets, "
+                             f"got batch shape {params_batch_shape(params)}")
     res = make_run_scripted(config, max_attempts)(params, jax.random.split(k_e, n_episodes))
     return (res.inserted, res) if return_result else res.inserted
 
