@@ -32,24 +32,37 @@ def positive_int(text: str) -> int:
     return value
 
 
+# PRNG seeds: jax.random.PRNGKey keeps only the low 32 bits without x64, and the
+# sweep derives further seeds by small offsets; below 2**31 every seed is its own.
+MAX_SEED = 2**31
+
+
 def seed_int(text: str) -> int:
-    """argparse type: a PRNG seed, an integer in [0, 2**62)."""
+    """argparse type: a PRNG seed, an integer in [0, 2**31)."""
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected an integer seed, got {text!r}") from None
-    if not 0 <= value < 2**62:
-        raise argparse.ArgumentTypeError(f"expected a seed in [0, 2**62), got {value}")
+    if not 0 <= value < MAX_SEED:
+        raise argparse.ArgumentTypeError(f"expected a seed in [0, 2**31), got {value}")
+    return value
+
+
+def finite_float(text: str) -> float:
+    """argparse type: a finite number (no nan, no inf)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
     return value
 
 
 def nonnegative_float(text: str) -> float:
     """argparse type: a finite number >= 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
-    if not (math.isfinite(value) and value >= 0):
+    value = finite_float(text)
+    if value < 0:
         raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
     return value
 

@@ -24,13 +24,21 @@ _UMASK = _read_umask()  # once, at import (os.umask is process-wide)
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` so readers see the old file or the whole new one.
 
-    The file gets the permissions ``open()`` would give it (0666 less the
-    umask), not ``mkstemp``'s private 0600."""
+    The file keeps the permissions of the one it replaces, or gets those
+    ``open()`` would give a new one (0666 less the umask), not ``mkstemp``'s
+    private 0600."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        mode = path.stat().st_mode & 0o7777
+    except OSError:
+        mode = 0o666 & ~_UMASK
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        os.fchmod(fd, 0o666 & ~_UMASK)
+        try:
+            os.chmod(tmp, mode)
+        except OSError:  # a file system without permissions: keep mkstemp's
+            pass
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

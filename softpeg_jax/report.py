@@ -145,10 +145,11 @@ def markdown_table(results: dict) -> str:
     for primitive, per_var in summ.items():
         t = per_var.get("_test")
         if t:
+            scale, u = DISPLAY.get(UNITS.get(primitive, ""), (1.0, UNITS.get(primitive, "")))
             lines.append(
                 f"- {primitive}: final-trial error p = {t['final_error_p']:.3g}; "
                 f"per-session mean error p = {t['mean_error_p']:.3g} "
-                f"(mean error low {t['low_mean_error']:.4g} vs full {t['full_mean_error']:.4g})"
+                f"(mean error low {t['low_mean_error'] * scale:.4g} vs full {t['full_mean_error'] * scale:.4g} {u})"
             )
     chains = {tuple(ev.get("chain", ())) for per in results.get("evaluation", {}).values()
               for ev in per.values()}

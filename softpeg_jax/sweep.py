@@ -121,8 +121,9 @@ class SweepConfig:
             raise ValueError(f"SweepConfig.row_buckets must be a positive integer, got {self.row_buckets!r}")
         if not isinstance(self.checkpoint_every, int) or self.checkpoint_every < 0:
             raise ValueError(f"SweepConfig.checkpoint_every must be >= 0, got {self.checkpoint_every!r}")
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed < 2**62:
-            raise ValueError(f"SweepConfig.seed must be an integer in [0, 2**62), got {self.seed!r}")
+        # below 2**31: PRNGKey keeps 32 bits without x64 and the sweep adds offsets (seed + 10_000)
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed < 2**31:
+            raise ValueError(f"SweepConfig.seed must be an integer in [0, 2**31), got {self.seed!r}")
         if not self.opt_learning_rate > 0:
             raise ValueError(f"SweepConfig.opt_learning_rate must be > 0, got {self.opt_learning_rate}")
 
@@ -576,6 +577,14 @@ def report_interrupted(out_dir: str, progress: Callable[[str], None] = _log,
                              "and table.md (--report is for interrupted runs; it would overwrite them)")
     if config.float64 != bool(jax.config.jax_enable_x64):
         raise ValueError(f"run {out_dir} is float64={config.float64}; set jax_enable_x64 to match")
+    run.check_writable()  # before any work, not when the outputs are written
+    try:
+        return _report_from_checkpoint(run, config, out_dir, progress, device)
+    finally:
+        run.close()  # stops orbax's threads, also when a check below fails
+
+
+def _report_from_checkpoint(run, config, out_dir, progress, device) -> dict:
     state = run.restore_latest()
     if state is None:
         raise ckpt.CheckpointError(f"run folder {out_dir} has no checkpoint yet")
@@ -589,7 +598,6 @@ def report_interrupted(out_dir: str, progress: Callable[[str], None] = _log,
             f"the checkpoint of {out_dir} holds no results of {', '.join(missing)}, which its config.json "
             f"lists as finished (primitives {list(config.primitives)}): the config does not match the "
             "checkpoint (edited by hand?)")
-    run.check_writable()  # before the evaluation, not after it
     sub = dataclasses.replace(config, primitives=done)
     policies = ckpt.policies_from_tree(state["policies"], config)
     evaluation = evaluate_policies(sub, _env(), default_params(), policies, progress)
@@ -602,7 +610,6 @@ def report_interrupted(out_dir: str, progress: Callable[[str], None] = _log,
     results["config"] = config.to_json()
     results["reported_from_checkpoint"] = True
     run.write_outputs(results)
-    run.close()
     return results
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import shlex
 import sys
 
 
@@ -118,7 +119,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"softpeg sweep: error: {e}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:
-            print(f"softpeg sweep: interrupted; {args.out} is unchanged", file=sys.stderr)
+            print(f"softpeg sweep: interrupted; the checkpoints in {args.out} are unchanged (its report "
+                  "files may be partly rewritten: run --report again)", file=sys.stderr)
             return 130
         print(report.markdown_table(results))
         finished = results["partial"]["finished"] if "partial" in results else list(results["results"])
@@ -138,8 +140,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     except KeyboardInterrupt:
         print(f"softpeg sweep: interrupted; the checkpoints in {args.out} are kept: continue with "
-              f"`softpeg sweep --out {args.out} --resume` (the same flags), or write a table of the "
-              "finished primitives with --report", file=sys.stderr)
+              f"`softpeg sweep --out {shlex.quote(args.out)} --resume` (the same flags), or write a table "
+              "of the finished primitives with --report", file=sys.stderr)
         return 130
     if not dist.is_main_process():
         return 0

@@ -322,10 +322,17 @@ def test_unwritable_or_mismatched_run_folders_fail_before_any_work(uninterrupted
         json.dump(stored, fh)
     with pytest.raises(CheckpointError, match="holds no results of align"):
         report_interrupted(out, progress=lambda s: None)
-    # the outputs get the permissions open() would give them, not mkstemp's 0600
-    umask = os.umask(0o022)
-    os.umask(umask)
-    assert os.stat(os.path.join(out_full, "results.json")).st_mode & 0o777 == 0o666 & ~umask
+    # the outputs get the permissions open() would give them, not mkstemp's 0600 (umask 022: 0644),
+    # and a file that is replaced keeps its own
+    from softpeg_jax import fileio
+
+    monkeypatch.setattr(fileio, "_UMASK", 0o022)
+    fresh = tmp_path / "fresh.json"
+    fileio.atomic_write_json(fresh, {"a": 1})
+    assert os.stat(fresh).st_mode & 0o777 == 0o644
+    os.chmod(fresh, 0o640)
+    fileio.atomic_write_json(fresh, {"a": 2})
+    assert os.stat(fresh).st_mode & 0o777 == 0o640 and json.load(open(fresh)) == {"a": 2}
 
 
 def test_an_interrupted_cli_sweep_says_how_to_resume(monkeypatch, tmp_path, capsys):

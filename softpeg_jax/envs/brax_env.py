@@ -23,6 +23,7 @@ from brax.envs.base import Env, State
 from softpeg_jax.envs import primitives as P
 from softpeg_jax.envs.model import PegConfig, PegParams, default_params, validate_params
 from softpeg_jax.envs.peg_env import make_peg_env
+from softpeg_jax.gp.validation import check_count
 
 
 class PegPrimitiveEnv(Env):
@@ -47,9 +48,7 @@ class PegPrimitiveEnv(Env):
         self.primitive = primitive
         self.peg = make_peg_env(config)
         self.params = validate_params(params if params is not None else default_params(config))
-        self.horizon = self.spec.horizon if horizon is None else horizon
-        if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 1:
-            raise ValueError(f"horizon must be a positive integer (control steps), got {self.horizon!r}")
+        self.horizon = check_count("horizon", self.spec.horizon if horizon is None else horizon)
 
     def _obs(self, es, key):
         o = self.peg.observe(es, self.params, key)

@@ -26,6 +26,7 @@ Static things (timestep, control rate, geometry that sets array shapes) live in
 from __future__ import annotations
 
 import dataclasses
+import numbers
 
 import jax
 import jax.numpy as jnp
@@ -34,7 +35,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from softpeg_jax.gp.validation import concrete
+from softpeg_jax.gp.validation import check_count, concrete
 
 # qpos / qvel indices
 ARM_Y, ARM_Z, WRIST_Y, WRIST_Z, WRIST_A = 0, 1, 2, 3, 4
@@ -103,11 +104,20 @@ class PegConfig:
     settle_substeps: int = 25
 
     def __post_init__(self):
+        counts = ("solver_iterations", "ls_iterations", "settle_substeps")
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
+            if f.name in counts:
+                check_count(f"PegConfig.{f.name}", v, low=0 if f.name == "settle_substeps" else 1)
+                continue
             vals = v if isinstance(v, tuple) else (v,)
-            if any(isinstance(x, bool) or not isinstance(x, (int, float)) or not np.isfinite(x) for x in vals):
+            if not vals or any(isinstance(x, (bool, np.bool_)) or not isinstance(x, numbers.Real)
+                               or not np.isfinite(x) for x in vals):
                 raise ValueError(f"PegConfig.{f.name} must be finite number(s), got {v!r}")
+        for f, n in (("rigid_stiffness", 3), ("rigid_damping", 3), ("contact_solref", 2), ("limit_solref", 2),
+                     ("limit_solimp", 3)):
+            if len(getattr(self, f)) != n:
+                raise ValueError(f"PegConfig.{f} takes {n} values, got {getattr(self, f)!r}")
         for f in ("control_hz", "timestep", "peg_length", "gripper_height", "gripper_width", "peg_mass",
                   "gripper_mass", "arm_mass", "wrist_range_y", "wrist_range_z", "wrist_range_a",
                   "arm_kp", "arm_force_limit", "arm_windup", "action_limit", "surface_half_len"):
@@ -118,17 +128,9 @@ class PegConfig:
                 raise ValueError(f"PegConfig.{f} must be >= 0, got {getattr(self, f)}")
         if self.start_noise < 0:
             raise ValueError(f"PegConfig.start_noise must be >= 0, got {self.start_noise}")
-        if min(self.rigid_stiffness) <= 0 or min(self.rigid_damping) < 0 or len(self.rigid_stiffness) != 3 \
-                or len(self.rigid_damping) != 3:
-            raise ValueError("PegConfig: rigid_stiffness must be 3 values > 0 and rigid_damping 3 values >= 0, "
+        if min(self.rigid_stiffness) <= 0 or min(self.rigid_damping) < 0:
+            raise ValueError("PegConfig: rigid_stiffness must be > 0 and rigid_damping >= 0, "
                              f"got {self.rigid_stiffness} / {self.rigid_damping}")
-        if len(self.contact_solref) != 2 or len(self.limit_solref) != 2 or len(self.limit_solimp) != 3:
-            raise ValueError("PegConfig: contact_solref and limit_solref take 2 values, limit_solimp 3")
-        for f in ("solver_iterations", "ls_iterations"):
-            if not isinstance(getattr(self, f), int) or getattr(self, f) < 1:
-                raise ValueError(f"PegConfig.{f} must be an integer >= 1, got {getattr(self, f)!r}")
-        if not isinstance(self.settle_substeps, int) or self.settle_substeps < 0:
-            raise ValueError(f"PegConfig.settle_substeps must be an integer >= 0, got {self.settle_substeps!r}")
         if self.substeps < 1:
             raise ValueError("PegConfig: timestep longer than one control period")
         if abs(self.substeps * self.timestep * self.control_hz - 1.0) > 1e-6:
@@ -263,7 +265,7 @@ def validate_params(params: PegParams) -> PegParams:
 def check_mode(mode) -> None:
     """Raise ValueError unless a concrete wrist ``mode`` is 0 (rigid) or 1 (soft)
     (an integer array of any shape; tracers: only the dtype is checked)."""
-    if not jnp.issubdtype(jnp.result_type(mode), jnp.integer) and jnp.result_type(mode) != bool:
+    if not jnp.issubdtype(jnp.result_type(mode), jnp.integer):
         raise ValueError(f"wrist mode must be an integer 0 (rigid) or 1 (soft), got dtype {jnp.result_type(mode)}")
     a = concrete(mode)
     if a is not None and not np.all((a == MODE_RIGID) | (a == MODE_SOFT)):
@@ -345,10 +347,11 @@ def apply_params(config: PegConfig, model: mjx.Model, params: PegParams, mode: j
     ``params`` is ONE parameter set (vmap over a batch); checked by
     :func:`validate_params` (values only when concrete), as is ``mode``.
     """
-    if params_batch_shape(params) != ():
-        raise ValueError(f"PegParams has batch shape {params_batch_shape(params)}: the env functions take one "
-                         "parameter set (vmap over the batch)")
     validate_params(params)
+    batch = params_batch_shape(params)
+    if batch != ():
+        raise ValueError(f"PegParams has batch shape {batch}: the env functions take one "
+                         "parameter set (vmap over the batch)")
     check_mode(mode)
     dtype = model.geom_size.dtype
     c = config

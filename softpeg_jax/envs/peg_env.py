@@ -19,7 +19,7 @@ from mujoco import mjx
 
 from softpeg_jax.envs import model as pm
 from softpeg_jax.envs.model import PegConfig, PegParams
-from softpeg_jax.gp.validation import check_finite
+from softpeg_jax.gp.validation import check_count, check_finite
 
 
 @struct.dataclass
@@ -233,10 +233,7 @@ class PegEnv:
         if name not in PRIMITIVES:
             raise ValueError(f"unknown primitive {name!r}; expected one of {tuple(PRIMITIVES)}")
         spec = PRIMITIVES[name]
-        T = spec.horizon if horizon is None else horizon
-        if not isinstance(T, (int, np.integer)) or isinstance(T, bool) or T < 1:
-            raise ValueError(f"horizon must be a positive integer (control steps), got {T!r}")
-        T = int(T)
+        T = check_count("horizon", spec.horizon if horizon is None else horizon)
         state = self.set_mode(state, spec.mode)
         keys = (jax.random.split(key, T + 1) if key is not None else None)
         lim = self.config.action_limit

@@ -18,6 +18,7 @@ from softpeg_jax.envs import primitives as P
 from softpeg_jax.envs.model import PegConfig, default_params, params_batch_shape, validate_params
 from softpeg_jax.envs.peg_env import make_peg_env
 from softpeg_jax.envs.skill_graph import run_skill_graph
+from softpeg_jax.gp.validation import check_count
 
 SPEED = 0.03  # m/s, scripted cruise speed
 
@@ -72,16 +73,11 @@ SCRIPTED = {
 }
 
 
-def _check_count(name: str, n) -> None:
-    if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 1:
-        raise ValueError(f"{name} must be a positive integer, got {n!r}")
-
-
 def jittered_params(key, n: int, jitter_m: float, config: PegConfig | None = None):
     """n default params with hole_y ~ U(-jitter_m, jitter_m) (m)."""
     if not (np.isfinite(jitter_m) and jitter_m >= 0):
         raise ValueError(f"jitter_m must be a finite distance >= 0 (m), got {jitter_m}")
-    _check_count("n", n)
+    n = check_count("n", n)
     p = default_params(config)
     hy = jax.random.uniform(key, (n,), p.hole_y.dtype, -jitter_m, jitter_m)
     return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), p).replace(hole_y=hy)
@@ -107,8 +103,8 @@ def run_scripted(key, n_episodes: int, jitter_m: float = 0.003, config: PegConfi
     Returns a bool array (n_episodes,): peg inserted to the bottom (insertion
     success condition). With ``return_result`` also the batched GraphResult.
     """
-    _check_count("n_episodes", n_episodes)
-    _check_count("max_attempts", max_attempts)
+    n_episodes = check_count("n_episodes", n_episodes)
+    max_attempts = check_count("max_attempts", max_attempts)
     k_p, k_e = jax.random.split(key)
     if params is None:
         params = jittered_params(k_p, n_episodes, jitter_m, config)

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from softpeg_jax.envs import primitives as P
+from softpeg_jax.gp.validation import check_count
 from softpeg_jax.envs.peg_env import EnvState, PegEnv
 from softpeg_jax.envs.model import PegParams
 
@@ -87,8 +88,7 @@ def run_skill_graph(env: PegEnv, params: PegParams, key: jax.Array,
     missing = [n for n in P.ORDER if n not in controllers]
     if missing:
         raise ValueError(f"controllers missing for primitives {missing}")
-    if not isinstance(max_attempts, int) or isinstance(max_attempts, bool) or max_attempts < 1:
-        raise ValueError(f"max_attempts must be a positive integer, got {max_attempts!r}")
+    max_attempts = check_count("max_attempts", max_attempts)
     specs = [P.PRIMITIVES[n] for n in P.ORDER]
     n_nodes = len(specs)
     horizons = jnp.asarray([s.horizon for s in specs], jnp.int32)

@@ -15,6 +15,7 @@ import numpy as np
 
 __all__ = [
     "concrete",
+    "check_count",
     "check_shape",
     "check_positive",
     "check_finite",
@@ -34,6 +35,15 @@ def concrete(x) -> Optional[np.ndarray]:
         return np.asarray(x)
     except _TRACER_ERRORS:
         return None
+
+
+def check_count(name: str, value, low: int = 1) -> int:
+    """``value`` as an int if it is an integer (Python or NumPy, not a bool) >= ``low``;
+    ``ValueError`` naming ``name`` otherwise (2.7 is not silently 2)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < low:
+        what = "a positive integer" if low == 1 else f"an integer >= {low}"
+        raise ValueError(f"{name} must be {what}, got {value!r}")
+    return int(value)
 
 
 def check_shape(name: str, x, shape: Sequence[Optional[int]]) -> None:

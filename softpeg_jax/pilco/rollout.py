@@ -22,7 +22,7 @@ import numpy as np
 from ..gp.kernels import symmetrise
 from ..gp.moments import gp_moments, pad_for_pair_sums
 from ..gp.regression import GPModel, validate_gp_model
-from ..gp.validation import check_gaussian, check_shape
+from ..gp.validation import check_count, check_gaussian, check_shape
 from ..policy import PolicySpec, policy_moments_core, policy_weights_core, validate_policy_params
 from ..reward import check_reward_args, expected_reward_core
 
@@ -106,8 +106,7 @@ _rollout_jit = jax.jit(rollout_core, static_argnames=("spec", "horizon"))
 
 def check_horizon(horizon) -> None:
     """A rollout horizon T: a positive int (not a bool); raises ValueError."""
-    if isinstance(horizon, (bool, np.bool_)) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
-        raise ValueError(f"horizon must be a positive int, got {horizon!r}")
+    check_count("horizon", horizon)
 
 
 def rollout(gp_model: GPModel, spec: PolicySpec, policy_params, m0, s0, horizon: int, target, weights) -> Trajectory:

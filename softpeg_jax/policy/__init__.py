@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..gp.validation import check_gaussian, check_shape, concrete
+from ..gp.validation import check_count, check_gaussian, check_shape, concrete
 from .linear import LinearPolicyParams, init_linear, linear_action, linear_moments
 from .rbf import RBFPolicyParams, init_rbf, rbf_action, rbf_moments, rbf_weights
 from .saturation import SATURATIONS, _saturation_moments_core, saturate, saturation_moments, sin_moments
@@ -64,9 +64,7 @@ class PolicySpec:
         if self.saturation not in SATURATIONS:
             raise ValueError(f"PolicySpec.saturation must be one of {SATURATIONS}, got {self.saturation!r}")
         for name in ("state_dim", "action_dim", "n_basis"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, np.integer)) or isinstance(v, (bool, np.bool_)) or v < 1:
-                raise ValueError(f"PolicySpec.{name} must be an integer >= 1, got {v!r}")
+            check_count(f"PolicySpec.{name}", getattr(self, name))
         if len(self.u_max) != self.action_dim:
             raise ValueError(f"PolicySpec.u_max must have action_dim={self.action_dim} entries, got {len(self.u_max)}")
         if not all(u > 0 and np.isfinite(u) for u in self.u_max):

@@ -56,18 +56,8 @@ def _axes(keys: tuple[str, ...]):
     return parse
 
 
-def _finite_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-    return v
-
-
 def _common(p: argparse.ArgumentParser, positive_int) -> None:
-    from softpeg_jax.cli import seed_int
+    from softpeg_jax.cli import finite_float, seed_int
 
     p.add_argument("--backend", choices=BACKENDS, required=True)
     p.add_argument("--rate", type=_positive_float, default=5.0, help="control rate, Hz (paper's UR5: 5)")
@@ -96,7 +86,7 @@ def _common(p: argparse.ArgumentParser, positive_int) -> None:
     r.add_argument("--cmd-axes", type=_axes(("y", "z")), default={}, help="task frame -> twist frame, e.g. y=+x,z=+z")
     r.add_argument("--hole", type=_floats(3, "--hole"), default=(0.0, 0.0, 0.0),
                    help="hole centre in the mocap frame x,y,z (m)")
-    r.add_argument("--alpha-offset", type=_finite_float, default=0.0, help="rad subtracted from the measured alpha")
+    r.add_argument("--alpha-offset", type=finite_float, default=0.0, help="rad subtracted from the measured alpha")
     r.add_argument("--ros-version", type=int, choices=(1, 2), default=1)
 
 
