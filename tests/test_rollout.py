@@ -138,3 +138,30 @@ def test_rollout_validation(setup):
         rollout(model, SPEC, params, M0, S0, True, TARGET, W)
     with pytest.raises(ValueError, match="signal_var"):
         rollout(model._replace(signal_var=-model.signal_var), SPEC, params, M0, S0, T, TARGET, W)
+
+
+def test_rollout_promotes_mixed_input_dtypes(setup):
+    """A float32 (or integer) initial state with a float64 model and policy used to fail
+    in the scan (carry float32 in, float64 out): the state is carried in the promoted dtype."""
+    model, params = setup
+    ref = rollout(model, SPEC, params, M0, S0, 3, TARGET, W)
+    for m0, s0 in ((M0.astype(jnp.float32), S0.astype(jnp.float32)), ([0, 0], [[1, 0], [0, 1]])):
+        traj = rollout(model, SPEC, params, m0, s0, 3, TARGET, W)
+        assert traj.means.dtype == jnp.float64 and np.all(np.isfinite(np.asarray(traj.covs)))
+    traj = rollout(model, SPEC, params, M0.astype(jnp.float32), S0.astype(jnp.float32), 3, TARGET, W)
+    np.testing.assert_allclose(traj.means, ref.means, rtol=1e-6, atol=1e-7)
+    g = jax.grad(lambda p: expected_return(model, SPEC, p, M0.astype(jnp.float32), S0, 3, TARGET, W))(params)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(g))
+
+
+def test_psd_check_allows_float32_rounding_of_a_singular_covariance():
+    from softpeg_jax.gp.validation import check_psd
+
+    rng = np.random.default_rng(0)
+    for _ in range(200):  # exact rank 1: float32 eigenvalues down to about -1e-7 (40/200 were refused)
+        v = rng.normal(size=3).astype(np.float32)
+        check_psd("s", np.outer(v, v))
+    with pytest.raises(ValueError, match="positive semi-definite"):
+        check_psd("s", np.diag([1.0, -1e-3]).astype(np.float32))
+    with pytest.raises(ValueError, match="positive semi-definite"):
+        check_psd("s", np.diag([1.0, -1e-7]))  # float64: still refused

@@ -78,18 +78,22 @@ def check_psd(name: str, s, rtol: float = 1e-8) -> None:
     """Raise ``ValueError`` unless a concrete square ``s`` is symmetric PSD.
 
     Tolerances: asymmetry up to ``1e-6 * max|s|`` and eigenvalues down to
-    ``-rtol * max|eig|`` (float rounding) are accepted.
+    ``-rtol * max|eig|`` (float rounding) are accepted; ``rtol`` is at least
+    64 ulps of ``s``'s own float dtype (a singular float32 ``s`` passes).
     """
     if np.ndim(s) != 2 or np.shape(s)[0] != np.shape(s)[1]:
         raise ValueError(f"{name} must be a square matrix, got shape {np.shape(s)}")
     a = concrete(s)
     if a is None:
         return
+    # the rounding of the caller's precision: a singular float32 covariance has eigenvalues ~ -1e-7
+    eps = np.finfo(a.dtype).eps if np.issubdtype(a.dtype, np.floating) else np.finfo(np.float64).eps
+    rtol = max(rtol, 64 * float(eps))
     a = a.astype(np.float64)
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{name} contains NaN or inf")
     scale = max(np.abs(a).max(), 1e-300)
-    if np.abs(a - a.T).max() > 1e-6 * scale:
+    if np.abs(a - a.T).max() > max(1e-6, 64 * float(eps)) * scale:
         raise ValueError(f"{name} is not symmetric")
     eig = np.linalg.eigvalsh(0.5 * (a + a.T))
     tol = rtol * max(np.abs(eig).max(), 1e-300) + 1e-12 * scale

@@ -75,10 +75,23 @@ def propagate(gp_model: GPModel, spec: PolicySpec, policy_params, m, s):
     return _propagate_jit(gp_model, spec, policy_params, jnp.asarray(m), jnp.asarray(s))
 
 
+def rollout_dtype(gp_model, policy_params, *arrays):
+    """The one float dtype a rollout carries: the promotion of the model's and the
+    policy's float leaves and ``arrays`` (integers alone: JAX's default float)."""
+    floats = [x for x in jax.tree_util.tree_leaves((gp_model, policy_params))
+              if jnp.issubdtype(jnp.result_type(x), jnp.inexact)]
+    dtype = jnp.result_type(*floats, *arrays)
+    return dtype if jnp.issubdtype(dtype, jnp.inexact) else jnp.result_type(float)
+
+
 def rollout_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights,
                  remat: bool = False) -> Trajectory:
     """``remat`` (static): rematerialise each step's propagation in the backward
-    pass (``jax.checkpoint``): the gradient stores only the (m, s) carries."""
+    pass (``jax.checkpoint``): the gradient stores only the (m, s) carries.
+    The state is carried in :func:`rollout_dtype` (a no-op cast where the inputs agree)."""
+    dtype = rollout_dtype(gp_model, policy_params, m0, s0)
+    m0, s0 = jnp.asarray(m0, dtype), jnp.asarray(s0, dtype)
+    target, weights = jnp.asarray(target, dtype), jnp.asarray(weights, dtype)
     r0, v0 = expected_reward_core(m0, s0, target, weights)
     gp_model = pad_for_pair_sums(gp_model)  # once, not per step (no-op when aligned)
     beta = policy_weights_core(spec, policy_params)  # loop-invariant: once, not per step
@@ -118,9 +131,9 @@ def rollout(gp_model: GPModel, spec: PolicySpec, policy_params, m0, s0, horizon:
     """
     check_horizon(horizon)
     validate_rollout_inputs(gp_model, spec, policy_params, m0, s0, target, weights)
-    m0 = jnp.asarray(m0)
-    return _rollout_jit(gp_model, spec, policy_params, m0, jnp.asarray(s0, m0.dtype), int(horizon),
-                        jnp.asarray(target, m0.dtype), jnp.asarray(weights, m0.dtype))
+    dtype = rollout_dtype(gp_model, policy_params, jnp.asarray(m0), jnp.asarray(s0))
+    return _rollout_jit(gp_model, spec, policy_params, jnp.asarray(m0, dtype), jnp.asarray(s0, dtype), int(horizon),
+                        jnp.asarray(target, dtype), jnp.asarray(weights, dtype))
 
 
 def expected_return_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights,
