@@ -99,8 +99,14 @@ def summarise(results: dict) -> dict:
 DISPLAY = {"m": (1e3, "mm"), "rad": (180.0 / math.pi, "deg")}
 
 
-def _fmt(mean_std: tuple[float, float], unit: str) -> str:
-    scale, u = DISPLAY.get(unit, (1.0, unit))
+def _display(primitive: str) -> tuple[float, str]:
+    """(scale from results.json's SI units, unit shown) of a primitive's error."""
+    unit = UNITS.get(primitive, "")
+    return DISPLAY.get(unit, (1.0, unit))
+
+
+def _fmt(mean_std: tuple[float, float], primitive: str) -> str:
+    scale, u = _display(primitive)
     m, s = mean_std
     return f"{m * scale:.2f} ± {s * scale:.2f} {u}"
 
@@ -126,11 +132,10 @@ def markdown_table(results: dict) -> str:
     lines.append("| " + " | ".join(head) + " |")
     lines.append("|" + "---|" * len(head))
     for primitive, per_var in summ.items():
-        unit = UNITS.get(primitive, "")
         for v, row in per_var.items():
             if v.startswith("_"):
                 continue
-            cells = [primitive, v] + [_fmt(row["error_at"][t], unit) for t in trials]
+            cells = [primitive, v] + [_fmt(row["error_at"][t], primitive) for t in trials]
             conv = row["trials_to_converge_median"]
             cells += [
                 "—" if not np.isfinite(conv) else f"{conv:.0f}",
@@ -145,7 +150,7 @@ def markdown_table(results: dict) -> str:
     for primitive, per_var in summ.items():
         t = per_var.get("_test")
         if t:
-            scale, u = DISPLAY.get(UNITS.get(primitive, ""), (1.0, UNITS.get(primitive, "")))
+            scale, u = _display(primitive)
             lines.append(
                 f"- {primitive}: final-trial error p = {t['final_error_p']:.3g}; "
                 f"per-session mean error p = {t['mean_error_p']:.3g} "
@@ -179,13 +184,13 @@ def plot_fig4(results: dict, path: str) -> None:
     colors = {"low": "tab:blue", "full": "tab:red", "low_pos": "tab:cyan", "full_pos": "tab:orange"}
     for ax, primitive in zip(axes[0], prims):
         for v, r in results["results"][primitive].items():
-            scale = DISPLAY.get(UNITS.get(primitive, ""), (1.0, ""))[0]
+            scale = _display(primitive)[0]
             err = np.asarray(r["error"], float) * scale
             t = np.arange(1, err.shape[1] + 1)
             mean, std = np.nanmean(err, 0), np.nanstd(err, 0)
             ax.errorbar(t, mean, yerr=std, color=colors.get(v), marker="o", ms=3, capsize=2,
                         label=VARIANT_LABEL.get(v, v))
-        unit = DISPLAY.get(UNITS.get(primitive, ""), (1.0, UNITS.get(primitive, "")))[1]
+        unit = _display(primitive)[1]
         ax.set_title(primitive)
         ax.set_xlabel("trial")
         ax.set_ylabel(f"{STATE_NAME.get(primitive, '')} error [{unit}]")

@@ -31,6 +31,7 @@ from softpeg_jax import checkpoint as ckpt
 from softpeg_jax.envs import PRIMITIVES, default_params, make_peg_env
 from softpeg_jax.envs import primitives as P
 from softpeg_jax.gp import GPFitConfig
+from softpeg_jax.gp.validation import check_count
 from softpeg_jax.pilco.episodes import run_episodes
 from softpeg_jax.pilco.optimise import PolicyOptConfig
 from softpeg_jax.pipeline import LearnPipeline, stage_parts
@@ -113,14 +114,9 @@ class SweepConfig:
         if self.protocol not in START_MODES:
             raise ValueError(f"unknown protocol {self.protocol!r}; expected one of {START_MODES}")
         for name in ("n_seeds", "n_random_trials", "n_learning_trials", "n_basis", "gp_restarts",
-                     "gp_steps", "opt_restarts", "opt_steps", "eval_runs"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"SweepConfig.{name} must be a positive integer, got {v!r}")
-        if not isinstance(self.row_buckets, int) or isinstance(self.row_buckets, bool) or self.row_buckets < 1:
-            raise ValueError(f"SweepConfig.row_buckets must be a positive integer, got {self.row_buckets!r}")
-        if not isinstance(self.checkpoint_every, int) or self.checkpoint_every < 0:
-            raise ValueError(f"SweepConfig.checkpoint_every must be >= 0, got {self.checkpoint_every!r}")
+                     "gp_steps", "opt_restarts", "opt_steps", "eval_runs", "row_buckets", "checkpoint_every"):
+            low = 0 if name == "checkpoint_every" else 1
+            object.__setattr__(self, name, check_count(f"SweepConfig.{name}", getattr(self, name), low))
         # below 2**31: PRNGKey keeps 32 bits without x64 and the sweep adds offsets (seed + 10_000)
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed < 2**31:
             raise ValueError(f"SweepConfig.seed must be an integer in [0, 2**31), got {self.seed!r}")

@@ -27,6 +27,8 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
+from softpeg_jax.gp.validation import check_count
+
 FULL_STATE_IDX = (0, 1, 2, 3, 4, 5)
 FULL_ACTION_IDX = (0, 1)
 LEARNED = ("fit", "align", "insertion")
@@ -95,8 +97,7 @@ class PrimitiveSpec:
         def fail(what):
             raise ValueError(f"primitive {self.name!r}: {what}")
 
-        if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 1:
-            fail(f"horizon must be a positive integer, got {self.horizon!r}")
+        object.__setattr__(self, "horizon", check_count(f"primitive {self.name!r}: horizon", self.horizon))
         if self.mode not in (0, 1) or isinstance(self.mode, bool):
             fail(f"mode must be 0 (rigid) or 1 (soft), got {self.mode!r}")
         sizes = {"target": 6, "reward_weights": 6, "precondition_mean": 6, "op_low": 6, "op_high": 6,

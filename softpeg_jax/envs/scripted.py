@@ -110,9 +110,10 @@ def run_scripted(key, n_episodes: int, jitter_m: float = 0.003, config: PegConfi
         params = jittered_params(k_p, n_episodes, jitter_m, config)
     else:
         validate_params(params)
-        if params_batch_shape(params) != (n_episodes,):
+        batch = params_batch_shape(params)
+        if batch != (n_episodes,):
             raise ValueError(f"params must be a batch of n_episodes = {n_episodes} parameter sets, "
-                             f"got batch shape {params_batch_shape(params)}")
+                             f"got batch shape {batch}")
     res = make_run_scripted(config, max_attempts)(params, jax.random.split(k_e, n_episodes))
     return (res.inserted, res) if return_result else res.inserted
 

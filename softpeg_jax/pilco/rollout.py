@@ -131,9 +131,8 @@ def rollout(gp_model: GPModel, spec: PolicySpec, policy_params, m0, s0, horizon:
     """
     check_horizon(horizon)
     validate_rollout_inputs(gp_model, spec, policy_params, m0, s0, target, weights)
-    dtype = rollout_dtype(gp_model, policy_params, jnp.asarray(m0), jnp.asarray(s0))
-    return _rollout_jit(gp_model, spec, policy_params, jnp.asarray(m0, dtype), jnp.asarray(s0, dtype), int(horizon),
-                        jnp.asarray(target, dtype), jnp.asarray(weights, dtype))
+    return _rollout_jit(gp_model, spec, policy_params, jnp.asarray(m0), jnp.asarray(s0), int(horizon),
+                        jnp.asarray(target), jnp.asarray(weights))  # rollout_core promotes them
 
 
 def expected_return_core(gp_model, spec, policy_params, m0, s0, horizon, target, weights,

@@ -46,6 +46,7 @@ import numpy as np
 from softpeg_jax.dims import DimSelection
 from softpeg_jax.envs import PRIMITIVES, PegConfig, make_peg_env
 from softpeg_jax.gp import GPFitConfig, fit_gp, masked_mean_std
+from softpeg_jax.gp.validation import check_count
 from softpeg_jax.pilco.episodes import EpisodeGroup, EpisodePlan, run_episodes
 from softpeg_jax.pilco.optimise import PolicyOptConfig, optimise_policy
 from softpeg_jax.policy import PolicySpec, init_policy, policy_action
@@ -100,12 +101,10 @@ class TrainConfig:
         if self.start not in START_MODES:
             raise ValueError(f"unknown start mode {self.start!r}; expected one of {START_MODES}")
         for name in ("n_random_trials", "n_learning_trials", "n_basis"):
-            value, low = getattr(self, name), (1 if name != "n_learning_trials" else 0)
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise ValueError(f"TrainConfig.{name} must be an integer >= {low}, got {value!r}")
-        if self.horizon is not None and (not isinstance(self.horizon, int) or isinstance(self.horizon, bool)
-                                         or self.horizon < 1):
-            raise ValueError(f"TrainConfig.horizon must be a positive integer, got {self.horizon!r}")
+            low = 1 if name != "n_learning_trials" else 0
+            object.__setattr__(self, name, check_count(f"TrainConfig.{name}", getattr(self, name), low))
+        if self.horizon is not None:
+            object.__setattr__(self, "horizon", check_count("TrainConfig.horizon", self.horizon))
         if self.saturation not in ("sin", "sin3"):
             raise ValueError(f"unknown saturation {self.saturation!r}; expected 'sin' or 'sin3'")
 

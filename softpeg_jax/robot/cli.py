@@ -26,16 +26,6 @@ def _floats(n: int, what: str):
     return parse
 
 
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"expected a finite positive number, got {v}")
-    return v
-
-
 def _axes(keys: tuple[str, ...]):
     def parse(text: str) -> dict:
         out = {}
@@ -57,10 +47,10 @@ def _axes(keys: tuple[str, ...]):
 
 
 def _common(p: argparse.ArgumentParser, positive_int) -> None:
-    from softpeg_jax.cli import finite_float, seed_int
+    from softpeg_jax.cli import finite_float, positive_float, seed_int
 
     p.add_argument("--backend", choices=BACKENDS, required=True)
-    p.add_argument("--rate", type=_positive_float, default=5.0, help="control rate, Hz (paper's UR5: 5)")
+    p.add_argument("--rate", type=positive_float, default=5.0, help="control rate, Hz (paper's UR5: 5)")
     p.add_argument("--seed", type=seed_int, default=0, help="sim backend start noise / random trials")
     p.add_argument("--obs-noise", action="store_true", help="sim backend: add the model's observation noise")
     s = p.add_argument_group("safety (always on)")
@@ -68,12 +58,12 @@ def _common(p: argparse.ArgumentParser, positive_int) -> None:
     s.add_argument("--a-max", type=_floats(2, "--a-max"), default=(0.3, 0.3), help="m/s^2 per axis")
     s.add_argument("--workspace", type=_floats(6, "--workspace"), default=(-0.06, 0.06, -0.03, 0.10, -0.8, 0.8),
                    help="box ylo,yhi,zlo,zhi,alo,ahi in the task frame (m, rad)")
-    s.add_argument("--stale-periods", type=_positive_float, default=2.0,
+    s.add_argument("--stale-periods", type=positive_float, default=2.0,
                    help="watchdog: stop when the pose is older than this many control periods")
     r = p.add_argument_group("rosbridge backend")
     r.add_argument("--host", default="localhost")
     r.add_argument("--port", type=positive_int, default=9090)
-    r.add_argument("--connect-timeout", type=_positive_float, default=5.0)
+    r.add_argument("--connect-timeout", type=positive_float, default=5.0)
     r.add_argument("--pose-topic", default="/mocap_node/gripper/pose")
     r.add_argument("--cmd-topic", default="/servo_server/delta_twist_cmds")
     r.add_argument("--cmd-type", default="geometry_msgs/TwistStamped",
