@@ -83,11 +83,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def join_negative_lists(argv: list[str]) -> list[str]:
+    """``--hole -0.3,0.2,0.1`` as ``--hole=-0.3,0.2,0.1``: argparse takes a value that
+    starts with '-' and is not a plain number for an option, so a comma list of
+    numbers starting with a negative one was refused ("expected one argument")."""
+    out: list[str] = []
+    for a in argv:
+        if (out and out[-1].startswith("--") and "=" not in out[-1] and "," in a
+                and len(a) > 1 and a[0] == "-" and (a[1].isdigit() or a[1] == ".")):
+            out[-1] = f"{out[-1]}={a}"
+        else:
+            out.append(a)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     from softpeg_jax.platform import configure_xla_cpu
 
     configure_xla_cpu()
-    args = build_parser().parse_args(argv)
+    args = build_parser().parse_args(join_negative_lists(sys.argv[1:] if argv is None else list(argv)))
     return int(importlib.import_module(COMMANDS[args.command]).run(args) or 0)
 
 

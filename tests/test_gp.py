@@ -261,6 +261,21 @@ def test_kernels_validate_their_inputs():
     model = make_gp_model(X, Y, mask, ell, sf2, sn2)
     with pytest.raises(ValueError, match="x must have shape"):
         predict(model, np.zeros(D + 1))
+    # non-finite inputs (a client's review: inf gave the prior silently, NaN gave NaN)
+    for bad in (np.nan, np.inf):
+        with pytest.raises(ValueError, match="x contains NaN or inf"):
+            predict(model, np.full(D, bad))
+    with pytest.raises(ValueError, match="y_mean contains NaN"):
+        make_gp_model(X, Y, mask, ell, sf2, sn2, y_mean=np.full(E, np.nan))
+    for field in ("X", "beta", "iK", "y_mean"):  # a hand-edited model
+        a = np.array(getattr(model, field))
+        a.flat[0] = np.nan
+        with pytest.raises(ValueError, match=f"gp_model.{field} contains NaN"):
+            gp_moments(model._replace(**{field: jnp.asarray(a)}), np.zeros(D), np.eye(D))
+    # predict promotes like gp_moments: a float32 model at a float64 input answers in float64
+    m32 = jax.tree_util.tree_map(lambda a: a.astype(jnp.float32) if a.dtype == jnp.float64 else a, model)
+    assert predict(m32, np.zeros(D))[0].dtype == jnp.float64
+    assert predict(m32, np.zeros(D, np.float32))[0].dtype == jnp.float32
     assert predict(model, [0.0] * D)[0].shape == (E,)  # a list is an array
     with pytest.raises(ValueError, match="positive semi-definite"):
         gp_moments(model, np.zeros(D), -np.eye(D))

@@ -56,12 +56,17 @@ def test_optimiser_improves_expected_return(gp_model, optimised):
 def test_nan_restart_is_never_chosen_and_warm_start(gp_model, optimised):
     params, info = optimised
     bad = params._replace(targets=params.targets.at[0, 0].set(jnp.nan))
-    p2, i2 = optimise_policy(jax.random.PRNGKey(1), gp_model, SPEC, M0, S0, TARGET, W, CFG, init_params=bad)
+    with pytest.raises(ValueError, match="params.targets contains NaN"):  # a concrete warm start is checked
+        optimise_policy(jax.random.PRNGKey(1), gp_model, SPEC, M0, S0, TARGET, W, CFG, init_params=bad)
+    # a traced one (as in the sweep's programs) is not: the NaN restart is dropped
+    p2, i2 = jax.jit(lambda p: optimise_policy(jax.random.PRNGKey(1), gp_model, SPEC, M0, S0, TARGET, W, CFG,
+                                               init_params=p))(bad)
     assert np.isneginf(i2.restart_returns[0]) and np.isnan(i2.initial_returns[0])
     assert int(i2.best_restart) != 0 and np.isfinite(i2.best_return)
     assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree_util.tree_leaves(p2))
     # same key, other restarts identical to the first run
-    np.testing.assert_allclose(i2.restart_returns[1:], info.restart_returns[1:], rtol=1e-12)
+    # (to rounding: the outer jit compiles the restarts' initialisation into the same program)
+    np.testing.assert_allclose(i2.restart_returns[1:], info.restart_returns[1:], rtol=1e-7)
     # warm start from the previous best: restart 0 can only get better
     p3, i3 = optimise_policy(jax.random.PRNGKey(2), gp_model, SPEC, M0, S0, TARGET, W, CFG, init_params=params)
     np.testing.assert_allclose(i3.initial_returns[0], info.best_return, rtol=1e-10)
@@ -135,6 +140,15 @@ def test_linear_policy_lbfgs_runs(gp_model):
     cfg = PolicyOptConfig(n_steps=8, n_restarts=2, optimiser="lbfgs", horizon=10)
     params, info = optimise_policy(jax.random.PRNGKey(0), gp_model, spec, M0, S0, TARGET, W, cfg)
     assert np.isfinite(info.best_return) and info.best_return > np.max(info.initial_returns)
+
+
+def test_optimise_policy_promotes_mixed_dtypes(gp_model):
+    """A float32 or integer initial state with a float64 model runs in float64, as a rollout
+    does (a client's review: the scan's carry was float32 against a float64 loss)."""
+    for m0, s0 in ((np.zeros(2, np.float32), np.eye(2, dtype=np.float32) * 0.01), (np.zeros(2, int), np.eye(2, dtype=int))):
+        params, info = optimise_policy(jax.random.PRNGKey(0), gp_model, SPEC, m0, s0, TARGET, W, CFG)  # CFG: compiled
+        assert params.centres.dtype == jnp.float64 and info.best_return.dtype == jnp.float64
+        assert np.isfinite(info.best_return)
 
 
 def test_optimise_validation(gp_model):

@@ -165,6 +165,15 @@ def test_policy_validation(rbf_setup):
         policy_moments(spec, params._replace(centres=params.centres[:3]), m, s)
     with pytest.raises(ValueError, match="x must have shape"):
         policy_action(spec, params, np.zeros(4))
+    # non-finite inputs and parameters (a client's review: NaN moments, no error)
+    with pytest.raises(ValueError, match="x contains NaN"):
+        policy_action(spec, params, np.full(m.shape, np.nan))
+    with pytest.raises(ValueError, match="params.targets contains NaN"):
+        policy_moments(spec, params._replace(targets=params.targets.at[0, 0].set(np.nan)), m, s)
+    with pytest.raises(ValueError, match="params.log_lengthscales contains NaN or inf"):
+        policy_action(spec, params._replace(log_lengthscales=params.log_lengthscales + np.inf), m)
+    with pytest.raises(ValueError, match=r"m must have shape \(\*,\)"):
+        saturation_moments("sin", np.zeros((1, 1)), np.eye(1), np.ones(1))
     with pytest.raises(ValueError, match="u_max must be strictly positive"):
         saturation_moments("sin", np.zeros(2), np.eye(2), np.array([1.0, 0.0]))
     with pytest.raises(ValueError, match="saturation kind"):

@@ -59,3 +59,41 @@ def test_expected_reward_validation():
         expected_reward(m, s, t, np.array([1.0, -1.0]))
     with pytest.raises(ValueError, match="positive semi-definite"):
         expected_reward(m, -np.eye(2), t, np.ones(2))
+
+
+def _closed_form_moments(m, s, target, W):
+    """E[r], var[r] from |I + sW|^(-1/2) exp(-1/2 d^T W (I + sW)^-1 d): no square root of W."""
+    W = jnp.diag(W) if W.ndim == 1 else W
+    d = m - target
+
+    def e(Wk):
+        M = jnp.eye(m.shape[0]) + s @ Wk
+        return jnp.linalg.det(M) ** -0.5 * jnp.exp(-0.5 * d @ Wk @ jnp.linalg.solve(M, d))
+
+    return e(W), e(2.0 * W) - e(W) ** 2
+
+
+@pytest.mark.parametrize("W", [np.eye(3), np.diag([2.0, 0.0, 1.0]), np.array([2.0, 0.0, 2.0])],
+                         ids=["repeated-eigenvalues", "singular-full", "diagonal-with-zero"])
+def test_expected_reward_gradient_in_the_weights(W):
+    """The weights' derivative is finite and right where W^(1/2)'s (eigh) is not:
+    repeated and zero eigenvalues (a client saw NaN for W = I)."""
+    import jax
+
+    m, t = jnp.array([0.3, -0.1, 0.2]), jnp.array([0.1, 0.0, -0.2])
+    s = jnp.array([[0.1, 0.02, 0.0], [0.02, 0.2, 0.01], [0.0, 0.01, 0.15]])
+    for k in (0, 1):  # E[r], var[r]
+        g = jax.grad(lambda W: expected_reward(m, s, t, W)[k])(jnp.asarray(W))
+        ref = jax.grad(lambda W: _closed_form_moments(m, s, t, W)[k])(jnp.asarray(W))
+        assert np.all(np.isfinite(g))
+        np.testing.assert_allclose(g, ref, rtol=1e-8, atol=1e-12)
+    if W.ndim == 2 and np.all(np.linalg.eigvalsh(W) > 0):  # central differences stay PSD
+        h, dW = 1e-6, np.array([[0.3, 0.1, 0.0], [0.1, -0.2, 0.4], [0.0, 0.4, 0.5]])
+        fd = (expected_reward(m, s, t, W + h * dW)[0] - expected_reward(m, s, t, W - h * dW)[0]) / (2 * h)
+        g = jax.grad(lambda W: expected_reward(m, s, t, W)[0])(jnp.asarray(W))
+        np.testing.assert_allclose(np.sum(g * dW), fd, rtol=1e-6)
+
+
+def test_expected_reward_mean_must_be_a_vector():
+    with pytest.raises(ValueError, match=r"m must have shape \(\*,\), got \(1, 2\)"):
+        expected_reward(np.zeros((1, 2)), np.eye(2), np.zeros(2), np.ones(2))

@@ -302,3 +302,156 @@ def test_a_nan_limit_cannot_reach_the_arm(tmp_path):
         with RunLog(tmp_path / "l.jsonl") as log, SafeRobot(b, cfg, log) as r:
             r.send_velocity(0.5, 0.5)
     assert all(np.isfinite(c[1:]).all() for c in b.sent) and b.sent[-1][1:] == (0.0, 0.0)
+
+
+# --------------------------------------------------------------------------- a client's review (session 15)
+
+
+def test_first_command_after_a_stop_is_not_zeroed(tmp_path):
+    """A stop used to restart the acceleration clock at dt = 0, so the command right after
+    it (every primitive's first step after contact's press, every retry) was clamped to 0
+    and held for a period."""
+    b = KinematicBackend()
+    with RunLog(tmp_path / "l.jsonl") as log, SafeRobot(b, CFG, log) as r:
+        r.send_velocity(0.01, 0.0)
+        r.stop(reason="pressed")
+        sent = r.send_velocity(0.015, -0.005)  # same instant as the stop
+        np.testing.assert_allclose(sent, [0.015, -0.005])  # within a_max * period = 0.02 of 0
+        sent = r.send_velocity(-0.02, 0.0)  # no time since the last command: no change allowed
+        np.testing.assert_allclose(sent, [0.015, -0.005])
+
+
+def test_a_stale_pose_found_by_the_main_loop_is_latched(tmp_path):
+    b = FrozenPose(freeze_at=0.1)
+    with RunLog(tmp_path / "l.jsonl") as log, SafeRobot(b, CFG, log) as r:
+        r.latest_pose()  # the last pose the mocap sends
+        r.sleep_until(1.0)
+        with pytest.raises(StalePose):
+            r.send_velocity(0.01, 0.0)
+        b.freeze_at = 1e9  # the pose is fresh again: the trip still holds
+        with pytest.raises(StalePose, match="watchdog stopped the arm"):
+            r.send_velocity(0.01, 0.0)
+    assert not [c for c in b.sent if c[1] != 0.0]
+
+
+class NanPose(KinematicBackend):
+    def latest_pose(self):
+        p = self.arm.pose()
+        return Pose(p.t, float("nan"), p.z, p.alpha)
+
+
+def test_a_non_finite_pose_is_an_error_even_with_the_box_relaxed(tmp_path):
+    """Lost tracking is named as such, and recovery (box relaxed) never servoes to NaN."""
+    b = NanPose()
+    with RunLog(tmp_path / "l.jsonl") as log, SafeRobot(b, CFG, log) as r:
+        with pytest.raises(WorkspaceExit, match="not finite"):
+            r.send_velocity(0.01, 0.0)
+        with r.recover_motion(), pytest.raises(WorkspaceExit, match="not finite"):
+            r.latest_pose()
+    assert not [c for c in b.sent if c[1] != 0.0]
+
+
+class _Clock:
+    """A robot stand-in with a settable clock and an event log, for the step scheduling."""
+
+    def __init__(self, t):
+        self.t, self.events = t, []
+        self.log = self
+
+    def now(self):
+        return self.t
+
+    def event(self, t, name, **fields):
+        self.events.append((name, fields))
+
+
+def test_a_late_step_is_followed_by_one_full_period_not_a_burst():
+    from softpeg_jax.robot.skills import next_tick
+
+    clock = _Clock(0.05)
+    assert next_tick(clock, 0.0, 0.2) == pytest.approx(0.2)  # on time: the next deadline
+    clock.t = 0.81  # a step that took 0.8 s (a first-call compilation)
+    tick = next_tick(clock, 0.2, 0.2)
+    assert tick == pytest.approx(0.81) and clock.events[0][0] == "overrun"  # start now, no catch-up
+    assert next_tick(clock, tick, 0.2) == pytest.approx(1.01)
+
+
+class _LeavesTheBox:
+    """A robot whose every pose read is a workspace exit (after set_wrist)."""
+
+    def __init__(self):
+        self.stops, self.t = 0, 0.0
+        self.log = _Clock(0.0)
+
+    def now(self):
+        return self.t
+
+    def set_wrist(self, soft):
+        pass
+
+    def latest_pose(self):
+        raise WorkspaceExit("pose left the workspace box; arm stopped")
+
+    def move_to(self, y, z, tol=None, timeout=10.0):
+        self.latest_pose()
+
+    def stop(self, reason="", **fields):
+        self.stops += 1
+
+
+def test_a_workspace_exit_at_a_primitives_first_read_is_its_error_condition():
+    """It used to raise IndexError (nothing observed yet); approach and contact now report
+    the error condition too, instead of ending the run."""
+    from softpeg_jax.robot.skills import Observer, SkillConfig, approach, contact, run_primitive
+
+    robot, cfg = _LeavesTheBox(), SkillConfig()
+    res = run_primitive(robot, "fit", lambda obs: np.zeros(2), 3, cfg, Observer())
+    assert res.status == "error" and "workspace" in res.reason and res.obs.shape == (0, 6) and robot.stops
+    for fn in (approach, contact):
+        res = fn(robot, cfg, Observer())
+        assert res.status == "error" and "workspace" in res.reason
+
+
+def test_a_bad_policy_output_stops_the_arm_with_a_clear_error(tmp_path):
+    from softpeg_jax.robot.skills import Observer, SkillConfig, run_primitive
+
+    b = KinematicBackend(KinematicArm(y=-0.01, z=0.004))
+    with RunLog(tmp_path / "l.jsonl") as log, SafeRobot(b, CFG, log) as r:
+        with pytest.raises(RobotError, match=r"shape \(3,\), expected \(2,\)"):
+            run_primitive(r, "fit", lambda obs: np.zeros(3), 3, SkillConfig(), Observer())
+    assert not [c for c in b.sent if c[1] != 0.0]
+
+
+def test_comma_lists_may_start_with_a_negative_number():
+    from softpeg_jax.cli import join_negative_lists
+
+    argv = ["robot", "run", "--workspace", "-0.02,0.02,-0.01,0.05,-0.5,0.5", "--hole", "-0.3,0.2,0.1",
+            "--rate", "5", "--seed", "-3"]
+    assert join_negative_lists(argv) == ["robot", "run", "--workspace=-0.02,0.02,-0.01,0.05,-0.5,0.5",
+                                         "--hole=-0.3,0.2,0.1", "--rate", "5", "--seed", "-3"]
+
+
+@pytest.mark.parametrize("exc, code", [(RuntimeError("driver fault"), 4), (KeyboardInterrupt(), None)])
+def test_an_error_outside_the_adapter_still_writes_the_summary(tmp_path, monkeypatch, exc, code):
+    """A backend driver's or a policy's own exception: arm stopped, summary.json written,
+    exit code 4 (not 1, 'a primitive failed'); Ctrl-C writes it too, then propagates."""
+    import types
+
+    from softpeg_jax.robot import cli, skills
+
+    def boom(robot, *a, **k):
+        robot.send_velocity(0.01, 0.0)
+        raise exc
+
+    monkeypatch.setattr(skills, "run_skill_graph", boom)
+    args = types.SimpleNamespace(out=str(tmp_path / "out"), rate=5.0, position_only=True)
+    b = KinematicBackend()
+    pols = {p: skills.LoadedPolicy(lambda obs: np.zeros(2), 3, 5.0, "test") for p in skills.LEARNED}
+    if code is None:
+        with pytest.raises(KeyboardInterrupt):
+            cli._run_graph(args, b, CFG, skills.SkillConfig(), pols)
+    else:
+        assert cli._run_graph(args, b, CFG, skills.SkillConfig(), pols) == code
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["success"] is False and summary["stopped"] == type(exc).__name__
+    assert b.sent[-1][1:] == (0.0, 0.0)

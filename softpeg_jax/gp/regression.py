@@ -24,7 +24,7 @@ import optax
 from jax.scipy.linalg import solve_triangular
 
 from .kernels import chol_inverse, chol_solve, default_jitter, masked_gram, se_kernel
-from .validation import check_positive, check_shape, concrete
+from .validation import check_finite, check_positive, check_shape, concrete
 
 __all__ = [
     "GPModel",
@@ -176,7 +176,8 @@ def validate_gp_model(model: "GPModel") -> None:
 
     Shapes: X (N, D), mask (N,) bool, beta (E, N), iK (E, N, N), lengthscales
     (E, D), signal_var, noise_var and y_mean (E,). Values: positive finite
-    lengthscales, signal and noise variances.
+    lengthscales, signal and noise variances; finite X, beta, iK and y_mean
+    (a model from :func:`make_gp_model` holds 0 in its masked rows).
     """
     if not isinstance(model, GPModel):
         raise TypeError(f"expected a GPModel, got {type(model).__name__}")
@@ -196,6 +197,8 @@ def validate_gp_model(model: "GPModel") -> None:
     for name in ("signal_var", "noise_var"):
         check_shape(f"gp_model.{name}", getattr(model, name), (E,))
         check_positive(f"gp_model.{name}", getattr(model, name))
+    for name in ("X", "beta", "iK", "y_mean"):
+        check_finite(f"gp_model.{name}", getattr(model, name))
 
 
 # --------------------------------------------------------------------------
@@ -226,6 +229,7 @@ def make_gp_model(X, Y, mask, lengthscales, signal_var, noise_var, y_mean=None) 
     validate_gp_data(X, Y, mask, lengthscales, signal_var, noise_var)
     if y_mean is not None:
         check_shape("y_mean", y_mean, (np.shape(Y)[1],))
+        check_finite("y_mean", y_mean)
     X = jnp.asarray(X)
     dtype = jnp.result_type(X, Y, lengthscales, signal_var, noise_var)
     X = X.astype(dtype)
@@ -248,14 +252,21 @@ def predict(model: GPModel, x: jnp.ndarray) -> Tuple[jnp.ndarray, jnp.ndarray]:
     """Posterior of the latent f at a deterministic input.
 
     Args: model: GPModel. x: (D,).
-    Returns: mean (E,) (incl. y_mean), var (E,) latent variance (no noise), >= 0.
+    Returns: mean (E,) (incl. y_mean), var (E,) latent variance (no noise), >= 0;
+    in the promotion of the model's and ``x``'s dtypes, as :func:`gp_moments`.
+    The model's factorisation includes the Gram matrix's jitter
+    (:func:`~softpeg_jax.gp.kernels.default_jitter`: 1e-8·s² in float64), so a
+    jitter-free dense reference differs by about that relative amount.
     """
     validate_gp_model(model)
     x = jnp.asarray(x)
     check_shape("x", x, (np.shape(model.X)[1],))
+    check_finite("x", x)
+    dtype = jnp.result_type(model.X, x)
+    X = jnp.asarray(model.X, dtype)
 
     def one(ell, sf2, b, iK):
-        k = se_kernel(model.X, x[None, :].astype(model.X.dtype), ell, sf2)[:, 0]
+        k = se_kernel(X, x[None, :].astype(dtype), ell, sf2)[:, 0]
         k = jnp.where(model.mask, k, 0.0)
         return b @ k, jnp.maximum(sf2 - k @ iK @ k, 0.0)
 

@@ -52,7 +52,8 @@ def check_shape(name: str, x, shape: Sequence[Optional[int]]) -> None:
     if len(xs) != len(shape) or any(
         s is not None and s != d for s, d in zip(shape, xs)
     ):
-        want = tuple("*" if s is None else s for s in shape)
+        dims = ["*" if s is None else str(s) for s in shape]  # * = any length
+        want = f"({dims[0]},)" if len(dims) == 1 else "(" + ", ".join(dims) + ")"
         raise ValueError(f"{name} must have shape {want}, got {xs}")
 
 
@@ -103,9 +104,11 @@ def check_psd(name: str, s, rtol: float = 1e-8) -> None:
         )
 
 
-def check_gaussian(mean_name: str, m, cov_name: str, s, dim: int) -> None:
-    """Check a Gaussian ``N(m, s)`` on ``dim`` dimensions: shapes, finiteness, PSD."""
+def check_gaussian(mean_name: str, m, cov_name: str, s, dim: Optional[int]) -> None:
+    """Check a Gaussian ``N(m, s)`` on ``dim`` dimensions (None: any, ``m``'s length):
+    shapes, finiteness, PSD."""
     check_shape(mean_name, m, (dim,))
+    dim = np.shape(m)[0] if dim is None else dim
     check_shape(cov_name, s, (dim, dim))
     check_finite(mean_name, m)
     check_psd(cov_name, s)

@@ -21,7 +21,7 @@ from ..gp.validation import check_gaussian
 from ..policy import PolicySpec, validate_policy_params
 from ..policy.linear import init_linear
 from ..policy.rbf import init_rbf
-from .rollout import expected_return_core, validate_rollout_inputs
+from .rollout import expected_return_core, rollout_dtype, validate_rollout_inputs
 
 __all__ = ["PolicyOptConfig", "PolicyOptInfo", "optimise_policy", "select_best"]
 
@@ -119,12 +119,10 @@ def optimise_policy(key, gp_model: GPModel, spec: PolicySpec, m0, s0, target, we
     Returns: (best params, PolicyOptInfo).
     """
     check_gaussian("m0", m0, "s0", s0, spec.state_dim)
-    m0 = jnp.asarray(m0)
-    if not jnp.issubdtype(m0.dtype, jnp.floating):
-        m0 = m0.astype(jnp.float32)
-    s0 = jnp.asarray(s0, m0.dtype)
-    target = jnp.asarray(target, m0.dtype)
-    weights = jnp.asarray(weights, m0.dtype)
+    # the dtype the loss is computed in (rollout_core's): restarts and best values carry it too
+    dtype = rollout_dtype(gp_model, init_params, m0, s0)
+    m0, s0 = jnp.asarray(m0, dtype), jnp.asarray(s0, dtype)
+    target, weights = jnp.asarray(target, dtype), jnp.asarray(weights, dtype)
     inits = _random_inits(key, spec, m0, s0, config.n_restarts)
     if init_params is not None:
         validate_policy_params(spec, init_params)

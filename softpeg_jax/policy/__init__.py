@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..gp.validation import check_count, check_gaussian, check_shape, concrete
+from ..gp.validation import check_count, check_finite, check_gaussian, check_shape, concrete
 from .linear import LinearPolicyParams, init_linear, linear_action, linear_moments
 from .rbf import RBFPolicyParams, init_rbf, rbf_action, rbf_moments, rbf_weights
 from .saturation import SATURATIONS, _saturation_moments_core, saturate, saturation_moments, sin_moments
@@ -87,6 +87,8 @@ def validate_policy_params(spec: PolicySpec, params) -> None:
             raise ValueError(f"linear policy needs LinearPolicyParams, got {type(params).__name__}")
         check_shape("params.weight", params.weight, (F, D))
         check_shape("params.bias", params.bias, (F,))
+    for name, leaf in params._asdict().items():
+        check_finite(f"params.{name}", leaf)
 
 
 def init_policy(key, spec: PolicySpec, init_mean, init_cov) -> PolicyParams:
@@ -146,6 +148,7 @@ def policy_action(spec: PolicySpec, params, x) -> jnp.ndarray:
     """Deterministic saturated action u (F,) at state x (D,) (simulator / robot)."""
     validate_policy_params(spec, params)
     check_shape("x", x, (spec.state_dim,))
+    check_finite("x", x)
     return policy_action_core(spec, params, jnp.asarray(x))
 
 

@@ -97,8 +97,8 @@ def saturation_moments(kind: str, m, v, u_max) -> Tuple[jnp.ndarray, jnp.ndarray
     m = jnp.asarray(m)
     dtype = jnp.result_type(m, v, jnp.float32)
     m = m.astype(dtype)
-    F = m.shape[0] if m.ndim == 1 else -1
-    check_gaussian("m", m, "v", v, F)
+    check_gaussian("m", m, "v", v, None)
+    F = m.shape[0]
     check_shape("u_max", u_max, (F,))
     check_positive("u_max", u_max)
     return _saturation_moments_core(kind, m, jnp.asarray(v, dtype), jnp.asarray(u_max, dtype))

@@ -302,11 +302,20 @@ def _run_graph(args, backend, safety, cfg, pols) -> int:
         atomic_write_json(out / "summary.json", {"success": False, "stopped": type(e).__name__, "message": str(e)})
         print(f"softpeg robot: arm stopped: {type(e).__name__}: {e} (log: {log.path})", file=sys.stderr)
         return 3
+    except KeyboardInterrupt:
+        atomic_write_json(out / "summary.json", {"success": False, "stopped": "KeyboardInterrupt",
+                                                 "message": "interrupted (Ctrl-C)"})
+        raise
+    except Exception as e:  # noqa: BLE001 - a backend driver's or a policy's own error: the arm is stopped
+        atomic_write_json(out / "summary.json", {"success": False, "stopped": type(e).__name__, "message": str(e)})
+        print(f"softpeg robot: arm stopped after an error outside the adapter: {type(e).__name__}: {e} "
+              f"(log: {log.path})", file=sys.stderr)
+        return 4
     finally:
         log.close()
     summary = {"success": res.success, "failed_at": res.failed_at, "attempts": res.attempts,
                "primitives": [{"name": r.name, "status": r.status, "n_steps": r.n_steps, "reason": r.reason,
-                               "final_obs": r.obs[-1].tolist()} for r in res.results]}
+                               "final_obs": r.obs[-1].tolist() if len(r.obs) else None} for r in res.results]}
     atomic_write_json(out / "summary.json", summary)
     print(f"skill graph {'succeeded' if res.success else 'failed at ' + str(res.failed_at)}; "
           f"attempts {res.attempts}; log {log.path}")
@@ -347,6 +356,10 @@ def _learn(args, backend, safety, learner, prev, horizons, cfg) -> int:
         print(f"softpeg robot: arm stopped: {type(e).__name__}: {e}; saved trials are kept, "
               f"re-run to resume (log: {log.path})", file=sys.stderr)
         return 3
+    except Exception as e:  # noqa: BLE001 - a backend driver's own error: the arm is stopped
+        print(f"softpeg robot: arm stopped after an error outside the adapter: {type(e).__name__}: {e}; "
+              f"saved trials are kept, re-run to resume (log: {log.path})", file=sys.stderr)
+        return 4
     finally:
         log.close()
     print(f"{args.primitive}: {learner.cfg.n_total} trials in {learner.dir}")

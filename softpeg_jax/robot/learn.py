@@ -314,6 +314,9 @@ class RobotLearner:
         robot.log.event(robot.now(), "learn_trial_start", primitive=self.cfg.primitive, trial=i, kind=kind)
         res = run_primitive(robot, self.cfg.primitive, controller, self.cfg.T, skill_cfg, observer)
         robot.stop(reason="trial end")
+        if len(res.obs) == 0:
+            raise RobotError(f"{self.cfg.primitive} stopped before its first observation ({res.reason}); "
+                             "trial not recorded, run again to retry")
         err = float(abs(res.obs[-1][self.spec.important_idx] - self.spec.target[self.spec.important_idx]))
         record = dict(obs=res.obs, actions=res.actions, kind=np.str_(kind), status=np.str_(res.status),
                       error=np.float64(err), success=np.bool_(err < self.spec.success_tol),

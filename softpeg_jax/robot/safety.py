@@ -199,6 +199,9 @@ class SafeRobot:
             if problem is not None:
                 self._trip("stale pose", problem=problem)
                 raise StalePose(f"{problem}; arm stopped")
+            if not np.all(np.isfinite(pose.as_array())):  # lost tracking: checked even with the box relaxed
+                self.stop(reason="non-finite pose", pose=pose.to_json())
+                raise WorkspaceExit(f"pose {pose.as_array().tolist()} is not finite (tracking lost?); arm stopped")
             if self._check_box and not self.config.inside(pose):
                 self.stop(reason="workspace exit", pose=pose.to_json())
                 raise WorkspaceExit(f"pose {pose.as_array().round(4).tolist()} left the workspace box; arm stopped")
@@ -233,9 +236,12 @@ class SafeRobot:
             return cmd
 
     def stop(self, reason: str = "stop", **fields) -> None:
+        """Zero velocity at once. The next command is clamped against zero with a full
+        period's allowance (``a_max * period``), as a command held for that period
+        (the first command after a stop used to be clamped to 0 by dt = 0)."""
         with self._lock:
             self._s.last_cmd = np.zeros(2)
-            self._s.last_cmd_t = self._now_safe()
+            self._s.last_cmd_t = None
             self._s.moving = False
             try:
                 self.backend.stop()
@@ -273,6 +279,8 @@ class SafeRobot:
             return float("nan")
 
     def _trip(self, reason: str, **fields) -> None:
+        """Stop and latch: every later pose read or command raises (the run ends)."""
+        self._s.tripped = reason
         self.stop(reason=reason, **fields)
         self.log.event(self._now_safe(), "watchdog", reason=reason, **fields)
 
@@ -292,7 +300,6 @@ class SafeRobot:
                     elif self._s.last_cmd_t is not None and now - self._s.last_cmd_t > self.config.stale_after:
                         reason = "no command refresh"
                 if reason is not None:
-                    self._s.tripped = reason
                     try:
                         self._trip(reason)
                     except Exception as e:  # noqa: BLE001 - keep watching; the main loop sees `tripped`

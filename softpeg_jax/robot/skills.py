@@ -37,7 +37,7 @@ from typing import Callable
 
 import numpy as np
 
-from .interface import Pose, WorkspaceExit
+from .interface import Pose, RobotError, WorkspaceExit
 
 LEARNED = ("fit", "align", "insertion")
 ORDER = ("approach", "contact") + LEARNED
@@ -127,33 +127,55 @@ class GraphResult:
     failed_at: str | None = None
 
 
+def next_tick(robot, tick: float, period: float) -> float:
+    """The deadline after ``tick``: ``tick + period``, or now if the loop is already
+    past it (an overrun, logged). A late step is followed by one full period, not
+    by a burst of catch-up commands sent back to back."""
+    tick += period
+    now = robot.now()
+    if now > tick:
+        robot.log.event(now, "overrun", late=now - tick)
+        return now
+    return tick
+
+
+def _action(controller: Controller, obs, name: str, robot) -> np.ndarray:
+    action = np.asarray(controller(obs), dtype=np.float64)
+    if action.shape != (2,):
+        robot.stop(reason=f"{name}: bad policy output", shape=list(action.shape))
+        raise RobotError(f"the {name} policy returned an action of shape {action.shape}, expected (2,) "
+                         "[ydot, zdot]; arm stopped")
+    return action
+
+
 def run_primitive(robot, name: str, controller: Controller, horizon: int, cfg: SkillConfig,
                   observer: Observer) -> PrimitiveResult:
-    """``horizon`` steps of ``controller`` at ``cfg.rate``; conditions from the primitive spec."""
+    """``horizon`` steps of ``controller`` at ``cfg.rate``; conditions from the primitive spec.
+    A workspace exit (from the first pose read on) is the error condition: status 'error'."""
     prims = _primitives()
     spec = prims.get_spec(name)
     robot.log.event(robot.now(), "primitive_start", primitive=name, horizon=horizon)
-    robot.set_wrist(bool(spec.mode))
     obs_l, act_l = [], []
-    tick = robot.now()
     status, reason = None, ""
     try:
+        robot.set_wrist(bool(spec.mode))
+        tick = robot.now()
         for k in range(horizon):
             obs = observer(robot.latest_pose())
             obs_l.append(obs)
             if bool(prims.error(spec, obs)):
                 status, reason = "error", f"outside the operating range of {name} at step {k}"
                 break
-            action = np.asarray(controller(obs), dtype=np.float64).reshape(2)
+            action = _action(controller, obs, name, robot)
             sent = robot.send_velocity(action[0], action[1], primitive=name, step=k, obs=obs, cmd_raw=action)
             act_l.append(sent)
-            tick += cfg.period
+            tick = next_tick(robot, tick, cfg.period)
             robot.sleep_until(tick)
         else:
             obs_l.append(observer(robot.latest_pose()))
     except WorkspaceExit as e:
         status, reason = "error", str(e)
-    final = obs_l[-1]
+    final = obs_l[-1] if obs_l else None  # None: the box was left before the first observation
     if status is None:
         ok = bool(prims.transition(spec, final))
         status = "transition" if ok else "fail"
@@ -161,12 +183,26 @@ def run_primitive(robot, name: str, controller: Controller, horizon: int, cfg: S
             reason = f"transition condition not met at T (error {np.abs(final - np.asarray(spec.target))[spec.important_idx]:.4g})"
     if status != "transition":
         robot.stop(reason=f"{name}: {status}")
-    robot.log.event(robot.now(), "primitive_end", primitive=name, status=status, reason=reason,
-                    final_obs=final, success=bool(prims.success(spec, final)))
-    return PrimitiveResult(name, status, np.asarray(obs_l), np.asarray(act_l).reshape(-1, 2), reason)
+    robot.log.event(robot.now(), "primitive_end", primitive=name, status=status, reason=reason, final_obs=final,
+                    success=final is not None and bool(prims.success(spec, final)))
+    return PrimitiveResult(name, status, np.asarray(obs_l).reshape(-1, 6), np.asarray(act_l).reshape(-1, 2), reason)
+
+
+def _workspace_error(robot, name: str, e: WorkspaceExit) -> PrimitiveResult:
+    """approach's or contact's result when the box was left: the error condition."""
+    robot.log.event(robot.now(), "primitive_end", primitive=name, status="error", reason=str(e))
+    return PrimitiveResult(name, "error", np.zeros((0, 6)), np.zeros((0, 2)), str(e))
 
 
 def approach(robot, cfg: SkillConfig, observer: Observer) -> PrimitiveResult:
+    """Rigid wrist; position control to the approach target. A workspace exit: status 'error'."""
+    try:
+        return _approach(robot, cfg, observer)
+    except WorkspaceExit as e:
+        return _workspace_error(robot, "approach", e)
+
+
+def _approach(robot, cfg: SkillConfig, observer: Observer) -> PrimitiveResult:
     prims = _primitives()
     spec = prims.get_spec("approach")
     robot.log.event(robot.now(), "primitive_start", primitive="approach")
@@ -182,7 +218,15 @@ def approach(robot, cfg: SkillConfig, observer: Observer) -> PrimitiveResult:
 
 
 def contact(robot, cfg: SkillConfig, observer: Observer) -> PrimitiveResult:
-    """Soft wrist; descend until the tip touches the surface, then press ``cfg.press``."""
+    """Soft wrist; descend until the tip touches the surface, then press ``cfg.press``.
+    A workspace exit: status 'error'."""
+    try:
+        return _contact(robot, cfg, observer)
+    except WorkspaceExit as e:
+        return _workspace_error(robot, "contact", e)
+
+
+def _contact(robot, cfg: SkillConfig, observer: Observer) -> PrimitiveResult:
     prims = _primitives()
     spec = prims.get_spec("contact")
     robot.log.event(robot.now(), "primitive_start", primitive="contact")
@@ -206,7 +250,7 @@ def contact(robot, cfg: SkillConfig, observer: Observer) -> PrimitiveResult:
             return PrimitiveResult("contact", "fail", np.asarray(obs_l), np.asarray(act_l).reshape(-1, 2),
                                    "no surface contact within the timeout")
         act_l.append(robot.send_velocity(2.0 * (y_hold - obs[0]), -cfg.contact_speed, primitive="contact"))
-        tick += dt
+        tick = next_tick(robot, tick, dt)
         robot.sleep_until(tick)
     robot.stop(reason="contact: pressed")
     observer.reset()
@@ -243,12 +287,29 @@ def reach_start(robot, primitive: str, policies: dict, horizons: dict, cfg: Skil
     return True
 
 
+def warm_up(controllers: dict | None = None) -> None:
+    """Call the learned primitives' conditions (and the pure ``controllers`` given)
+    once, before the arm moves: first calls compile (about a second), which would
+    otherwise delay a primitive's first step. The skill graph warms the conditions
+    only (a caller's controller may keep state); the restored and the fresh
+    policies are warmed when they are built."""
+    prims = _primitives()
+    for p in LEARNED:
+        spec = prims.get_spec(p)
+        obs = np.asarray(spec.target, dtype=np.float64)
+        for cond in (prims.precondition, prims.error, prims.transition, prims.success):
+            bool(cond(spec, obs))
+        if controllers and p in controllers:
+            np.asarray(controllers[p](obs))
+
+
 def run_skill_graph(robot, policies: dict, horizons: dict, cfg: SkillConfig) -> GraphResult:
     """The whole graph with conditions and retries. ``policies[name]`` maps obs (6,) -> (2,)."""
     prims = _primitives()
     missing = [p for p in LEARNED if p not in policies]
     if missing:
         raise ValueError(f"no policy for primitive(s) {missing}")
+    warm_up()
     observer = Observer()
     results: list[PrimitiveResult] = []
     attempts = {p: 0 for p in ORDER}
@@ -279,10 +340,14 @@ def run_skill_graph(robot, policies: dict, horizons: dict, cfg: SkillConfig) -> 
                 results.extend(sub)
                 if not reached:
                     continue
-            obs0 = observer(robot.latest_pose())
+            attempts[p] += 1
+            try:
+                obs0 = observer(robot.latest_pose())
+            except WorkspaceExit as e:  # the error condition, before the first step
+                results.append(PrimitiveResult(p, "error", np.zeros((0, 6)), np.zeros((0, 2)), str(e)))
+                continue
             robot.log.event(robot.now(), "precondition", primitive=p,
                             satisfied=bool(prims.precondition(spec, obs0)), obs=obs0)
-            attempts[p] += 1
             r = run_primitive(robot, p, policies[p], horizons[p], cfg, observer)
             results.append(r)
             if r.status == "transition":
@@ -325,6 +390,7 @@ def restore_run_policies(run_dir: str, variant: str, session: int = 0, primitive
                               horizon=int(rp.train_config.T),
                               control_hz=float(rp.train_config.env.control_hz),
                               source=f"{run_dir}:{p}/{variant}/session{session}")
+    warm_up({p: lp.controller for p, lp in out.items()})
     return out
 
 
@@ -352,6 +418,7 @@ def fresh_policies(variant: str, seed: int = 0, n_basis: int = 10) -> dict:
         fn = jax.jit(lambda obs, ctrl=ctrl: ctrl(obs)[0])
         out[p] = LoadedPolicy(controller=lambda obs, fn=fn: np.asarray(fn(jnp.asarray(obs))),
                               horizon=tcfg.T, control_hz=float(tcfg.env.control_hz), source=f"fresh:{p}/{variant}")
+    warm_up({p: lp.controller for p, lp in out.items()})
     return out
 
 
@@ -359,6 +426,6 @@ def horizons_for(policies: dict, cfg: SkillConfig) -> dict:
     return {p: int(cfg.horizons.get(p, policies[p].horizon)) for p in LEARNED}
 
 
-__all__ = ["SkillConfig", "Observer", "run_primitive", "run_skill_graph", "reach_start", "approach",
+__all__ = ["SkillConfig", "Observer", "run_primitive", "next_tick", "warm_up", "run_skill_graph", "reach_start", "approach",
            "contact", "lift", "restore_run_policies", "fresh_policies", "horizons_for", "LoadedPolicy",
            "REAL_ROBOT_HORIZONS"]
