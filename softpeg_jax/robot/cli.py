@@ -281,6 +281,12 @@ def _restore_hint(args, variant: str) -> str:
     return ""
 
 
+def _outside(e: Exception) -> str:
+    from softpeg_jax.robot.interface import RobotError
+
+    return "" if isinstance(e, RobotError) else " after an error outside the adapter"
+
+
 def _run_graph(args, backend, safety, cfg, pols) -> int:
     import time
     from pathlib import Path
@@ -298,19 +304,14 @@ def _run_graph(args, backend, safety, cfg, pols) -> int:
                       rate=args.rate, position_only=args.position_only)
             res = skills.run_skill_graph(robot, {p: lp.controller for p, lp in pols.items()},
                                          skills.horizons_for(pols, cfg), cfg)
-    except RobotError as e:
-        atomic_write_json(out / "summary.json", {"success": False, "stopped": type(e).__name__, "message": str(e)})
-        print(f"softpeg robot: arm stopped: {type(e).__name__}: {e} (log: {log.path})", file=sys.stderr)
-        return 3
     except KeyboardInterrupt:
         atomic_write_json(out / "summary.json", {"success": False, "stopped": "KeyboardInterrupt",
                                                  "message": "interrupted (Ctrl-C)"})
         raise
-    except Exception as e:  # noqa: BLE001 - a backend driver's or a policy's own error: the arm is stopped
+    except Exception as e:  # noqa: BLE001 - the safety layer's (3) or a driver's / policy's own error (4)
         atomic_write_json(out / "summary.json", {"success": False, "stopped": type(e).__name__, "message": str(e)})
-        print(f"softpeg robot: arm stopped after an error outside the adapter: {type(e).__name__}: {e} "
-              f"(log: {log.path})", file=sys.stderr)
-        return 4
+        print(f"softpeg robot: arm stopped{_outside(e)}: {type(e).__name__}: {e} (log: {log.path})", file=sys.stderr)
+        return 3 if isinstance(e, RobotError) else 4
     finally:
         log.close()
     summary = {"success": res.success, "failed_at": res.failed_at, "attempts": res.attempts,
@@ -352,14 +353,10 @@ def _learn(args, backend, safety, learner, prev, horizons, cfg) -> int:
                     break
                 print(f"{args.primitive} trial {info['trial']} ({info['kind']}): {info['status']}, "
                       f"error {info['error']:.4g}, predicted return {info['predicted_return']:.4g}", flush=True)
-    except RobotError as e:
-        print(f"softpeg robot: arm stopped: {type(e).__name__}: {e}; saved trials are kept, "
+    except Exception as e:  # noqa: BLE001 - the safety layer's (3) or a driver's own error (4)
+        print(f"softpeg robot: arm stopped{_outside(e)}: {type(e).__name__}: {e}; saved trials are kept, "
               f"re-run to resume (log: {log.path})", file=sys.stderr)
-        return 3
-    except Exception as e:  # noqa: BLE001 - a backend driver's own error: the arm is stopped
-        print(f"softpeg robot: arm stopped after an error outside the adapter: {type(e).__name__}: {e}; "
-              f"saved trials are kept, re-run to resume (log: {log.path})", file=sys.stderr)
-        return 4
+        return 3 if isinstance(e, RobotError) else 4
     finally:
         log.close()
     print(f"{args.primitive}: {learner.cfg.n_total} trials in {learner.dir}")

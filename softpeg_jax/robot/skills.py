@@ -189,7 +189,7 @@ def run_primitive(robot, name: str, controller: Controller, horizon: int, cfg: S
 
 
 def _workspace_error(robot, name: str, e: WorkspaceExit) -> PrimitiveResult:
-    """approach's or contact's result when the box was left: the error condition."""
+    """The result of a primitive that left the box before its first observation: the error condition."""
     robot.log.event(robot.now(), "primitive_end", primitive=name, status="error", reason=str(e))
     return PrimitiveResult(name, "error", np.zeros((0, 6)), np.zeros((0, 2)), str(e))
 
@@ -344,7 +344,7 @@ def run_skill_graph(robot, policies: dict, horizons: dict, cfg: SkillConfig) -> 
             try:
                 obs0 = observer(robot.latest_pose())
             except WorkspaceExit as e:  # the error condition, before the first step
-                results.append(PrimitiveResult(p, "error", np.zeros((0, 6)), np.zeros((0, 2)), str(e)))
+                results.append(_workspace_error(robot, p, e))
                 continue
             robot.log.event(robot.now(), "precondition", primitive=p,
                             satisfied=bool(prims.precondition(spec, obs0)), obs=obs0)
