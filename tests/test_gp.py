@@ -82,7 +82,8 @@ def test_nlml_analytic_derivative_matches_dense_autodiff_and_differences():
     np.testing.assert_allclose(tangent, jnp.sum(got[2]), rtol=1e-12)
     Xc = jnp.asarray(np.where(mask[:, None], X, 0.0))
     f = lambda X_, y_, l, s, n: nlml(X_, y_, args[2], l, s, n)  # noqa: E731
-    check_grads(f, (Xc, args[1], ell, sf2, sn2), order=2, modes=("fwd", "rev"), eps=1e-5, atol=1e-5, rtol=1e-5)
+    # jitted: each transform check_grads takes compiles once (eager dispatch was 3x slower)
+    check_grads(jax.jit(f), (Xc, args[1], ell, sf2, sn2), order=2, modes=("fwd", "rev"), eps=1e-5, atol=1e-5, rtol=1e-5)
 
 
 def test_nlml_derivative_edge_cases():

@@ -116,9 +116,9 @@ def test_moment_match_is_the_same_with_the_fused_kernel(monkeypatch, filled):
         jax.clear_caches()
         used = pad_for_pair_sums(model) if pad else model
         f = lambda m, s: gp_moments(used, m, s)  # noqa: E731
-        out = f(jnp.asarray(m), jnp.asarray(s))
-        grads = jax.grad(lambda m, s: jnp.sum(f(m, s)[1] * jnp.arange(9.0).reshape(3, 3)), argnums=(0, 1))(
-            jnp.asarray(m), jnp.asarray(s))
+        both = jax.jit(lambda m, s: (f(m, s), jax.grad(  # one program: eager interpret mode is slow
+            lambda m, s: jnp.sum(f(m, s)[1] * jnp.arange(9.0).reshape(3, 3)), argnums=(0, 1))(m, s)))
+        out, grads = both(jnp.asarray(m), jnp.asarray(s))
         return out + grads
 
     reference = run("xla")
