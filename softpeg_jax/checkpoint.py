@@ -38,8 +38,13 @@ class CheckpointError(RuntimeError):
 # --------------------------------------------------------------------------- files
 
 
+def _json_text(obj: Any) -> str:
+    """The run folder's JSON (non-finite numbers as ``NaN``/``Infinity``, as Python's json reads)."""
+    return json.dumps(obj, indent=1, allow_nan=True) + "\n"
+
+
 def _write_json(path: str, obj: Any) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=1, allow_nan=True) + "\n")
+    atomic_write_text(path, _json_text(obj))
 
 
 # --------------------------------------------------------------------------- pytrees <-> trees
@@ -317,12 +322,19 @@ class RunFolder:
     # outputs --------------------------------------------------------------------
 
     def write_outputs(self, results: dict) -> None:
-        """results.json, table.md and fig4.png (each written atomically)."""
+        """fig4.png, table.md, then results.json, each written atomically.
+
+        The table's and the JSON's text are made first, then the figure is written:
+        a failure in any of them (matplotlib, a bad value, an unwritable fig4.png)
+        leaves the folder's files as they were. results.json, which marks a
+        finished run, comes last."""
         from softpeg_jax import report
 
-        _write_json(os.path.join(self.path, "results.json"), results)
-        atomic_write_text(os.path.join(self.path, "table.md"), report.markdown_table(results))
+        table = report.markdown_table(results)
+        text = _json_text(results)
         report.plot_fig4(results, os.path.join(self.path, "fig4.png"))
+        atomic_write_text(os.path.join(self.path, "table.md"), table)
+        atomic_write_text(os.path.join(self.path, "results.json"), text)
 
 
 # --------------------------------------------------------------------------- restore API

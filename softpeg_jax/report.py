@@ -7,9 +7,12 @@ finished run: ``plot_fig4(json.load(open("DIR/results.json")), "fig.png")``
 
 from __future__ import annotations
 
+import io
 import math
 
 import numpy as np
+
+from softpeg_jax.fileio import atomic_write_bytes
 
 TABLE_TRIALS = (1, 5, 10, 20)
 UNITS = {"fit": "m", "align": "rad", "insertion": "m"}
@@ -42,7 +45,12 @@ def trials_to_converge(success: np.ndarray) -> np.ndarray:
 
 
 def mann_whitney(a: np.ndarray, b: np.ndarray) -> float:
-    """Two-sided Mann–Whitney U p-value (nan-safe; nan if a side is empty or constant ties)."""
+    """Two-sided Mann–Whitney U p-value (scipy's ``method='auto'``: exact for small samples
+    without ties, else the normal approximation with tie and continuity corrections).
+
+    Non-finite values are left out; nan if a side is then empty; 1.0 if every value of
+    both sides is the same.
+    """
     from scipy import stats
 
     a = np.asarray(a, float)
@@ -55,8 +63,31 @@ def mann_whitney(a: np.ndarray, b: np.ndarray) -> float:
     return float(stats.mannwhitneyu(a, b, alternative="two-sided").pvalue)
 
 
+def session_std(x: np.ndarray, axis: int = 0) -> np.ndarray:
+    """Sample standard deviation (ddof = 1) over the finite values along ``axis``;
+    0 where fewer than two are finite (the spread of one session is shown as 0)."""
+    x = np.asarray(x, float)
+    finite = np.isfinite(x)
+    n = np.sum(finite, axis=axis, keepdims=True)
+    mean = np.sum(np.where(finite, x, 0.0), axis=axis, keepdims=True) / np.maximum(n, 1)
+    dev = np.where(finite, x - mean, 0.0)
+    var = np.sum(dev * dev, axis=axis, keepdims=True) / np.maximum(n - 1, 1)
+    return np.squeeze(np.where(n >= 2, np.sqrt(var), 0.0), axis=axis)
+
+
+def table_trials(n_learning_trials: int) -> list[int]:
+    """The learning trials the table shows: those of TABLE_TRIALS that ran, and the last."""
+    return sorted({t for t in TABLE_TRIALS if t <= n_learning_trials} | {n_learning_trials})
+
+
 def summarise(results: dict) -> dict:
-    """Per primitive and variant: errors at TABLE_TRIALS, convergence, success, p-values."""
+    """Per primitive and variant: errors (mean and sample std over sessions) at the
+    table's trials, convergence, success; per primitive the low-vs-full tests.
+
+    A session with a non-finite error (a caught numerical failure) is left out of the
+    error statistics and the tests (``n_sessions_tested`` says how many remain) and
+    counts as a failure in the success rates.
+    """
     out = {}
     for primitive, per_var in results["results"].items():
         out[primitive] = {}
@@ -68,9 +99,10 @@ def summarise(results: dict) -> dict:
                 "n_sessions": int(err.shape[0]),
                 "n_trials": int(err.shape[1]),
                 "error_at": {
-                    t: (float(np.nanmean(err[:, t - 1])), float(np.nanstd(err[:, t - 1])))
-                    for t in TABLE_TRIALS if t <= err.shape[1]
+                    t: (float(np.nanmean(err[:, t - 1])), float(session_std(err[:, t - 1])))
+                    for t in table_trials(err.shape[1])
                 },
+                # equal to final_success_rate: a session has converged iff its last trial succeeded
                 "converged_fraction": float(np.mean(np.isfinite(conv))),
                 "trials_to_converge_median": float(np.nanmedian(conv)) if np.any(np.isfinite(conv)) else math.nan,
                 "final_success_rate": float(np.mean(succ[:, -1])),
@@ -86,13 +118,24 @@ def summarise(results: dict) -> dict:
         if "low" in per_var and "full" in per_var:
             lo = np.asarray(per_var["low"]["error"], float)
             fu = np.asarray(per_var["full"]["error"], float)
+            lo_m, fu_m = _session_means(lo), _session_means(fu)
             out[primitive]["_test"] = {
                 "final_error_p": mann_whitney(lo[:, -1], fu[:, -1]),
-                "mean_error_p": mann_whitney(np.nanmean(lo, 1), np.nanmean(fu, 1)),
-                "low_mean_error": float(np.nanmean(lo)),
-                "full_mean_error": float(np.nanmean(fu)),
+                "mean_error_p": mann_whitney(lo_m, fu_m),
+                # the means of what mean_error_p compares: the per-session mean errors
+                "low_mean_error": float(np.nanmean(lo_m)) if np.any(np.isfinite(lo_m)) else math.nan,
+                "full_mean_error": float(np.nanmean(fu_m)) if np.any(np.isfinite(fu_m)) else math.nan,
+                "n_sessions_tested": {"low": [int(np.isfinite(lo[:, -1]).sum()), int(np.isfinite(lo_m).sum())],
+                                      "full": [int(np.isfinite(fu[:, -1]).sum()), int(np.isfinite(fu_m).sum())]},
+                "n_sessions": {"low": int(lo.shape[0]), "full": int(fu.shape[0])},
             }
     return out
+
+
+def _session_means(err: np.ndarray) -> np.ndarray:
+    """(sessions,) mean error over the trials; nan for a session with a non-finite one."""
+    return np.where(np.all(np.isfinite(err), axis=1), np.mean(np.where(np.isfinite(err), err, 0.0), axis=1),
+                    np.nan)
 
 
 # results.json stays in SI units (m, rad); the table and the plot show mm and degrees
@@ -125,9 +168,10 @@ def markdown_table(results: dict) -> str:
         part = results["partial"]
         lines += [f"Interrupted run: finished {', '.join(part['finished'])} of the planned "
                   f"{', '.join(part['planned'])}.", ""]
-    trials = [t for t in TABLE_TRIALS if t <= int(cfg.get("n_learning_trials", 20))]
+    n_trials = {row["n_trials"] for per in summ.values() for k, row in per.items() if not k.startswith("_")}
+    trials = table_trials(max(n_trials) if n_trials else int(cfg.get("n_learning_trials", 20)))
     head = ["primitive", "variant"] + [f"error @ trial {t}" for t in trials] + [
-        "trials to converge (median of the converged)", "converged", "success @ last trial", "eval success",
+        "trials to converge (median of the converged)", "success @ last trial (= converged)", "eval success",
         "eval chain success", "eval skill graph"]
     lines.append("| " + " | ".join(head) + " |")
     lines.append("|" + "---|" * len(head))
@@ -135,27 +179,35 @@ def markdown_table(results: dict) -> str:
         for v, row in per_var.items():
             if v.startswith("_"):
                 continue
-            cells = [primitive, v] + [_fmt(row["error_at"][t], primitive) for t in trials]
+            cells = [primitive, v] + [_fmt(row["error_at"][t], primitive) if t in row["error_at"] else "—"
+                                      for t in trials]
             conv = row["trials_to_converge_median"]
             cells += [
-                "—" if not np.isfinite(conv) else f"{conv:.0f}",
-                f"{row['converged_fraction']:.0%}",
+                "—" if not np.isfinite(conv) else f"{conv:g}",
                 f"{row['final_success_rate']:.0%}",
                 f"{row['eval_success_rate']:.0%}" if "eval_success_rate" in row else "—",
                 f"{row['eval_chain_success_rate']:.0%}" if "eval_chain_success_rate" in row else "—",
                 f"{row['eval_graph_success_rate']:.0%}" if "eval_graph_success_rate" in row else "—",
             ]
             lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", "Significance (two-sided Mann–Whitney U, low vs full):", ""]
-    for primitive, per_var in summ.items():
-        t = per_var.get("_test")
-        if t:
-            scale, u = _display(primitive)
-            lines.append(
-                f"- {primitive}: final-trial error p = {t['final_error_p']:.3g}; "
-                f"per-session mean error p = {t['mean_error_p']:.3g} "
-                f"(mean error low {t['low_mean_error'] * scale:.4g} vs full {t['full_mean_error'] * scale:.4g} {u})"
-            )
+    lines += ["", "Errors: mean ± sample standard deviation (ddof = 1) over the sessions, at the end "
+              "of the learning trial; *trials to converge*: the first trial from which every later "
+              "one succeeds (a session has converged iff its last trial succeeded)."]
+    tests = [(p, per["_test"]) for p, per in summ.items() if "_test" in per]
+    if tests:
+        lines += ["", "Significance (two-sided Mann–Whitney U, low vs full):", ""]
+    for primitive, t in tests:
+        scale, u = _display(primitive)
+        n, tested = t["n_sessions"], t["n_sessions_tested"]
+        left_out = "" if tested["low"] == [n["low"]] * 2 and tested["full"] == [n["full"]] * 2 else (
+            f"; sessions tested low {tested['low'][0]}/{tested['low'][1]} of {n['low']}, full "
+            f"{tested['full'][0]}/{tested['full'][1]} of {n['full']} (final/mean; non-finite errors left out)")
+        lines.append(
+            f"- {primitive}: final-trial error p = {t['final_error_p']:.3g}; "
+            f"per-session mean error p = {t['mean_error_p']:.3g} "
+            f"(mean of the per-session mean errors: low {t['low_mean_error'] * scale:.4g} vs full "
+            f"{t['full_mean_error'] * scale:.4g} {u}{left_out})"
+        )
     chains = {tuple(ev.get("chain", ())) for per in results.get("evaluation", {}).values()
               for ev in per.values()}
     if any(len(c) > 1 for c in chains):
@@ -165,7 +217,12 @@ def markdown_table(results: dict) -> str:
                   "primitive of the chain met its success condition in the same run; *eval skill "
                   "graph*: every hand-over of the chain held as in the skill graph (transition "
                   "condition of a primitive and pre-condition of the next) and this primitive "
-                  "succeeded — one attempt, no retries."]
+                  "succeeded — one attempt, no retries. A primitive that met its error condition "
+                  "(left its operating range) at any step has not succeeded."]
+    elif chains:
+        lines += ["", "*eval success*: the primitive's success condition at the end of a run from "
+                  "its own start distribution, its error condition (outside its operating range) "
+                  "never met on the way."]
     nan_total = sum(row["nan_sessions"] for per in summ.values() for k, row in per.items()
                     if not k.startswith("_"))
     lines += ["", f"Sessions with a caught numerical failure: {nan_total}.", ""]
@@ -173,11 +230,13 @@ def markdown_table(results: dict) -> str:
 
 
 def plot_fig4(results: dict, path: str) -> None:
-    """One panel per primitive: error vs learning trial, mean ± std over sessions."""
+    """One panel per primitive: error vs learning trial, mean ± sample std over sessions
+    (written atomically: the old file or the whole new one)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     prims = list(results["results"])
     fig, axes = plt.subplots(1, len(prims), figsize=(4.2 * len(prims), 3.4), squeeze=False)
@@ -187,20 +246,19 @@ def plot_fig4(results: dict, path: str) -> None:
             scale = _display(primitive)[0]
             err = np.asarray(r["error"], float) * scale
             t = np.arange(1, err.shape[1] + 1)
-            mean, std = np.nanmean(err, 0), np.nanstd(err, 0)
+            mean, std = np.nanmean(err, 0), session_std(err, 0)
             ax.errorbar(t, mean, yerr=std, color=colors.get(v), marker="o", ms=3, capsize=2,
                         label=VARIANT_LABEL.get(v, v))
         unit = _display(primitive)[1]
         ax.set_title(primitive)
-        ax.set_xlabel("trial")
+        ax.set_xlabel("learning trial")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_ylabel(f"{STATE_NAME.get(primitive, '')} error [{unit}]")
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=7)
     fig.tight_layout()
-    tmp = path + ".tmp.png"
-    fig.savefig(tmp, dpi=120)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=120)
     plt.close(fig)
-    import os
-
-    os.replace(tmp, path)
+    atomic_write_bytes(path, buf.getvalue())

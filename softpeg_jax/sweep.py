@@ -32,7 +32,7 @@ from softpeg_jax.envs import PRIMITIVES, default_params, make_peg_env
 from softpeg_jax.envs import primitives as P
 from softpeg_jax.gp import GPFitConfig
 from softpeg_jax.gp.validation import check_count
-from softpeg_jax.pilco.episodes import run_episodes
+from softpeg_jax.pilco.episodes import left_operating_range, run_episodes
 from softpeg_jax.pilco.optimise import PolicyOptConfig
 from softpeg_jax.pipeline import LearnPipeline, stage_parts
 from softpeg_jax.pilco.train import (
@@ -235,8 +235,14 @@ class PrimitivePrograms:
                              [prev[v] for v in names])
             return dict(zip(names, out))
 
+        chain_specs = [PRIMITIVES[p] for p in sweep.train_config(primitive, sweep.variants[0])
+                       .previous_primitives()] + [PRIMITIVES[primitive]]  # the episode's stages
+
         def evaluate(policies, env_params, keys, prev):
-            # every variant's sessions x runs on one MJX step (Trainer.run_chain's key use)
+            """{variant: (ends (S, R, stages, 6), left (S, R, stages) bool)}: the observation
+            at the end of each primitive of the chain, and whether it ever left its
+            operating range (:func:`~softpeg_jax.pilco.episodes.left_operating_range`).
+            Every variant's sessions x runs on one MJX step (Trainer.run_chain's key use)."""
             groups, shapes = [], []
             for v, t in self.trainers.items():
                 S, R = keys[v].shape[:2]
@@ -244,10 +250,13 @@ class PrimitivePrograms:
                 rep = lambda tree: jax.tree_util.tree_map(lambda a: jnp.repeat(a, R, axis=0), tree)  # noqa: E731
                 groups.append(t.episode_group(k_start, k_ep, rep(tuple(prev[v])), rep(policies[v])))
                 shapes.append((S, R))
-            return {
-                v: jnp.concatenate([ends, obs[:, -1:]], axis=1).reshape(S, R, -1, 6)
-                for v, (S, R), (_, obs, _, ends) in zip(self.trainers, shapes, run_episodes(env, env_params, groups))
-            }
+            out = {}
+            for g, v, (S, R), (_, obs, _, ends, steps) in zip(
+                    groups, self.trainers, shapes, run_episodes(env, env_params, groups, with_steps=True)):
+                left = left_operating_range(g.plan, chain_specs, *steps)
+                out[v] = (jnp.concatenate([ends, obs[:, -1:]], axis=1).reshape(S, R, -1, 6),
+                          left.reshape(S, R, -1))
+            return out
 
         # the random trials: new sessions, then each trial through the learn pipeline's
         # act stage with random plans, then the initial policies (see init)
@@ -992,12 +1001,15 @@ def evaluate_policies(config, env, env_params, policies, progress=_log, parallel
     Under the sequential protocol each primitive starts where the learned
     earlier ones end, as in the paper's skill-graph evaluation (8/10, 9/10,
     10/10 on the real robot); otherwise from its own start distribution.
-    Per primitive and variant: ``success_rate`` (its own success condition),
-    ``chain_success_rate`` (every primitive of the chain succeeded in the same
-    run) and ``graph_success_rate`` (every hand-over held as in
+    Per primitive and variant: ``success_rate`` (its own success condition at
+    its end, and its error condition never met: the run never left the
+    primitive's operating range, checked before every control step and after
+    the last), ``left_range_rate`` (runs that left it),
+    ``chain_success_rate`` (every primitive of the chain succeeded so in the
+    same run) and ``graph_success_rate`` (every hand-over held as in
     :func:`softpeg_jax.envs.skill_graph.run_skill_graph`: transition of a
-    primitive and pre-condition of the next; then success). The two chain
-    rates equal ``success_rate`` for a direct start. ``compiled``: a
+    primitive and pre-condition of the next, no error condition on the way;
+    then success). The two chain rates equal ``success_rate`` for a direct start. ``compiled``: a
     :class:`_BackgroundCompiler` that holds the evaluation programs.
     """
     seq = _evaluation_config(config)
@@ -1018,20 +1030,23 @@ def evaluate_policies(config, env, env_params, policies, progress=_log, parallel
             else [PRIMITIVES[primitive]]
         spec = chain[-1]
         out[primitive] = {}
-        for v, obs in final.items():
-            obs = np.asarray(obs)  # (sessions, runs, stages, 6)
+        for v, (obs, left) in final.items():
+            obs, left = np.asarray(obs), np.asarray(left)  # (sessions, runs, stages, 6), (..., stages)
+            # a stage succeeds if it meets its success condition at its end and never met its
+            # error condition on the way (the skill graph sends such a run back to the pre-condition)
             stage_ok = np.stack([np.asarray(P.success(sp, obs[..., i, :]))
-                                 for i, sp in enumerate(chain)], axis=-1)  # (sessions, runs, stages)
+                                 for i, sp in enumerate(chain)], axis=-1) & ~left  # (sessions, runs, stages)
             # the skill graph's hand-over: transition of stage i and pre-condition of i + 1
             handover = [np.asarray(P.transition(sp, obs[..., i, :]) & P.precondition(chain[i + 1], obs[..., i, :]))
                         for i, sp in enumerate(chain[:-1])]
-            graph_ok = np.all(np.stack(handover + [stage_ok[..., -1]], axis=-1), axis=-1)
+            graph_ok = np.all(np.stack(handover + [stage_ok[..., -1]], axis=-1), axis=-1) & ~np.any(left, -1)
             err = np.abs(obs[..., -1, spec.important_idx] - spec.target[spec.important_idx])
             succ = stage_ok[..., -1]
             chain_ok = np.all(stage_ok, axis=-1)
             out[primitive][v] = {
                 "success_rate": float(np.mean(succ)),
                 "success_per_session": np.mean(succ, axis=1).tolist(),
+                "left_range_rate": float(np.mean(left[..., -1])),
                 "chain": [sp.name for sp in chain],
                 "chain_success_rate": float(np.mean(chain_ok)),
                 "graph_success_rate": float(np.mean(graph_ok)),

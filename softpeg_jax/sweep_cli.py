@@ -24,7 +24,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     from softpeg_jax.cli import positive_int
 
     p = sub.add_parser("sweep", help="train all seeds x variants and write the Fig. 4 plot and table")
-    p.add_argument("--preset", choices=("quick", "paper"), default="quick")
+    p.add_argument("--preset", choices=("quick", "paper"), help="the run's size (default quick)")
     p.add_argument("--out", required=True, help="run folder (new, or existing with --resume)")
     once = p.add_mutually_exclusive_group()
     once.add_argument("--resume", action="store_true", help="continue the run in --out")
@@ -84,7 +84,7 @@ def _precompile(args: argparse.Namespace):
 def config_from_args(args: argparse.Namespace):
     from softpeg_jax.sweep import PRESETS
 
-    cfg = PRESETS[args.preset]
+    cfg = PRESETS[args.preset or "quick"]
     overrides = {
         "n_seeds": args.seeds,
         "n_learning_trials": args.trials,
@@ -98,6 +98,14 @@ def config_from_args(args: argparse.Namespace):
     return dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
 
 
+def _config_flags(args: argparse.Namespace) -> list[tuple[str, object]]:
+    """(flag, value) of the flags that configure a run (None/False: not given)."""
+    return [("--preset", args.preset), ("--seeds", args.seeds), ("--trials", args.trials),
+            ("--primitives", args.primitives), ("--variants", args.variants), ("--protocol", args.protocol),
+            ("--checkpoint-every", args.checkpoint_every), ("--row-buckets", args.row_buckets),
+            ("--float32", args.float32)]
+
+
 def run(args: argparse.Namespace) -> int:
     import jax
 
@@ -108,6 +116,11 @@ def run(args: argparse.Namespace) -> int:
     from softpeg_jax import report
 
     if args.report:
+        given = [flag for flag, value in _config_flags(args) if value not in (None, False)]
+        if given:  # they would be ignored: the report is of the run as it was configured
+            print(f"softpeg sweep: error: --report takes its configuration from the run folder; "
+                  f"drop {', '.join(given)}", file=sys.stderr)
+            return 2
         try:
             from softpeg_jax.sweep import report_interrupted
 

@@ -2,8 +2,10 @@
 
 A policy that commands nothing for fit leaves the peg 10 mm from the slot:
 fit never succeeds, and align, which then starts untilted, meets its own
-success condition (|α| < 0.02 rad) without doing anything. The per-primitive
-rate must say so, and the chain rates must not count those runs.
+success condition (|α| < 0.02 rad) without doing anything, but 10 mm outside
+its operating range (|y| <= 3 mm from the hole): that is its error condition,
+so it has not succeeded either (the table counted such runs as successes up
+to session 15), and the chain rates must not count those runs.
 """
 
 from __future__ import annotations
@@ -12,7 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from softpeg_jax.envs import default_params
+from softpeg_jax.envs import PRIMITIVES, default_params
+from softpeg_jax.envs import primitives as P
 from softpeg_jax.pilco.train import TrainedPolicy
 from softpeg_jax.policy import init_policy
 from softpeg_jax.sweep import SweepConfig, _env, evaluate_policies, primitive_programs
@@ -43,19 +46,23 @@ def test_chain_rates_do_not_count_runs_whose_earlier_primitive_failed():
     assert fit["chain"] == ["fit"] and align["chain"] == ["fit", "align"]
     assert fit["success_rate"] == 0.0  # nothing moves the peg towards the slot
     assert fit["chain_success_rate"] == fit["graph_success_rate"] == fit["success_rate"]
-    assert align["success_rate"] == 1.0  # untilted all along: align's own condition holds
+    assert fit["left_range_rate"] == 0.0  # fit's range covers its start: no error, just no success
+    # untilted all along (align's success condition holds), but never in its operating range
+    assert align["left_range_rate"] == 1.0 and align["success_rate"] == 0.0
     assert align["chain_success_rate"] == 0.0 and align["graph_success_rate"] == 0.0
 
 
 def test_run_chain_returns_the_end_of_every_primitive():
     """The evaluate program (``run_chain`` per run; same program as above, cached)
-    returns (sessions, runs, stages, 6): fit's end, then align's."""
+    returns (sessions, runs, stages, 6): fit's end, then align's; and per stage whether it
+    met its error condition on the way (sessions, runs, stages)."""
     progs = primitive_programs(SEQ, "align")
     pols = _idle_policies(SEQ)
     keys = {"low": jax.random.split(jax.random.PRNGKey(5), (1, SEQ.eval_runs))}
     prev = {"low": (pols["fit"]["low"],)}
-    out = np.asarray(progs.evaluate({"low": pols["align"]["low"]}, default_params(), keys, prev)["low"])
-    assert out.shape == (1, SEQ.eval_runs, 2, 6)
+    out, left = map(np.asarray, progs.evaluate({"low": pols["align"]["low"]}, default_params(), keys, prev)["low"])
+    assert out.shape == (1, SEQ.eval_runs, 2, 6) and left.shape == (1, SEQ.eval_runs, 2)
+    assert left[..., 0].tolist() == [[False] * SEQ.eval_runs] and np.all(left[..., 1])
     # the fit stage ran with zero commands: the peg is still near the fit start (y ≈ -10 mm)
     np.testing.assert_allclose(out[0, :, 0, 0], -0.010, atol=0.002)
     # align's start is fit's end: align (zero commands too) moves y by well under a millimetre
@@ -75,7 +82,7 @@ def _per_stage_reference(env, params, tc_prev, pol_prev, tc, pol, key):
             return (env.step(s, ctrl(obs)[0], params), ks[0]), obs
 
         (state, k_last), obs = jax.lax.scan(body, (state, k_stage), None, length=T)
-        return state, k_last
+        return state, k_last, obs
 
     def ctrl_of(c, p):
         return policy_controller(c.policy_spec, c.dims, jnp.asarray(c.spec.default_action), p)
@@ -84,10 +91,14 @@ def _per_stage_reference(env, params, tc_prev, pol_prev, tc, pol, key):
     k_reset, k = jax.random.split(k_start)
     state = env.reset_to(k_reset, params, "fit")
     k, k_stage = jax.random.split(k)
-    state, _ = stage(state, ctrl_of(tc_prev, pol_prev), k_stage, tc_prev.T, 2)
+    state, _, obs_fit = stage(state, ctrl_of(tc_prev, pol_prev), k_stage, tc_prev.T, 2)
     end_fit = env.observe(state, params, jax.random.fold_in(k_stage, 1))
-    state, k_last = stage(state, ctrl_of(tc, pol), k_ep, tc.T, 3)
-    return jnp.stack([end_fit, env.observe(state, params, jax.random.fold_in(k_last, 1))])
+    state, k_last, obs = stage(state, ctrl_of(tc, pol), k_ep, tc.T, 3)
+    end = env.observe(state, params, jax.random.fold_in(k_last, 1))
+    # the error condition, checked before every step and after the last of each stage
+    left = [jnp.any(P.error(PRIMITIVES[c.primitive], jnp.concatenate([o, e[None]])))
+            for c, o, e in ((tc_prev, obs_fit, end_fit), (tc, obs, end))]
+    return jnp.stack([end_fit, end]), jnp.stack(left)
 
 
 def test_one_scan_episode_matches_the_per_stage_loops():
@@ -106,10 +117,11 @@ def test_one_scan_episode_matches_the_per_stage_loops():
 
     pol_fit, pol = moving(tc_fit, 1), moving(tc, 2)
     keys = jax.random.split(jax.random.PRNGKey(9), SEQ.eval_runs)
-    ref = jax.jit(jax.vmap(lambda k: _per_stage_reference(env, params, tc_fit, pol_fit, tc, pol, k)))(keys)
+    ref, ref_left = jax.jit(jax.vmap(lambda k: _per_stage_reference(env, params, tc_fit, pol_fit, tc, pol, k)))(keys)
     progs = primitive_programs(SEQ, "align")
     batch = lambda t: jax.tree_util.tree_map(lambda x: x[None], t)  # noqa: E731 (one session)
-    out = progs.evaluate({"low": batch(pol)}, params, {"low": keys[None]},
-                         {"low": (batch(pol_fit),)})["low"][0]
+    out, left = progs.evaluate({"low": batch(pol)}, params, {"low": keys[None]},
+                               {"low": (batch(pol_fit),)})["low"]
     assert float(jnp.max(jnp.abs(ref[:, 1, :2] - ref[:, 0, :2]))) > 1e-4  # align's policy moved the peg
-    np.testing.assert_allclose(np.asarray(out), np.asarray(ref), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(out[0]), np.asarray(ref), rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(np.asarray(left[0]), np.asarray(ref_left))

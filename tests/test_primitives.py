@@ -13,6 +13,19 @@ from softpeg_jax.envs import (LEARNED, ORDER, PRIMITIVES, default_params, embed_
 N = 32
 
 
+def test_every_successful_align_may_go_on_to_insertion():
+    """Insertion's pre-condition is on α alone and covers align's transition (|α| < 0.025):
+    it used to take the norm of y [m] and α [rad] together about α = -0.012, so a
+    successful align at α = +0.02 was sent back to approach and y = 25 mm passed."""
+    a, i = PRIMITIVES["align"], PRIMITIVES["insertion"]
+    obs = lambda y, alpha: jnp.array([y, -0.002, alpha, 0.0, 0.0, 0.0])  # noqa: E731
+    for alpha in (-0.024, -0.012, 0.0, 0.019, 0.024):
+        o = obs(0.0005, alpha)
+        assert bool(transition(a, o)) and bool(precondition(i, o)), alpha
+    assert not bool(precondition(i, obs(0.0, 0.035)))
+    assert bool(error(i, obs(0.025, 0.0)))  # 25 mm off the hole: insertion's error condition
+
+
 def test_spec_values():
     f, a, i = PRIMITIVES["fit"], PRIMITIVES["align"], PRIMITIVES["insertion"]
     assert (f.horizon, a.horizon, i.horizon) == (15, 10, 10)

@@ -210,7 +210,9 @@ INSERTION = PrimitiveSpec(
     reward_weights=(0.0, 1.0 / 0.005**2, 0.0, 0.0, 0.0, 0.0), important_idx=1,
     success_idx=(1,), success_tol=0.001,
     transition_idx=(1,), transition_tol=0.001,
-    precondition_idx=(0, 2), precondition_mean=(0.0005, -0.002, -0.012, 0.0, 0.0, 0.0), precondition_tol=0.03,
+    # on α alone, about align's target, wider than align's transition (|α| < 0.025 rad): every
+    # successful align may go on; y is held to ±3 mm by the operating box (error condition)
+    precondition_idx=(2,), precondition_mean=(0.0005, -0.002, 0.0, 0.0, 0.0, 0.0), precondition_tol=0.03,
     op_low=(-0.003, -0.0165, -0.12) + tuple(-v for v in _VEL), op_high=(0.003, 0.0005, 0.12) + _VEL,
     init_mean=(0.00048, -0.00233, -0.01202, 0.0, 0.0, 0.0), init_std=(0.00001, 0.00013, 0.00325, 0.0, 0.0, 0.0),
     place_mean=(0.00048, -0.00193, -0.00011, 0.00006, -0.01211), place_std=(0.0001, 0.0, 0.0001, 0.0001, 0.003),

@@ -40,7 +40,8 @@ def approach_controller(obs):
 
 def contact_controller(obs):
     """Soft wrist, descend at 20 mm/s: over CONTACT.horizon (0.3 s) the arm goes
-    6 mm down from 4 mm above the surface, i.e. 2 mm spring pre-load."""
+    6 mm down from 4 mm above the surface, i.e. 2 mm past the touching point; the
+    servo's lag leaves about 1.7 mm of spring pre-load (≈ 1.7 N)."""
     return jnp.stack([0.0 * obs[0], jnp.full_like(obs[0], -0.02)])
 
 

@@ -76,13 +76,16 @@ def _concat(trees):
     return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a, axis=0), *trees)
 
 
-def run_episodes(env, env_params, groups: Sequence[EpisodeGroup]):
+def run_episodes(env, env_params, groups: Sequence[EpisodeGroup], with_steps: bool = False):
     """Run every group's episodes in one scan (one batched ``env.step`` per step).
 
     Returns, per group, ``(final EnvState (B, ...), obs (B, T+1, 6), actions
     (B, T, F), ends (B, n_prev, 6))``: this primitive's observations (the last
     one after its final step) and selected actions, and the observation at
-    the end of each earlier primitive.
+    the end of each earlier primitive. With ``with_steps`` each tuple has a
+    fifth entry ``(before, after)``, both (B, n_steps, 6): the observation
+    before and after every control step of the whole episode (settling and
+    earlier primitives included; ``plan.stage_of_step`` says whose step it is).
     """
     plan0 = groups[0].plan
     for g in groups[1:]:
@@ -116,5 +119,35 @@ def run_episodes(env, env_params, groups: Sequence[EpisodeGroup]):
     for i, (lo, hi) in enumerate(zip(offsets[:-1], offsets[1:])):
         st = jax.tree_util.tree_map(lambda a: a[lo:hi], state)
         o = jnp.concatenate([obs[lo:hi, -T:], after[lo:hi, -1:]], axis=1)
-        out.append((st, o, jnp.swapaxes(sels[i], 0, 1)[:, -T:], after[lo:hi][:, plan0.stage_ends]))
+        out.append((st, o, jnp.swapaxes(sels[i], 0, 1)[:, -T:], after[lo:hi][:, plan0.stage_ends])
+                   + (((obs[lo:hi], after[lo:hi]),) if with_steps else ()))
     return out
+
+
+def left_operating_range(plan: EpisodePlan, specs: Sequence, before, after):
+    """Per stage of the episode, whether it ever met its primitive's error condition.
+
+    Stage s (``specs[s]``: the earlier primitives', then this one's
+    :class:`~softpeg_jax.envs.primitives.PrimitiveSpec`) errs if the
+    observation before any of its control steps, or the one after its last,
+    is outside the spec's operating box (or not finite), as
+    :func:`~softpeg_jax.envs.skill_graph.run_skill_graph` checks every step.
+
+    Args:
+      plan: the episodes' plan. specs: one spec per primitive stage
+        (``len(plan.stage_ends) + 1``). before, after: (..., n_steps, 6) from
+        :func:`run_episodes` ``with_steps``.
+    Returns:
+      (..., len(specs)) bool.
+    """
+    from softpeg_jax.envs import primitives as P
+
+    if len(specs) != len(plan.stage_ends) + 1:
+        raise ValueError(f"left_operating_range: {len(specs)} specs for an episode of "
+                         f"{len(plan.stage_ends) + 1} primitive stages")
+    flags = []
+    for s, spec in enumerate(specs):
+        steps = np.flatnonzero(np.asarray(plan.stage_of_step) == 1 + s)
+        flags.append(jnp.any(P.error(spec, before[..., steps, :]), axis=-1)
+                     | P.error(spec, after[..., steps[-1], :]))
+    return jnp.stack(flags, axis=-1)
