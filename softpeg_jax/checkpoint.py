@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from softpeg_jax.fileio import atomic_write_text
+from softpeg_jax.fileio import atomic_write_files, atomic_write_text
 
 FORMAT_VERSION = 1
 CONFIG_FILE = "config.json"
@@ -322,19 +322,18 @@ class RunFolder:
     # outputs --------------------------------------------------------------------
 
     def write_outputs(self, results: dict) -> None:
-        """fig4.png, table.md, then results.json, each written atomically.
+        """results.json, table.md and fig4.png, all or nothing.
 
-        The table's and the JSON's text are made first, then the figure is written:
-        a failure in any of them (matplotlib, a bad value, an unwritable fig4.png)
-        leaves the folder's files as they were. results.json, which marks a
-        finished run, comes last."""
+        All three are made and written to temporaries first, then renamed over the
+        old ones (:func:`~softpeg_jax.fileio.atomic_write_files`): a failure in any
+        (matplotlib, a bad value, an unwritable path) leaves the folder's files as
+        they were. results.json, which marks a finished run, is renamed last."""
         from softpeg_jax import report
 
-        table = report.markdown_table(results)
-        text = _json_text(results)
-        report.plot_fig4(results, os.path.join(self.path, "fig4.png"))
-        atomic_write_text(os.path.join(self.path, "table.md"), table)
-        atomic_write_text(os.path.join(self.path, "results.json"), text)
+        join = lambda name: os.path.join(self.path, name)  # noqa: E731
+        atomic_write_files({join("fig4.png"): report.fig4_png(results),
+                            join("table.md"): report.markdown_table(results).encode(),
+                            join("results.json"): _json_text(results).encode()})
 
 
 # --------------------------------------------------------------------------- restore API

@@ -21,13 +21,9 @@ def _read_umask() -> int:
 _UMASK = _read_umask()  # once, at import (os.umask is process-wide)
 
 
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` so readers see the old file or the whole new one.
-
-    The file keeps the permissions of the one it replaces, or gets those
-    ``open()`` would give a new one (0666 less the umask), not ``mkstemp``'s
-    private 0600."""
-    path = Path(path)
+def _staged(path: Path, data: bytes) -> str:
+    """``data`` in a temporary file beside ``path`` (flushed to disk, with the mode
+    ``path`` has or ``open()`` would give it); returns the temporary's name."""
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
         mode = path.stat().st_mode & 0o7777
@@ -43,12 +39,53 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
     except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
+        _unlink(tmp)
+        raise
+    return tmp
+
+
+def _unlink(tmp: str) -> None:
+    try:
+        os.unlink(tmp)
+    except FileNotFoundError:
+        pass
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` so readers see the old file or the whole new one.
+
+    The file keeps the permissions of the one it replaces, or gets those
+    ``open()`` would give a new one (0666 less the umask), not ``mkstemp``'s
+    private 0600."""
+    atomic_write_files({path: data})
+
+
+def atomic_write_files(files: dict) -> None:
+    """Write several files ({path: bytes}) so that none is replaced before all are written.
+
+    Every file is first written in full to a temporary beside it; only then are
+    they renamed over the old ones, in the dict's order. A failure while writing
+    (a full disk, a path that is a folder, Ctrl-C) leaves every old file as it
+    was and no temporary behind; each file is always the old or the whole new one.
+    (The renames are in the folders the temporaries were made in; a Ctrl-C
+    between two of them can still leave the first files new.)
+    """
+    for path in files:  # os.replace onto a folder fails only at the rename: refuse it before
+        if Path(path).is_dir():
+            raise IsADirectoryError(f"{path} is a folder, not a file: nothing written")
+    staged: list[tuple[str, Path]] = []
+    try:
+        for path, data in files.items():
+            path = Path(path)
+            staged.append((_staged(path, data), path))
+        while staged:
+            tmp, path = staged[0]
+            os.replace(tmp, path)
+            staged.pop(0)
+    except BaseException:
+        for tmp, _ in staged:
+            _unlink(tmp)
         raise
 
 

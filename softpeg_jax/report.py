@@ -63,16 +63,26 @@ def mann_whitney(a: np.ndarray, b: np.ndarray) -> float:
     return float(stats.mannwhitneyu(a, b, alternative="two-sided").pvalue)
 
 
+def session_mean(x: np.ndarray, axis: int = 0) -> np.ndarray:
+    """Mean over the finite values along ``axis`` (nan, inf left out); nan where none is."""
+    x = np.asarray(x, float)
+    finite = np.isfinite(x)
+    n = np.sum(finite, axis=axis)
+    total = np.sum(np.where(finite, x, 0.0), axis=axis)
+    return np.where(n > 0, total / np.maximum(n, 1), np.nan)
+
+
 def session_std(x: np.ndarray, axis: int = 0) -> np.ndarray:
     """Sample standard deviation (ddof = 1) over the finite values along ``axis``;
-    0 where fewer than two are finite (the spread of one session is shown as 0)."""
+    0 where exactly one is finite (the spread of one session is shown as 0), nan
+    where none is."""
     x = np.asarray(x, float)
     finite = np.isfinite(x)
     n = np.sum(finite, axis=axis, keepdims=True)
     mean = np.sum(np.where(finite, x, 0.0), axis=axis, keepdims=True) / np.maximum(n, 1)
     dev = np.where(finite, x - mean, 0.0)
     var = np.sum(dev * dev, axis=axis, keepdims=True) / np.maximum(n - 1, 1)
-    return np.squeeze(np.where(n >= 2, np.sqrt(var), 0.0), axis=axis)
+    return np.squeeze(np.where(n >= 2, np.sqrt(var), np.where(n == 1, 0.0, np.nan)), axis=axis)
 
 
 def table_trials(n_learning_trials: int) -> list[int]:
@@ -99,7 +109,7 @@ def summarise(results: dict) -> dict:
                 "n_sessions": int(err.shape[0]),
                 "n_trials": int(err.shape[1]),
                 "error_at": {
-                    t: (float(np.nanmean(err[:, t - 1])), float(session_std(err[:, t - 1])))
+                    t: (float(session_mean(err[:, t - 1])), float(session_std(err[:, t - 1])))
                     for t in table_trials(err.shape[1])
                 },
                 # equal to final_success_rate: a session has converged iff its last trial succeeded
@@ -151,6 +161,8 @@ def _display(primitive: str) -> tuple[float, str]:
 def _fmt(mean_std: tuple[float, float], primitive: str) -> str:
     scale, u = _display(primitive)
     m, s = mean_std
+    if not np.isfinite(m):  # no session with a finite error at this trial
+        return "—"
     return f"{m * scale:.2f} ± {s * scale:.2f} {u}"
 
 
@@ -168,8 +180,10 @@ def markdown_table(results: dict) -> str:
         part = results["partial"]
         lines += [f"Interrupted run: finished {', '.join(part['finished'])} of the planned "
                   f"{', '.join(part['planned'])}.", ""]
-    n_trials = {row["n_trials"] for per in summ.values() for k, row in per.items() if not k.startswith("_")}
-    trials = table_trials(max(n_trials) if n_trials else int(cfg.get("n_learning_trials", 20)))
+    # every row's table trials (the variants of a sweep share n_learning_trials; a hand-made
+    # document may not): each row's last trial has its column
+    trials = sorted({t for per in summ.values() for k, row in per.items() if not k.startswith("_")
+                     for t in row["error_at"]})
     head = ["primitive", "variant"] + [f"error @ trial {t}" for t in trials] + [
         "trials to converge (median of the converged)", "success @ last trial (= converged)", "eval success",
         "eval chain success", "eval skill graph"]
@@ -230,8 +244,13 @@ def markdown_table(results: dict) -> str:
 
 
 def plot_fig4(results: dict, path: str) -> None:
-    """One panel per primitive: error vs learning trial, mean ± sample std over sessions
-    (written atomically: the old file or the whole new one)."""
+    """Write :func:`fig4_png` to ``path`` atomically (the old file or the whole new one)."""
+    atomic_write_bytes(path, fig4_png(results))
+
+
+def fig4_png(results: dict) -> bytes:
+    """The Fig. 4 plot as PNG bytes: one panel per primitive, error vs learning trial,
+    mean ± sample std over sessions."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -246,7 +265,7 @@ def plot_fig4(results: dict, path: str) -> None:
             scale = _display(primitive)[0]
             err = np.asarray(r["error"], float) * scale
             t = np.arange(1, err.shape[1] + 1)
-            mean, std = np.nanmean(err, 0), session_std(err, 0)
+            mean, std = session_mean(err, 0), session_std(err, 0)
             ax.errorbar(t, mean, yerr=std, color=colors.get(v), marker="o", ms=3, capsize=2,
                         label=VARIANT_LABEL.get(v, v))
         unit = _display(primitive)[1]
@@ -261,4 +280,4 @@ def plot_fig4(results: dict, path: str) -> None:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=120)
     plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    return buf.getvalue()

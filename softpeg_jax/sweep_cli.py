@@ -116,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     from softpeg_jax import report
 
     if args.report:
-        given = [flag for flag, value in _config_flags(args) if value not in (None, False)]
+        given = [flag for flag, value in _config_flags(args) if value is not None and value is not False]
         if given:  # they would be ignored: the report is of the run as it was configured
             print(f"softpeg sweep: error: --report takes its configuration from the run folder; "
                   f"drop {', '.join(given)}", file=sys.stderr)

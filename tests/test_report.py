@@ -70,20 +70,43 @@ def test_table_shows_the_last_trial_and_half_medians():
     assert "Significance" not in report.markdown_table(one)  # no pair to test: no empty header
 
 
-def test_outputs_are_all_or_nothing(tmp_path):
-    """A figure that cannot be written leaves results.json and table.md as they were
-    (they used to be replaced first, and a temporary .png was left behind)."""
+@pytest.mark.parametrize("blocked", ["fig4.png", "table.md", "results.json"])
+def test_outputs_are_all_or_nothing(tmp_path, blocked):
+    """Any one of the three files that cannot be written leaves the other two as they
+    were (results.json and table.md used to be replaced before the figure was made,
+    and a temporary .png was left behind)."""
     run = RunFolder(str(tmp_path))
-    doc = _results()
-    run.write_outputs(doc)
-    before = {f: open(tmp_path / f, "rb").read() for f in ("results.json", "table.md")}
-    os.remove(tmp_path / "fig4.png")
-    os.mkdir(tmp_path / "fig4.png")  # now unwritable as a file
-    changed = _results(seed=1)
+    names = ("fig4.png", "results.json", "table.md")
+    run.write_outputs(_results())
+    before = {f: open(tmp_path / f, "rb").read() for f in names}
+    os.remove(tmp_path / blocked)
+    os.mkdir(tmp_path / blocked)  # now unwritable as a file
     with pytest.raises(OSError):
-        run.write_outputs(changed)
-    assert {f: open(tmp_path / f, "rb").read() for f in ("results.json", "table.md")} == before
-    assert sorted(os.listdir(tmp_path)) == ["fig4.png", "results.json", "table.md"]
+        run.write_outputs(_results(seed=1))
+    assert {f: open(tmp_path / f, "rb").read() for f in names if f != blocked} == \
+        {f: b for f, b in before.items() if f != blocked}
+    assert sorted(os.listdir(tmp_path)) == sorted(names)  # no temporaries left
+    os.rmdir(tmp_path / blocked)
+    run.write_outputs(_results(seed=1))
+    assert open(tmp_path / "results.json", "rb").read() != before["results.json"]
+
+
+def test_non_finite_errors_and_uneven_trials():
+    """An inf error is left out of the mean like a NaN one (was "inf ± ..."); a trial
+    with no finite error shows "—" (was "nan ± 0.00"); a variant with fewer trials
+    still gets its last trial's column."""
+    doc = _results(n_trials=3, seeds=3)
+    err = np.asarray(doc["results"]["fit"]["low"]["error"])
+    err[0, 0] = np.inf
+    err[:, 1] = np.nan
+    doc["results"]["fit"]["low"]["error"] = err.tolist()
+    row = report.summarise(doc)["fit"]["low"]
+    np.testing.assert_allclose(row["error_at"][1], [err[1:, 0].mean(), err[1:, 0].std(ddof=1)], rtol=1e-12)
+    assert np.isnan(report.session_std(np.array([np.nan, np.inf])))
+    doc["results"]["fit"]["low"]["error"] = err[:, [0, 2]].tolist()  # low: 2 trials, full: 3
+    doc["results"]["fit"]["low"]["success"] = np.zeros((3, 2), bool).tolist()
+    table = report.markdown_table(doc)
+    assert "error @ trial 2" in table and "error @ trial 3" in table
 
 
 def test_report_refuses_configuration_flags(capsys):
@@ -91,3 +114,5 @@ def test_report_refuses_configuration_flags(capsys):
     assert cli.main(["sweep", "--out", "nowhere", "--report", "--seeds", "7", "--primitives", "insertion"]) == 2
     err = capsys.readouterr().err
     assert "--seeds" in err and "--primitives" in err and "run folder" in err
+    assert cli.main(["sweep", "--out", "nowhere", "--report", "--checkpoint-every", "0"]) == 2  # 0 == False
+    assert "drop --checkpoint-every" in capsys.readouterr().err

@@ -129,9 +129,12 @@ def left_operating_range(plan: EpisodePlan, specs: Sequence, before, after):
 
     Stage s (``specs[s]``: the earlier primitives', then this one's
     :class:`~softpeg_jax.envs.primitives.PrimitiveSpec`) errs if the
-    observation before any of its control steps, or the one after its last,
-    is outside the spec's operating box (or not finite), as
-    :func:`~softpeg_jax.envs.skill_graph.run_skill_graph` checks every step.
+    observation before any of its control steps (its start included), or the
+    one after its last, is outside the spec's operating box (or not finite):
+    the observations its controller saw, as the robot's skill runner checks
+    them (:func:`softpeg_jax.robot.skills.run_primitive`; the simulated
+    :func:`~softpeg_jax.envs.skill_graph.run_skill_graph` checks the state
+    after every step).
 
     Args:
       plan: the episodes' plan. specs: one spec per primitive stage
