@@ -79,8 +79,7 @@ def session_std(x: np.ndarray, axis: int = 0) -> np.ndarray:
     x = np.asarray(x, float)
     finite = np.isfinite(x)
     n = np.sum(finite, axis=axis, keepdims=True)
-    mean = np.sum(np.where(finite, x, 0.0), axis=axis, keepdims=True) / np.maximum(n, 1)
-    dev = np.where(finite, x - mean, 0.0)
+    dev = np.where(finite, x - np.expand_dims(session_mean(x, axis), axis), 0.0)
     var = np.sum(dev * dev, axis=axis, keepdims=True) / np.maximum(n - 1, 1)
     return np.squeeze(np.where(n >= 2, np.sqrt(var), np.where(n == 1, 0.0, np.nan)), axis=axis)
 

@@ -235,8 +235,9 @@ class PrimitivePrograms:
                              [prev[v] for v in names])
             return dict(zip(names, out))
 
-        chain_specs = [PRIMITIVES[p] for p in sweep.train_config(primitive, sweep.variants[0])
-                       .previous_primitives()] + [PRIMITIVES[primitive]]  # the episode's stages
+        # the specs of the evaluation episode's primitive stages: the earlier ones, then this one
+        self.chain = tuple(PRIMITIVES[p] for p in sweep.train_config(primitive, sweep.variants[0])
+                           .previous_primitives()) + (PRIMITIVES[primitive],)
 
         def evaluate(policies, env_params, keys, prev):
             """{variant: (ends (S, R, stages, 6), left (S, R, stages) bool)}: the observation
@@ -253,7 +254,7 @@ class PrimitivePrograms:
             out = {}
             for g, v, (S, R), (_, obs, _, ends, steps) in zip(
                     groups, self.trainers, shapes, run_episodes(env, env_params, groups, with_steps=True)):
-                left = left_operating_range(g.plan, chain_specs, *steps)
+                left = left_operating_range(g.plan, self.chain, *steps)
                 out[v] = (jnp.concatenate([ends, obs[:, -1:]], axis=1).reshape(S, R, -1, 6),
                           left.reshape(S, R, -1))
             return out
@@ -1026,8 +1027,7 @@ def evaluate_policies(config, env, env_params, policies, progress=_log, parallel
         final = layout.get(evaluate(
             layout.put({v: policies[primitive][v] for v in config.variants}),
             layout.replicate(env_params), layout.put(_evaluation_keys(config, pi)), layout.put(prev)))
-        chain = [PRIMITIVES[p] for p in seq.primitives[: pi + 1]] if seq.protocol == "sequential" \
-            else [PRIMITIVES[primitive]]
+        chain = progs.chain  # the primitives the evaluation episode ran, this one last
         spec = chain[-1]
         out[primitive] = {}
         for v, (obs, left) in final.items():

@@ -85,25 +85,21 @@ def config_from_args(args: argparse.Namespace):
     from softpeg_jax.sweep import PRESETS
 
     cfg = PRESETS[args.preset or "quick"]
-    overrides = {
-        "n_seeds": args.seeds,
-        "n_learning_trials": args.trials,
-        "primitives": args.primitives,
-        "variants": args.variants,
-        "protocol": args.protocol,
-        "checkpoint_every": args.checkpoint_every,
-        "row_buckets": args.row_buckets,
-        "float64": False if args.float32 else None,
-    }
+    overrides = {field: getattr(args, attr) for attr, field in _OVERRIDES}
+    overrides["float64"] = False if args.float32 else None
     return dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
+
+
+# the flags that override a preset's SweepConfig field: (args attribute, field)
+_OVERRIDES = (("seeds", "n_seeds"), ("trials", "n_learning_trials"), ("primitives", "primitives"),
+              ("variants", "variants"), ("protocol", "protocol"), ("checkpoint_every", "checkpoint_every"),
+              ("row_buckets", "row_buckets"))
 
 
 def _config_flags(args: argparse.Namespace) -> list[tuple[str, object]]:
     """(flag, value) of the flags that configure a run (None/False: not given)."""
-    return [("--preset", args.preset), ("--seeds", args.seeds), ("--trials", args.trials),
-            ("--primitives", args.primitives), ("--variants", args.variants), ("--protocol", args.protocol),
-            ("--checkpoint-every", args.checkpoint_every), ("--row-buckets", args.row_buckets),
-            ("--float32", args.float32)]
+    return [("--preset", args.preset), ("--float32", args.float32)] + [
+        ("--" + attr.replace("_", "-"), getattr(args, attr)) for attr, _ in _OVERRIDES]
 
 
 def run(args: argparse.Namespace) -> int:
