@@ -44,7 +44,7 @@ def test_validate_params():
 
 def test_config_validation():
     with pytest.raises(ValueError, match="solref"):
-        PegConfig(timestep=0.0025)  # 20 substeps, but below 2 x the 4 ms solref
+        PegConfig(timestep=0.0025)  # 20 substeps, but below 2 x the frames' 4 ms solref
     with pytest.raises(ValueError, match="arm_force_limit"):
         PegConfig(arm_force_limit=-1.0)
 
@@ -170,7 +170,8 @@ def test_observation_noise_and_reference_point(env, rollout):
     (dict(arm_kp=-1.0), "arm_kp"), (dict(solver_iterations=0), "solver_iterations"),
     (dict(gripper_width=-0.01), "gripper_width"), (dict(settle_substeps=-5), "settle_substeps"),
     (dict(timestep=0.0015), "whole number of timesteps"), (dict(rigid_stiffness=(1.0, 1.0, -1.0)), "rigid_stiffness"),
-    (dict(start_noise=-1e-3), "start_noise"),
+    (dict(start_noise=-1e-3), "start_noise"), (dict(contact_solimp=(0.5, 1.0, 0.001)), "contact_solimp"),
+    (dict(contact_solimp=(0.5, 0.8)), "contact_solimp takes 3"), (dict(limit_solimp=(0.9, 0.8, 0.001)), "limit_solimp"),
 ])
 def test_config_rejects_non_finite_negative_and_inexact_periods(kw, match):
     with pytest.raises(ValueError, match=match):
@@ -207,3 +208,50 @@ def test_env_functions_check_params_and_mode(env):
     # traced parameters: only the shapes are looked at
     m = jax.jit(lambda q: env.model(q, 1).jnt_stiffness)(p)
     np.testing.assert_allclose(np.asarray(m)[list(pm.WRIST_DOFS)], np.asarray(p.wrist_stiffness))
+
+
+def test_resting_contacts_settle_at_every_learned_start(env):
+    """With the arm holding still at the start of fit, align and insertion (peg
+    on the surface; tilted in the slot mouth against the far edge; nearly
+    upright in the slot), the contacts settle and the peg comes to rest. With
+    MuJoCo's default contact impedance MJX's box-box contact set came and went
+    at the align and insertion starts (lost for one substep in ~19, the peg
+    kicked to |alpha_dot| ~1.2 rad/s; observed |alpha_dot| at 20 Hz had a median
+    of ~0.09 rad/s), while C MuJoCo settled the same states."""
+    from softpeg_jax.envs import LEARNED
+
+    p = default_params()
+    n = 6
+    keys = jax.random.split(jax.random.PRNGKey(3), n * len(LEARNED)).reshape(len(LEARNED), n, 2)
+    placed = [jax.vmap(lambda k, nm=nm: env.place_to(k, p, nm))(keys[i]) for i, nm in enumerate(LEARNED)]
+    placed = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *placed)
+
+    @jax.jit
+    @jax.vmap
+    def hold(st):
+        st = env.settle(st, p)
+
+        def body(s, _):
+            s = env.step(s, jnp.zeros(2), p)
+            return s, env.observe(s, p)
+
+        return jax.lax.scan(body, st, None, length=12)[1]
+
+    obs = np.asarray(hold(placed)).reshape(len(LEARNED), n, 12, 6)
+    late = np.abs(obs[:, :, 4:, 5])  # alpha_dot after the first 0.2 s
+    assert np.all(np.isfinite(obs))
+    assert late.max() < 0.03, {nm: late[i].max() for i, nm in enumerate(LEARNED)}
+    drift = np.abs(obs[:, :, -1, :3] - obs[:, :, 4, :3]).max()  # y, z, alpha stay put
+    assert drift < 2e-3, drift
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--command", "0.1"], "--command: expected 2"), (["--solimp", "0.5,0.8"], "--solimp: expected 3"),
+    (["--solimp", "0.5,1.2,0.001"], "contact_solimp"), (["--primitives", "wiggle"], "unknown"),
+    (["--starts", "0"], "--starts"),
+])
+def test_contact_probe_rejects_bad_flags(argv, match):
+    from sweeps import contact_probe
+
+    with pytest.raises(SystemExit, match=match):
+        contact_probe.main(argv)

@@ -62,6 +62,12 @@ class PegConfig:
       arm_windup: max distance the integrated arm target may lead the arm, m.
       action_limit: |ydot_d|, |zdot_d| clip bound of env.step, m/s.
       contact_solref: (timeconst s, dampratio) of the peg-hole contact pairs.
+      contact_solimp: (dmin, dmax, width m) impedance of the peg-hole contact
+        pairs. Against MuJoCo's default (0.9, 0.95, 0.001) it is soft at the
+        first micrometres (d = 0.2) and as stiff as the default from 0.1 mm on,
+        so that a light, steady side contact rests micrometres deep instead of a
+        fraction of one, where MJX's box-box contact set came and went (see
+        docs/model.md, "Resting contacts").
       limit_solref: (timeconst s, dampratio) of the wrist frames (joint ranges).
       limit_solimp: solimp of the wrist frames (stiffer than MuJoCo's default
         0.9 0.95 0.001 so the frames hold under the largest commands).
@@ -93,6 +99,7 @@ class PegConfig:
     arm_windup: float = 0.002
     action_limit: float = 0.05
     contact_solref: tuple[float, float] = (0.004, 1.0)
+    contact_solimp: tuple[float, float, float] = (0.2, 0.95, 0.0001)
     limit_solref: tuple[float, float] = (0.004, 1.0)
     limit_solimp: tuple[float, float, float] = (0.95, 0.99, 0.001)
     solver_iterations: int = 6
@@ -114,8 +121,8 @@ class PegConfig:
             if not vals or any(isinstance(x, (bool, np.bool_)) or not isinstance(x, numbers.Real)
                                or not np.isfinite(x) for x in vals):
                 raise ValueError(f"PegConfig.{f.name} must be finite number(s), got {v!r}")
-        for f, n in (("rigid_stiffness", 3), ("rigid_damping", 3), ("contact_solref", 2), ("limit_solref", 2),
-                     ("limit_solimp", 3)):
+        for f, n in (("rigid_stiffness", 3), ("rigid_damping", 3), ("contact_solref", 2), ("contact_solimp", 3),
+                     ("limit_solref", 2), ("limit_solimp", 3)):
             if len(getattr(self, f)) != n:
                 raise ValueError(f"PegConfig.{f} takes {n} values, got {getattr(self, f)!r}")
         for f in ("control_hz", "timestep", "peg_length", "gripper_height", "gripper_width", "peg_mass",
@@ -139,6 +146,10 @@ class PegConfig:
                 f"of timesteps ({self.timestep:g} s): {self.substeps} substeps would make it {self.dt:g} s")
         if min(self.limit_solref[0], self.contact_solref[0]) < 2 * self.timestep:
             raise ValueError("PegConfig: solref timeconst must be >= 2 * timestep")
+        for f in ("contact_solimp", "limit_solimp"):
+            dmin, dmax, width = getattr(self, f)
+            if not (0 < dmin <= dmax < 1 and width > 0):
+                raise ValueError(f"PegConfig.{f} = {getattr(self, f)!r}: need 0 < dmin <= dmax < 1 and width > 0")
 
     @property
     def substeps(self) -> int:
@@ -285,6 +296,7 @@ def mjcf_xml(config: PegConfig) -> str:
     ls = " ".join(map(str, c.limit_solref))
     li = " ".join(map(str, c.limit_solimp))
     cs = " ".join(map(str, c.contact_solref))
+    ci = " ".join(map(str, c.contact_solimp))
     f = float(p.friction)
     return f"""
 <mujoco model="softpeg_planar">
@@ -319,9 +331,9 @@ def mjcf_xml(config: PegConfig) -> str:
     </body>
   </worldbody>
   <contact>
-    <pair geom1="peg" geom2="hole_left" condim="3" friction="{f} {f} 0.005 0.0001 0.0001" solref="{cs}"/>
-    <pair geom1="peg" geom2="hole_right" condim="3" friction="{f} {f} 0.005 0.0001 0.0001" solref="{cs}"/>
-    <pair geom1="peg" geom2="hole_bottom" condim="3" friction="{f} {f} 0.005 0.0001 0.0001" solref="{cs}"/>
+    <pair geom1="peg" geom2="hole_left" condim="3" friction="{f} {f} 0.005 0.0001 0.0001" solref="{cs}" solimp="{ci}"/>
+    <pair geom1="peg" geom2="hole_right" condim="3" friction="{f} {f} 0.005 0.0001 0.0001" solref="{cs}" solimp="{ci}"/>
+    <pair geom1="peg" geom2="hole_bottom" condim="3" friction="{f} {f} 0.005 0.0001 0.0001" solref="{cs}" solimp="{ci}"/>
   </contact>
   <actuator>
     <motor name="arm_y" joint="arm_y" ctrlrange="{-c.arm_force_limit} {c.arm_force_limit}"/>

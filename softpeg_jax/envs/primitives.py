@@ -184,7 +184,7 @@ FIT = PrimitiveSpec(
     transition_idx=(0,), transition_tol=0.0015,
     precondition_idx=(0, 1), precondition_mean=(-0.010, 0.0, 0.0, 0.0, 0.0, 0.0), precondition_tol=0.003,
     op_low=(-0.02, -0.005, -0.3) + tuple(-v for v in _VEL), op_high=(0.008, 0.005, 0.3) + _VEL,
-    init_mean=(-0.01001, -0.00001, 0.0, 0.0, 0.0, 0.0), init_std=(0.00045, 0.00001, 0.00002, 0.0, 0.0, 0.0),
+    init_mean=(-0.00999, -0.00003, -0.00008, 0.0, 0.0, 0.0), init_std=(0.00046, 0.00001, 0.00006, 0.0, 0.0, 0.0),
     place_mean=(-0.010, 0.0, 0.0, 0.0017, 0.0), place_std=(0.0005, 0.0, 0.0, 0.0002, 0.0),
     action_low=(-0.04, -0.02), action_high=(0.04, 0.02), default_action=(0.0, 0.0),
 )
@@ -198,7 +198,7 @@ ALIGN = PrimitiveSpec(
     transition_idx=(2,), transition_tol=0.025,
     precondition_idx=(0, 1), precondition_mean=(0.0004, -0.0016, 0.0, 0.0, 0.0, 0.0), precondition_tol=0.0015,
     op_low=(-0.003, -0.008, -0.3) + tuple(-v for v in _VEL), op_high=(0.003, 0.0005, 0.1) + _VEL,
-    init_mean=(0.0004, -0.00171, -0.07314, 0.0, 0.0, 0.0), init_std=(0.00004, 0.00012, 0.00453, 0.0, 0.0, 0.0),
+    init_mean=(0.00038, -0.00175, -0.07301, 0.0, 0.0, 0.0), init_std=(0.00002, 0.0001, 0.00428, 0.0, 0.0, 0.0),
     place_mean=(0.00038, -0.00152, -0.00065, 0.00027, -0.07605), place_std=(0.0001, 0.0, 0.0001, 0.0001, 0.005),
     action_low=(-0.03, -0.02), action_high=(0.03, 0.02), default_action=(0.0, 0.0),
 )
@@ -214,7 +214,7 @@ INSERTION = PrimitiveSpec(
     # successful align may go on; y is held to ±3 mm by the operating box (error condition)
     precondition_idx=(2,), precondition_mean=(0.0005, -0.002, 0.0, 0.0, 0.0, 0.0), precondition_tol=0.03,
     op_low=(-0.003, -0.0165, -0.12) + tuple(-v for v in _VEL), op_high=(0.003, 0.0005, 0.12) + _VEL,
-    init_mean=(0.00048, -0.00233, -0.01202, 0.0, 0.0, 0.0), init_std=(0.00001, 0.00013, 0.00325, 0.0, 0.0, 0.0),
+    init_mean=(0.00048, -0.00234, -0.0116, 0.0, 0.0, 0.0), init_std=(0.00001, 0.00013, 0.00335, 0.0, 0.0, 0.0),
     place_mean=(0.00048, -0.00193, -0.00011, 0.00006, -0.01211), place_std=(0.0001, 0.0, 0.0001, 0.0001, 0.003),
     action_low=(-0.02, -0.04), action_high=(0.02, 0.04), default_action=(0.0, 0.0),
 )

@@ -1,0 +1,119 @@
+"""Contact probe: do the peg-hole contacts settle at the learned primitives'
+starts, and how deep do hard pushes go? Prints one table row per (contact
+model, primitive).
+
+For each learned primitive, ``--starts`` direct resets (``env.reset_to``), then
+the arm is commanded ``--command`` (ẏ_d, ż_d m/s; default 0: held still) for
+``--seconds`` at the physics rate (one substep per scan step). Columns:
+
+* ``max|adot|``: the largest |α̇| (rad/s) in the second half of the window,
+  median over the starts (a resting peg: ~0; contact chatter: ~1 rad/s);
+* ``lost``: substeps of the second half with no penetrating contact, median
+  over the starts (a resting peg on a surface or edge: 0);
+* ``deepest``: the deepest penetration of any contact over the whole window
+  and all starts, µm.
+
+``--solimp`` / ``--solref`` add a row for another contact model (repeatable,
+paired in order; ``default`` keeps the other field). MuJoCo's default
+impedance, the model up to session 16:
+
+    python -m sweeps.contact_probe --solimp 0.9,0.95,0.001
+    python -m sweeps.contact_probe --command 0,-0.04 --solimp 0.9,0.95,0.001
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+
+def _floats(text: str, n: int, flag: str) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != n:
+        raise SystemExit(f"{flag}: expected {n} comma-separated numbers, got {text!r}")
+    return vals
+
+
+def probe(config, primitive: str, starts: int, seconds: float, command) -> dict:
+    """Run the probe for one contact model and primitive; returns the columns."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from softpeg_jax.envs import default_params, make_peg_env
+    from softpeg_jax.envs.model import WRIST_A
+
+    env = make_peg_env(config)
+    p = default_params(config)
+    n = max(2, int(round(seconds / config.timestep)))
+    cmd = jnp.asarray(command)
+
+    def one(key):
+        st = env.reset_to(key, p, primitive)
+
+        def sub(s, _):
+            s = env._physics(s, cmd.astype(s.arm_target.dtype), p, 1)
+            dist = s.data._impl.contact.dist
+            return s, (s.data.qvel[WRIST_A], jnp.min(dist), jnp.sum(dist < 0))
+
+        return jax.lax.scan(sub, st, None, length=n)[1]
+
+    keys = jax.random.split(jax.random.PRNGKey(0), starts)
+    adot, dmin, ncon = (np.asarray(x) for x in jax.jit(jax.vmap(one))(keys))
+    half = n // 2
+    return {"max|adot|": float(np.median(np.abs(adot[:, half:]).max(1))),
+            "lost": float(np.median((ncon[:, half:] == 0).sum(1))),
+            "deepest": float(-min(dmin.min(), 0.0) * 1e6)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--starts", type=int, default=16)
+    ap.add_argument("--seconds", type=float, default=0.6)
+    ap.add_argument("--command", default="0,0", help="arm velocity command ydot,zdot in m/s")
+    ap.add_argument("--primitives", default="fit,align,insertion")
+    ap.add_argument("--solimp", action="append", default=[], help="dmin,dmax,width (or 'default')")
+    ap.add_argument("--solref", action="append", default=[], help="timeconst,dampratio (or 'default')")
+    args = ap.parse_args(argv)
+    if args.starts < 1 or not args.seconds > 0:
+        raise SystemExit("--starts must be >= 1 and --seconds > 0")
+    command = _floats(args.command, 2, "--command")
+
+    from softpeg_jax.envs import LEARNED, PegConfig
+
+    prims = [x for x in args.primitives.split(",") if x]
+    bad = [x for x in prims if x not in LEARNED]
+    if bad or not prims:
+        raise SystemExit(f"--primitives: unknown {bad or prims}; expected some of {LEARNED}")
+    base = PegConfig()
+    models = [("model", base)]
+    for i in range(max(len(args.solimp), len(args.solref))):
+        kw = {}
+        for flag, vals, n in (("solimp", args.solimp, 3), ("solref", args.solref, 2)):
+            if i < len(vals) and vals[i] != "default":
+                kw[f"contact_{flag}"] = _floats(vals[i], n, f"--{flag}")
+        try:
+            models.append((" ".join(f"{k[8:]} {','.join(map(str, v))}" for k, v in kw.items()) or "model",
+                           PegConfig(**kw)))
+        except ValueError as e:
+            raise SystemExit(str(e)) from None
+
+    print(f"command {command} m/s for {args.seconds} s, {args.starts} starts; "
+          f"model = solref {base.contact_solref} solimp {base.contact_solimp}")
+    print(f"| contacts | primitive | max|adot| rad/s | lost substeps | deepest um | s |")
+    print("|---|---|---|---|---|---|")
+    for name, cfg in models:
+        for prim in prims:
+            t = time.perf_counter()
+            r = probe(cfg, prim, args.starts, args.seconds, command)
+            print(f"| {name} | {prim} | {r['max|adot|']:.3f} | {r['lost']:g} | {r['deepest']:.0f} | "
+                  f"{time.perf_counter() - t:.0f} |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
