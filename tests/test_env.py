@@ -199,6 +199,13 @@ def test_env_functions_check_params_and_mode(env):
     for mode in (2, -1):
         with pytest.raises(ValueError, match="wrist mode"):
             env.model(p, mode)
+    st = env.place(jnp.zeros(5), 1)  # observing goes through the same check
+    with pytest.raises(ValueError, match="batch shape"):
+        env.tip_state(st, batched)
+    with pytest.raises(ValueError, match="obs_noise"):
+        env.observe(st, p.replace(obs_noise=-jnp.ones(6)), jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="hole_y must be finite"):
+        env.observe(st, p.replace(hole_y=jnp.asarray(jnp.inf)))
         with pytest.raises(ValueError, match="wrist mode"):
             env.set_mode(None, mode)
     with pytest.raises(ValueError, match="horizon"):

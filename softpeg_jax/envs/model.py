@@ -273,6 +273,17 @@ def validate_params(params: PegParams) -> PegParams:
     return params
 
 
+def check_one_param_set(params: PegParams) -> PegParams:
+    """:func:`validate_params`, and the batch shape must be ``()``: the env
+    functions take ONE parameter set (vmap over a batch). Returns ``params``."""
+    validate_params(params)
+    batch = params_batch_shape(params)
+    if batch != ():
+        raise ValueError(f"PegParams has batch shape {batch}: the env functions take one "
+                         "parameter set (vmap over the batch)")
+    return params
+
+
 def check_mode(mode) -> None:
     """Raise ValueError unless a concrete wrist ``mode`` is 0 (rigid) or 1 (soft)
     (an integer array of any shape; tracers: only the dtype is checked)."""
@@ -359,11 +370,7 @@ def apply_params(config: PegConfig, model: mjx.Model, params: PegParams, mode: j
     ``params`` is ONE parameter set (vmap over a batch); checked by
     :func:`validate_params` (values only when concrete), as is ``mode``.
     """
-    validate_params(params)
-    batch = params_batch_shape(params)
-    if batch != ():
-        raise ValueError(f"PegParams has batch shape {batch}: the env functions take one "
-                         "parameter set (vmap over the batch)")
+    check_one_param_set(params)
     check_mode(mode)
     dtype = model.geom_size.dtype
     c = config

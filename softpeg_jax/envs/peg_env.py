@@ -199,7 +199,9 @@ class PegEnv:
 
     # ----------------------------------------------------------------- obs
     def tip_state(self, state: EnvState, params: PegParams) -> jax.Array:
-        """Noise-free observation (6,) of the peg tip centre (see module doc)."""
+        """Noise-free observation (6,) of the peg tip centre (see module doc).
+        ``params``: one parameter set, checked like every env function's."""
+        pm.check_one_param_set(params)
         q, v = state.data.qpos, state.data.qvel
         L = self.config.tip_offset
         a, ad = q[pm.WRIST_A], v[pm.WRIST_A]
