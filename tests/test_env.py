@@ -252,13 +252,16 @@ def test_resting_contacts_settle_at_every_learned_start(env):
     assert drift < 2e-3, drift
 
 
-@pytest.mark.parametrize("argv, match", [
-    (["--command", "0.1"], "--command: expected 2"), (["--solimp", "0.5,0.8"], "--solimp: expected 3"),
-    (["--solimp", "0.5,1.2,0.001"], "contact_solimp"), (["--primitives", "wiggle"], "unknown"),
-    (["--starts", "0"], "--starts"),
+@pytest.mark.parametrize("script, argv, match", [
+    ("contact_probe", ["--command", "0.1"], "--command: expected 2"),
+    ("contact_probe", ["--solimp", "0.5,0.8"], "--solimp: expected 3"),
+    ("contact_probe", ["--solimp", "0.5,1.2,0.001"], "contact_solimp"),
+    ("contact_probe", ["--primitives", "wiggle"], "unknown"), ("contact_probe", ["--starts", "0"], "--starts"),
+    ("fit_windup", ["--speeds", "50"], "fit's action bound"), ("fit_windup", ["--speeds", "x"], "comma-separated"),
+    ("fit_windup", ["--solimp", "0,0.9,0.001"], "contact_solimp"),
 ])
-def test_contact_probe_rejects_bad_flags(argv, match):
-    from sweeps import contact_probe
+def test_model_probes_reject_bad_flags(script, argv, match):
+    import importlib
 
     with pytest.raises(SystemExit, match=match):
-        contact_probe.main(argv)
+        importlib.import_module(f"sweeps.{script}").main(argv)
