@@ -11,7 +11,10 @@ the arm is commanded ``--command`` (ẏ_d, ż_d m/s; default 0: held still) for
 * ``lost``: substeps of the second half with no penetrating contact, median
   over the starts (a resting peg on a surface or edge: 0);
 * ``deepest``: the deepest penetration of any contact over the whole window
-  and all starts, µm.
+  and all starts, µm;
+* ``creep``: how far the peg tip (y, z) moved over the second half of the
+  window, the largest over the starts, µm (a peg at rest: ~0; soft contacts
+  let a loaded peg creep).
 
 ``--solimp`` / ``--solref`` add a row for another contact model (repeatable,
 paired in order; ``default`` keeps the other field). MuJoCo's default
@@ -58,16 +61,17 @@ def probe(config, primitive: str, starts: int, seconds: float, command) -> dict:
         def sub(s, _):
             s = env._physics(s, cmd.astype(s.arm_target.dtype), p, 1)
             dist = s.data._impl.contact.dist
-            return s, (s.data.qvel[WRIST_A], jnp.min(dist), jnp.sum(dist < 0))
+            return s, (s.data.qvel[WRIST_A], jnp.min(dist), jnp.sum(dist < 0), env.tip_state(s, p)[:2])
 
         return jax.lax.scan(sub, st, None, length=n)[1]
 
     keys = jax.random.split(jax.random.PRNGKey(0), starts)
-    adot, dmin, ncon = (np.asarray(x) for x in jax.jit(jax.vmap(one))(keys))
+    adot, dmin, ncon, tip = (np.asarray(x) for x in jax.jit(jax.vmap(one))(keys))
     half = n // 2
     return {"max|adot|": float(np.median(np.abs(adot[:, half:]).max(1))),
             "lost": float(np.median((ncon[:, half:] == 0).sum(1))),
-            "deepest": float(-min(dmin.min(), 0.0) * 1e6)}
+            "deepest": float(-min(dmin.min(), 0.0) * 1e6),
+            "creep": float(np.linalg.norm(tip[:, -1] - tip[:, half], axis=-1).max() * 1e6)}
 
 
 def main(argv=None) -> int:
@@ -79,11 +83,17 @@ def main(argv=None) -> int:
     ap.add_argument("--solimp", action="append", default=[], help="dmin,dmax,width (or 'default')")
     ap.add_argument("--solref", action="append", default=[], help="timeconst,dampratio (or 'default')")
     args = ap.parse_args(argv)
-    if args.starts < 1 or not args.seconds > 0:
-        raise SystemExit("--starts must be >= 1 and --seconds > 0")
+    import math
+
+    if args.starts < 1 or not (args.seconds > 0 and math.isfinite(args.seconds)):
+        raise SystemExit(f"--starts must be >= 1 and --seconds finite and > 0, got {args.starts} / {args.seconds}")
     command = _floats(args.command, 2, "--command")
 
     from softpeg_jax.envs import LEARNED, PegConfig
+
+    lim = PegConfig().action_limit  # what env.step clips to; the probe steps the physics directly
+    if not all(math.isfinite(c) and abs(c) <= lim for c in command):
+        raise SystemExit(f"--command: each component must be finite and within ±{lim} m/s, got {args.command!r}")
 
     prims = [x for x in args.primitives.split(",") if x]
     bad = [x for x in prims if x not in LEARNED]
@@ -96,21 +106,23 @@ def main(argv=None) -> int:
         for flag, vals, n in (("solimp", args.solimp, 3), ("solref", args.solref, 2)):
             if i < len(vals) and vals[i] != "default":
                 kw[f"contact_{flag}"] = _floats(vals[i], n, f"--{flag}")
+        if not kw:
+            continue  # 'default' for both: the model's row is printed anyway
         try:
-            models.append((" ".join(f"{k[8:]} {','.join(map(str, v))}" for k, v in kw.items()) or "model",
+            models.append((" ".join(f"{k[8:]} {','.join(map(str, v))}" for k, v in kw.items()),
                            PegConfig(**kw)))
         except ValueError as e:
             raise SystemExit(str(e)) from None
 
     print(f"command {command} m/s for {args.seconds} s, {args.starts} starts; "
           f"model = solref {base.contact_solref} solimp {base.contact_solimp}")
-    print(f"| contacts | primitive | max|adot| rad/s | lost substeps | deepest um | s |")
-    print("|---|---|---|---|---|---|")
+    print(f"| contacts | primitive | max|adot| rad/s | lost substeps | deepest um | creep um | s |")
+    print("|---|---|---|---|---|---|---|")
     for name, cfg in models:
         for prim in prims:
             t = time.perf_counter()
             r = probe(cfg, prim, args.starts, args.seconds, command)
-            print(f"| {name} | {prim} | {r['max|adot|']:.3f} | {r['lost']:g} | {r['deepest']:.0f} | "
+            print(f"| {name} | {prim} | {r['max|adot|']:.3f} | {r['lost']:g} | {r['deepest']:.0f} | {r['creep']:.1f} | "
                   f"{time.perf_counter() - t:.0f} |", flush=True)
     return 0
 

@@ -199,6 +199,8 @@ def test_env_functions_check_params_and_mode(env):
     for mode in (2, -1):
         with pytest.raises(ValueError, match="wrist mode"):
             env.model(p, mode)
+        with pytest.raises(ValueError, match="wrist mode"):
+            env.set_mode(None, mode)
     st = env.place(jnp.zeros(5), 1)  # observing goes through the same check
     with pytest.raises(ValueError, match="batch shape"):
         env.tip_state(st, batched)
@@ -206,8 +208,6 @@ def test_env_functions_check_params_and_mode(env):
         env.observe(st, p.replace(obs_noise=-jnp.ones(6)), jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="hole_y must be finite"):
         env.observe(st, p.replace(hole_y=jnp.asarray(jnp.inf)))
-        with pytest.raises(ValueError, match="wrist mode"):
-            env.set_mode(None, mode)
     with pytest.raises(ValueError, match="horizon"):
         env.run_primitive(None, p, "fit", lambda o: jnp.zeros(2), horizon=-3)
     with pytest.raises(ValueError, match="action contains NaN"):
@@ -248,8 +248,8 @@ def test_resting_contacts_settle_at_every_learned_start(env):
     late = np.abs(obs[:, :, 4:, 5])  # alpha_dot after the first 0.2 s
     assert np.all(np.isfinite(obs))
     assert late.max() < 0.03, {nm: late[i].max() for i, nm in enumerate(LEARNED)}
-    drift = np.abs(obs[:, :, -1, :3] - obs[:, :, 4, :3]).max()  # y, z, alpha stay put
-    assert drift < 2e-3, drift
+    drift = np.abs(obs[:, :, -1, :3] - obs[:, :, 4, :3]).max(axis=(0, 1))  # 0.25 s -> 0.6 s
+    assert np.all(drift[:2] < 1e-4) and drift[2] < 2e-3, drift  # y, z within 0.1 mm; alpha 2 mrad
 
 
 @pytest.mark.parametrize("script, argv, match", [
@@ -257,6 +257,8 @@ def test_resting_contacts_settle_at_every_learned_start(env):
     ("contact_probe", ["--solimp", "0.5,0.8"], "--solimp: expected 3"),
     ("contact_probe", ["--solimp", "0.5,1.2,0.001"], "contact_solimp"),
     ("contact_probe", ["--primitives", "wiggle"], "unknown"), ("contact_probe", ["--starts", "0"], "--starts"),
+    ("contact_probe", ["--seconds", "inf"], "--seconds"), ("contact_probe", ["--command", "1,0"], "within"),
+    ("contact_probe", ["--command", "nan,0"], "finite"),
     ("fit_windup", ["--speeds", "50"], "fit's action bound"), ("fit_windup", ["--speeds", "x"], "comma-separated"),
     ("fit_windup", ["--solimp", "0,0.9,0.001"], "contact_solimp"),
 ])

@@ -63,11 +63,13 @@ class PegConfig:
       action_limit: |ydot_d|, |zdot_d| clip bound of env.step, m/s.
       contact_solref: (timeconst s, dampratio) of the peg-hole contact pairs.
       contact_solimp: (dmin, dmax, width m) impedance of the peg-hole contact
-        pairs. Against MuJoCo's default (0.9, 0.95, 0.001) it is soft at the
-        first micrometres (d = 0.2) and as stiff as the default from 0.1 mm on,
-        so that a light, steady side contact rests micrometres deep instead of a
-        fraction of one, where MJX's box-box contact set came and went (see
-        docs/model.md, "Resting contacts").
+        pairs (MuJoCo's midpoint 0.5 and power 2). The default (0.2, 0.95,
+        1e-4) gives d = 0.2 at zero penetration, 0.575 at 50 um, 0.9 at about
+        80 um and 0.95 from 0.1 mm on: softer than MuJoCo's default (0.9, 0.95,
+        0.001) below ~80 um, a little stiffer from 0.1 to 1 mm. A light, steady
+        side contact then rests micrometres deep instead of a fraction of one,
+        where MJX's box-box contact set came and went (see docs/model.md,
+        "Resting contacts").
       limit_solref: (timeconst s, dampratio) of the wrist frames (joint ranges).
       limit_solimp: solimp of the wrist frames (stiffer than MuJoCo's default
         0.9 0.95 0.001 so the frames hold under the largest commands).
