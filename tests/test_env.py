@@ -172,6 +172,7 @@ def test_observation_noise_and_reference_point(env, rollout):
     (dict(timestep=0.0015), "whole number of timesteps"), (dict(rigid_stiffness=(1.0, 1.0, -1.0)), "rigid_stiffness"),
     (dict(start_noise=-1e-3), "start_noise"), (dict(contact_solimp=(0.5, 1.0, 0.001)), "contact_solimp"),
     (dict(contact_solimp=(0.5, 0.8)), "contact_solimp takes 3"), (dict(limit_solimp=(0.9, 0.8, 0.001)), "limit_solimp"),
+    (dict(contact_solimp=(0.0, 0.9, 0.001)), "1e-4 <= dmin"),
 ])
 def test_config_rejects_non_finite_negative_and_inexact_periods(kw, match):
     with pytest.raises(ValueError, match=match):

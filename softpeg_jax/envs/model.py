@@ -150,8 +150,9 @@ class PegConfig:
             raise ValueError("PegConfig: solref timeconst must be >= 2 * timestep")
         for f in ("contact_solimp", "limit_solimp"):
             dmin, dmax, width = getattr(self, f)
-            if not (0 < dmin <= dmax < 1 and width > 0):
-                raise ValueError(f"PegConfig.{f} = {getattr(self, f)!r}: need 0 < dmin <= dmax < 1 and width > 0")
+            if not (1e-4 <= dmin <= dmax <= 0.9999 and width > 0):  # MuJoCo clips d to [1e-4, 0.9999]
+                raise ValueError(f"PegConfig.{f} = {getattr(self, f)!r}: need 1e-4 <= dmin <= dmax <= 0.9999 "
+                                 "and width > 0")
 
     @property
     def substeps(self) -> int:
