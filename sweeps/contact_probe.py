@@ -4,7 +4,8 @@ model, primitive).
 
 For each learned primitive, ``--starts`` direct resets (``env.reset_to``), then
 the arm is commanded ``--command`` (ẏ_d, ż_d m/s; default 0: held still) for
-``--seconds`` at the physics rate (one substep per scan step). Columns:
+``--seconds``, through ``env.step`` of the same model controlled at the physics
+rate (one substep per step). Columns:
 
 * ``max|adot|``: the largest |α̇| (rad/s) in the second half of the window,
   median over the starts (a resting peg: ~0; contact chatter: ~1 rad/s);
@@ -12,9 +13,9 @@ the arm is commanded ``--command`` (ẏ_d, ż_d m/s; default 0: held still) for
   over the starts (a resting peg on a surface or edge: 0);
 * ``deepest``: the deepest penetration of any contact over the whole window
   and all starts, µm;
-* ``creep``: how far the peg tip (y, z) moved over the second half of the
-  window, the largest over the starts, µm (a peg at rest: ~0; soft contacts
-  let a loaded peg creep).
+* ``creep``: how far the peg tip (y, z) moved from ``--creep-from`` seconds
+  (default: the window's middle) to the end, the largest over the starts, µm
+  (a peg at rest: ~0; soft contacts let a loaded peg creep).
 
 ``--solimp`` / ``--solref`` add a row for another contact model (repeatable,
 paired in order; ``default`` keeps the other field). MuJoCo's default
@@ -27,6 +28,7 @@ impedance, the model up to session 16:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 
@@ -41,7 +43,7 @@ def _floats(text: str, n: int, flag: str) -> tuple[float, ...]:
     return vals
 
 
-def probe(config, primitive: str, starts: int, seconds: float, command) -> dict:
+def probe(config, primitive: str, starts: int, seconds: float, command, creep_from=None) -> dict:
     """Run the probe for one contact model and primitive; returns the columns."""
     import jax
     import jax.numpy as jnp
@@ -50,7 +52,7 @@ def probe(config, primitive: str, starts: int, seconds: float, command) -> dict:
     from softpeg_jax.envs import default_params, make_peg_env
     from softpeg_jax.envs.model import WRIST_A
 
-    env = make_peg_env(config)
+    env = make_peg_env(dataclasses.replace(config, control_hz=1.0 / config.timestep))  # 1 substep a step
     p = default_params(config)
     n = max(2, int(round(seconds / config.timestep)))
     cmd = jnp.asarray(command)
@@ -59,7 +61,7 @@ def probe(config, primitive: str, starts: int, seconds: float, command) -> dict:
         st = env.reset_to(key, p, primitive)
 
         def sub(s, _):
-            s = env._physics(s, cmd.astype(s.arm_target.dtype), p, 1)
+            s = env.step(s, cmd.astype(s.arm_target.dtype), p)
             dist = s.data._impl.contact.dist
             return s, (s.data.qvel[WRIST_A], jnp.min(dist), jnp.sum(dist < 0), env.tip_state(s, p)[:2])
 
@@ -68,10 +70,11 @@ def probe(config, primitive: str, starts: int, seconds: float, command) -> dict:
     keys = jax.random.split(jax.random.PRNGKey(0), starts)
     adot, dmin, ncon, tip = (np.asarray(x) for x in jax.jit(jax.vmap(one))(keys))
     half = n // 2
+    c0 = half if creep_from is None else min(int(round(creep_from / config.timestep)), n - 1)
     return {"max|adot|": float(np.median(np.abs(adot[:, half:]).max(1))),
             "lost": float(np.median((ncon[:, half:] == 0).sum(1))),
             "deepest": float(-min(dmin.min(), 0.0) * 1e6),
-            "creep": float(np.linalg.norm(tip[:, -1] - tip[:, half], axis=-1).max() * 1e6)}
+            "creep": float(np.linalg.norm(tip[:, -1] - tip[:, c0], axis=-1).max() * 1e6)}
 
 
 def main(argv=None) -> int:
@@ -82,16 +85,19 @@ def main(argv=None) -> int:
     ap.add_argument("--primitives", default="fit,align,insertion")
     ap.add_argument("--solimp", action="append", default=[], help="dmin,dmax,width (or 'default')")
     ap.add_argument("--solref", action="append", default=[], help="timeconst,dampratio (or 'default')")
+    ap.add_argument("--creep-from", type=float, default=None, help="start of the creep column's span, s")
     args = ap.parse_args(argv)
     import math
 
     if args.starts < 1 or not (args.seconds > 0 and math.isfinite(args.seconds)):
         raise SystemExit(f"--starts must be >= 1 and --seconds finite and > 0, got {args.starts} / {args.seconds}")
+    if args.creep_from is not None and not 0 <= args.creep_from < args.seconds:
+        raise SystemExit(f"--creep-from must lie in [0, --seconds), got {args.creep_from}")
     command = _floats(args.command, 2, "--command")
 
     from softpeg_jax.envs import LEARNED, PegConfig
 
-    lim = PegConfig().action_limit  # what env.step clips to; the probe steps the physics directly
+    lim = PegConfig().action_limit  # env.step would clip it silently
     if not all(math.isfinite(c) and abs(c) <= lim for c in command):
         raise SystemExit(f"--command: each component must be finite and within ±{lim} m/s, got {args.command!r}")
 
@@ -121,7 +127,7 @@ def main(argv=None) -> int:
     for name, cfg in models:
         for prim in prims:
             t = time.perf_counter()
-            r = probe(cfg, prim, args.starts, args.seconds, command)
+            r = probe(cfg, prim, args.starts, args.seconds, command, args.creep_from)
             print(f"| {name} | {prim} | {r['max|adot|']:.3f} | {r['lost']:g} | {r['deepest']:.0f} | {r['creep']:.1f} | "
                   f"{time.perf_counter() - t:.0f} |", flush=True)
     return 0

@@ -49,10 +49,10 @@ def main(argv=None) -> int:
             s = env.step(s, jnp.stack([v, 0.0 * v]), p)
             return s, env.observe(s, p)
 
-        return jax.lax.scan(body, st, None, length=T)[1]
+        return env.observe(st, p), jax.lax.scan(body, st, None, length=T)[1]
 
-    obs = np.asarray(jax.jit(jax.vmap(run))(jnp.asarray(speeds)))
-    start = np.asarray(env.observe(env.reset_to(jax.random.PRNGKey(0), p, "fit"), p))
+    starts, obs = (np.asarray(x) for x in jax.jit(jax.vmap(run))(jnp.asarray(speeds)))
+    start = starts[0]  # the same reset for every speed
     print(f"contact solimp {config.contact_solimp}; start y {start[0] * 1e3:+.1f} mm; {T} steps")
     print("| constant ẏ_d | y after the steps | z | most negative α |")
     print("|---|---|---|---|")

@@ -259,7 +259,7 @@ def test_resting_contacts_settle_at_every_learned_start(env):
     ("contact_probe", ["--solimp", "0.5,1.2,0.001"], "contact_solimp"),
     ("contact_probe", ["--primitives", "wiggle"], "unknown"), ("contact_probe", ["--starts", "0"], "--starts"),
     ("contact_probe", ["--seconds", "inf"], "--seconds"), ("contact_probe", ["--command", "1,0"], "within"),
-    ("contact_probe", ["--command", "nan,0"], "finite"),
+    ("contact_probe", ["--command", "nan,0"], "finite"), ("contact_probe", ["--seconds", "1", "--creep-from", "1"], "--creep-from"),
     ("fit_windup", ["--speeds", "50"], "fit's action bound"), ("fit_windup", ["--speeds", "x"], "comma-separated"),
     ("fit_windup", ["--solimp", "0,0.9,0.001"], "contact_solimp"),
 ])
