@@ -6,6 +6,9 @@ A run folder holds::
     checkpoints/<step>/ orbax CheckpointManager steps: item ``state`` (arrays:
                        sessions, metrics, finished policies) and item ``meta``
                        (JSON: progress, timing, format version)
+    checkpoint_digests.json  SHA-256 of every file of each kept step, written
+                       after its commit: a restore checks them first, so a
+                       truncated or overwritten file is named before orbax reads it
     results.json, table.md, fig4.png   written when the sweep finishes
 
 ``restore_policy(run_dir, primitive, variant, session)`` loads one session's
@@ -14,6 +17,7 @@ trained policy as a jittable ``policy(obs (6,)) -> action (2,)`` for deployment.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import tempfile
@@ -29,6 +33,7 @@ from softpeg_jax.fileio import atomic_write_files, atomic_write_text
 FORMAT_VERSION = 1
 CONFIG_FILE = "config.json"
 CHECKPOINT_DIR = "checkpoints"
+DIGEST_FILE = "checkpoint_digests.json"
 
 
 class CheckpointError(RuntimeError):
@@ -45,6 +50,21 @@ def _json_text(obj: Any) -> str:
 
 def _write_json(path: str, obj: Any) -> None:
     atomic_write_text(path, _json_text(obj))
+
+
+def folder_digest(folder: str) -> dict[str, str]:
+    """``{path relative to folder: SHA-256 hex}`` of every file under ``folder``."""
+    out = {}
+    for root, dirs, files in os.walk(folder):
+        dirs.sort()
+        for name in sorted(files):
+            path = os.path.join(root, name)
+            h = hashlib.sha256()
+            with open(path, "rb") as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(block)
+            out[os.path.relpath(path, folder).replace(os.sep, "/")] = h.hexdigest()
+    return out
 
 
 # --------------------------------------------------------------------------- pytrees <-> trees
@@ -232,7 +252,47 @@ class RunFolder:
         mngr.save(step, args=ocp.args.Composite(
             state=ocp.args.StandardSave(arrays), meta=ocp.args.JsonSave(meta)))
         mngr.wait_until_finished()
+        if jax.process_index() == 0:  # the process that commits the step records it
+            self._record_digest(step, mngr.all_steps())
         return step
+
+    @property
+    def digest_path(self) -> str:
+        return os.path.join(self.path, DIGEST_FILE)
+
+    def _read_digests(self) -> dict | None:
+        """The recorded digests, or None if there are none or they do not read
+        (a run from before they existed; then a restore relies on orbax alone)."""
+        try:
+            with open(self.digest_path) as fh:
+                data = json.load(fh)
+        except (OSError, ValueError):
+            return None
+        return data if isinstance(data, dict) else None
+
+    def _record_digest(self, step: int, kept) -> None:
+        kept = {str(k) for k in kept}
+        digests = {k: v for k, v in (self._read_digests() or {}).items() if k in kept}
+        digests[str(step)] = folder_digest(os.path.join(self.path, CHECKPOINT_DIR, str(step)))
+        _write_json(self.digest_path, digests)
+
+    def _check_digest(self, step: int, where: str) -> None:
+        """CheckpointError naming the first file of ``step`` that is missing or
+        differs from its recorded digest (no check if none was recorded)."""
+        recorded = (self._read_digests() or {}).get(str(step))
+        if not isinstance(recorded, dict):
+            return
+        try:
+            now = folder_digest(where)
+        except OSError as e:
+            raise CheckpointError(f"checkpoint {where} is unreadable: {e}") from e
+        for rel, digest in sorted(recorded.items()):
+            if rel not in now:
+                raise CheckpointError(f"checkpoint {where} is corrupt: its file {rel} is missing")
+            if now[rel] != digest:
+                raise CheckpointError(
+                    f"checkpoint {where} is corrupt: its file {rel} differs from the digest recorded "
+                    f"when it was saved (truncated or overwritten)")
 
     def latest_step(self) -> int | None:
         ckdir = os.path.join(self.path, CHECKPOINT_DIR)
@@ -283,6 +343,7 @@ class RunFolder:
         import orbax.checkpoint as ocp
 
         where = os.path.join(self.path, CHECKPOINT_DIR, str(step))
+        self._check_digest(step, where)
         try:
             restored = self.manager.restore(step, args=ocp.args.Composite(
                 state=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore()))

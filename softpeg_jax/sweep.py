@@ -31,7 +31,7 @@ from softpeg_jax import checkpoint as ckpt
 from softpeg_jax.envs import PRIMITIVES, default_params, make_peg_env
 from softpeg_jax.envs import primitives as P
 from softpeg_jax.gp import GPFitConfig
-from softpeg_jax.gp.validation import check_count
+from softpeg_jax.gp.validation import check_count, check_flag, check_real
 from softpeg_jax.pilco.episodes import left_operating_range, run_episodes
 from softpeg_jax.pilco.optimise import PolicyOptConfig
 from softpeg_jax.pipeline import LearnPipeline, stage_parts
@@ -91,6 +91,12 @@ class SweepConfig:
     float64: bool = True
 
     def __post_init__(self) -> None:
+        for name in ("primitives", "variants"):
+            names = getattr(self, name)
+            if not isinstance(names, (tuple, list)) or not all(isinstance(n, str) for n in names):
+                raise ValueError(f"SweepConfig.{name} must be a sequence of names such as "
+                                 f"{('fit',) if name == 'primitives' else ('low', 'full')}, got {names!r}")
+            object.__setattr__(self, name, tuple(names))
         if not self.primitives:
             raise ValueError("SweepConfig.primitives is empty")
         for p in self.primitives:
@@ -120,8 +126,9 @@ class SweepConfig:
         # below 2**31: PRNGKey keeps 32 bits without x64 and the sweep adds offsets (seed + 10_000)
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed < 2**31:
             raise ValueError(f"SweepConfig.seed must be an integer in [0, 2**31), got {self.seed!r}")
-        if not self.opt_learning_rate > 0:
-            raise ValueError(f"SweepConfig.opt_learning_rate must be > 0, got {self.opt_learning_rate}")
+        object.__setattr__(self, "opt_learning_rate",
+                           check_real("SweepConfig.opt_learning_rate", self.opt_learning_rate, low=0))
+        object.__setattr__(self, "float64", check_flag("SweepConfig.float64", self.float64))
 
     def train_config(self, primitive: str, variant: str) -> TrainConfig:
         return TrainConfig(

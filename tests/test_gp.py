@@ -234,6 +234,20 @@ def test_fit_gp_validation():
         GPFitConfig(optimiser="sgd")
 
 
+@pytest.mark.parametrize("field, value", [
+    ("n_steps", 2.5), ("n_restarts", True), ("n_restarts", 1.5), ("learning_rate", float("inf")),
+    ("noise_floor", float("inf")), ("noise_floor", -1e-9), ("init_noise_std", float("inf")),
+    ("init_spread", float("nan")), ("ls_ratio", 1.0), ("snr_max", float("inf")), ("penalty_power", 3),
+    ("penalty_power", 30.0), ("normalise_inputs", "no"),
+])
+def test_gp_fit_config_refuses_non_finite_and_non_integer_settings(field, value):
+    """A client's review: an infinite noise floor gave a model of infinite noise and a
+    NaN marginal likelihood, an infinite step size skipped every update and 2.5 steps
+    ran as 2, all without an error."""
+    with pytest.raises(ValueError, match=f"GPFitConfig.{field} must be"):
+        GPFitConfig(**{field: value})
+
+
 def test_kernels_validate_their_inputs():
     """The functional kernels check shapes always and values when concrete (a client's review:
     nlml of an (N, 1) y returned an (N, N) array; negative lengthscales went through)."""
@@ -249,6 +263,8 @@ def test_kernels_validate_their_inputs():
     with pytest.raises(ValueError, match="noise_var"):
         nlml(X, Y[:, 0], mask, ell[0], 1.0, 0.0)
     assert np.ndim(nlml(X, Y[:, 0], mask, ell[0], 1.0, 0.1)) == 0
+    with pytest.raises(ValueError, match="mask must be boolean"):  # 0.5 was read as "in use"
+        nlml(X, Y[:, 0], np.full(len(mask), 0.5), ell[0], 1.0, 0.1)
     with pytest.raises(ValueError, match="lengthscales"):
         make_gp_model(X, Y, mask, -ell, sf2, sn2)
     with pytest.raises(ValueError, match="noise_var"):
@@ -282,6 +298,8 @@ def test_kernels_validate_their_inputs():
         gp_moments(model, np.zeros(D), -np.eye(D))
     with pytest.raises(ValueError, match="NaN"):
         gp_moments(model, np.full(D, np.nan), np.eye(D))
+    with pytest.raises(ValueError, match="m must be real"):  # complex moments came back
+        gp_moments(model, np.zeros(D) + 0.1j, np.eye(D))
     with pytest.raises(ValueError, match="m must have shape"):
         gp_moments(model, np.zeros(D + 1), np.eye(D + 1))
     with pytest.raises(ValueError, match="signal_var"):

@@ -152,9 +152,15 @@ def test_optimise_policy_promotes_mixed_dtypes(gp_model):
 
 
 def test_optimise_validation(gp_model):
-    with pytest.raises(ValueError, match="positive semi-definite"):
+    with pytest.raises(ValueError, match="s0 is not positive semi-definite"):
         optimise_policy(jax.random.PRNGKey(0), gp_model, SPEC, M0, -S0, TARGET, W, CFG)
     with pytest.raises(ValueError, match="optimiser"):
         PolicyOptConfig(optimiser="sgd")
+    # a client's review: horizon 3.5 ran as 3, 2.5 steps as 2, an infinite step size went through
+    for field, value in (("horizon", 3.5), ("n_steps", 2.5), ("n_restarts", True), ("n_restarts", 2.5),
+                         ("learning_rate", float("inf")), ("remat", "yes")):
+        with pytest.raises(ValueError, match=f"PolicyOptConfig.{field} must be"):
+            PolicyOptConfig(**{field: value})
+    assert PolicyOptConfig(horizon=np.int64(4), learning_rate=np.float32(0.5)).horizon == 4
     with pytest.raises(ValueError, match="weights"):
         optimise_policy(jax.random.PRNGKey(0), gp_model, SPEC, M0, S0, TARGET, jnp.ones(3), CFG)

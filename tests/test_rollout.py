@@ -122,7 +122,7 @@ def test_rollout_validation(setup):
     model, params = setup
     with pytest.raises(ValueError, match="horizon"):
         rollout(model, SPEC, params, M0, S0, 0, TARGET, W)
-    with pytest.raises(ValueError, match="positive semi-definite"):
+    with pytest.raises(ValueError, match="s0 is not positive semi-definite"):  # rollout's own names
         rollout(model, SPEC, params, M0, -S0, T, TARGET, W)
     with pytest.raises(ValueError, match="gp_model.X"):
         bad = PolicySpec(kind="rbf", state_dim=D, action_dim=2, n_basis=5, u_max=(1.0, 1.0))

@@ -365,12 +365,25 @@ def test_resume_rejects_a_mismatched_config(uninterrupted, tmp_path):
         run_sweep(TINY, out, progress=lambda s: None)
 
 
-def test_corrupt_checkpoint_gives_a_clear_error(uninterrupted, tmp_path):
+def test_corrupt_checkpoint_gives_a_clear_error(uninterrupted, tmp_path, capfd):
     out_full, _ = uninterrupted
     out = str(tmp_path / "corrupt")
     shutil.copytree(out_full, out)
     ckdir = os.path.join(out, "checkpoints")
     latest = max(int(d) for d in os.listdir(ckdir) if d.isdigit())
+    # the digests cover exactly the kept steps, every file of each
+    with open(os.path.join(out, "checkpoint_digests.json")) as fh:
+        digests = json.load(fh)
+    assert sorted(digests) == sorted(d for d in os.listdir(ckdir) if d.isdigit())
+    assert len(digests[str(latest)]) == sum(len(f) for _, _, f in os.walk(os.path.join(ckdir, str(latest))))
+    # one data file truncated: named before orbax reads it, and no orbax noise on stderr
+    data = sorted(k for k in digests[str(latest)] if k.startswith("state/") and "/d/" in k)[0]
+    with open(os.path.join(ckdir, str(latest), data), "r+b") as fh:
+        fh.truncate(max(os.path.getsize(fh.name) // 2, 1) - 1)
+    capfd.readouterr()
+    with pytest.raises(CheckpointError, match=f"corrupt: its file {data} differs"):
+        restore_policy(out, "fit", "low")
+    assert "Event loop is closed" not in capfd.readouterr().err
     # damage every data file of the latest step
     for root, _, files in os.walk(os.path.join(ckdir, str(latest), "state")):
         for name in files:
@@ -559,6 +572,16 @@ def test_bad_sweep_configs_are_rejected():
         SweepConfig(row_buckets=0)
     with pytest.raises(ValueError, match="duplicate variants"):
         SweepConfig(variants=("low", "low"))
+    # a client's review: "fit" was read letter by letter ("unknown primitive 'f'")
+    with pytest.raises(ValueError, match="SweepConfig.primitives must be a sequence of names"):
+        SweepConfig(primitives="fit")
+    with pytest.raises(ValueError, match="SweepConfig.variants must be a sequence of names"):
+        SweepConfig(variants="low")
+    with pytest.raises(ValueError, match="SweepConfig.opt_learning_rate must be"):
+        SweepConfig(opt_learning_rate=float("inf"))
+    with pytest.raises(ValueError, match="SweepConfig.float64 must be True or False"):
+        SweepConfig(float64="no")
+    assert SweepConfig(primitives=["fit"]).primitives == ("fit",)
 
 
 def test_compile_stages_script_rejects_unknown_primitives(capsys):

@@ -24,7 +24,9 @@ import optax
 from jax.scipy.linalg import solve_triangular
 
 from .kernels import chol_inverse, chol_solve, default_jitter, masked_gram, se_kernel
-from .validation import check_finite, check_positive, check_shape, concrete
+from .validation import (
+    check_bool_mask, check_count, check_finite, check_flag, check_positive, check_real, check_shape, concrete,
+)
 
 __all__ = [
     "GPModel",
@@ -103,14 +105,24 @@ class GPFitConfig:
     normalise_targets: bool = True
 
     def __post_init__(self):
-        if self.n_restarts < 1 or self.n_steps < 0:
-            raise ValueError("GPFitConfig: n_restarts >= 1 and n_steps >= 0 required")
+        def put(name, value):
+            object.__setattr__(self, name, value)
+
+        put("n_restarts", check_count("GPFitConfig.n_restarts", self.n_restarts))
+        put("n_steps", check_count("GPFitConfig.n_steps", self.n_steps, 0))
         if self.optimiser not in ("adam", "lbfgs"):
             raise ValueError(f"GPFitConfig.optimiser must be 'adam' or 'lbfgs', got {self.optimiser!r}")
-        if not (self.learning_rate > 0 and self.noise_floor >= 0 and self.init_noise_std > 0):
-            raise ValueError("GPFitConfig: learning_rate, init_noise_std > 0, noise_floor >= 0 required")
-        if not (self.ls_ratio > 1 and self.snr_max > 1 and self.penalty_power % 2 == 0):
-            raise ValueError("GPFitConfig: ls_ratio, snr_max > 1 and an even penalty_power required")
+        put("learning_rate", check_real("GPFitConfig.learning_rate", self.learning_rate, low=0))
+        put("noise_floor", check_real("GPFitConfig.noise_floor", self.noise_floor, low=0, strict=False))
+        put("init_noise_std", check_real("GPFitConfig.init_noise_std", self.init_noise_std, low=0))
+        put("init_spread", check_real("GPFitConfig.init_spread", self.init_spread, low=0, strict=False))
+        put("ls_ratio", check_real("GPFitConfig.ls_ratio", self.ls_ratio, low=1))
+        put("snr_max", check_real("GPFitConfig.snr_max", self.snr_max, low=1))
+        put("penalty_power", check_count("GPFitConfig.penalty_power", self.penalty_power, 2))
+        if self.penalty_power % 2:
+            raise ValueError(f"GPFitConfig.penalty_power must be even, got {self.penalty_power}")
+        for name in ("normalise_inputs", "normalise_targets"):
+            put(name, check_flag(f"GPFitConfig.{name}", getattr(self, name)))
 
 
 class GPFitInfo(NamedTuple):
@@ -153,8 +165,7 @@ def validate_gp_data(X, Y, mask, lengthscales=None, signal_var=None, noise_var=N
         raise ValueError(f"Y must be (N={N}, E), got shape {np.shape(Y)}")
     E = np.shape(Y)[1]
     check_shape("mask", mask, (N,))
-    if jnp.asarray(mask).dtype != jnp.bool_:
-        raise ValueError(f"mask must be boolean, got dtype {jnp.asarray(mask).dtype}")
+    check_bool_mask("mask", mask)
     mk = concrete(mask)
     for name, arr in (("X", X), ("Y", Y)):
         a = concrete(arr)
@@ -188,8 +199,7 @@ def validate_gp_model(model: "GPModel") -> None:
         raise ValueError(f"gp_model.beta must be (E, N={N}), got shape {np.shape(model.beta)}")
     E = np.shape(model.beta)[0]
     check_shape("gp_model.mask", model.mask, (N,))
-    if jnp.asarray(model.mask).dtype != jnp.bool_:
-        raise ValueError(f"gp_model.mask must be boolean, got dtype {jnp.asarray(model.mask).dtype}")
+    check_bool_mask("gp_model.mask", model.mask)
     check_shape("gp_model.iK", model.iK, (E, N, N))
     check_shape("gp_model.lengthscales", model.lengthscales, (E, D))
     check_shape("gp_model.y_mean", model.y_mean, (E,))
@@ -300,6 +310,7 @@ def nlml(X, y, mask, lengthscales, signal_var, noise_var) -> jnp.ndarray:
     N, D = np.shape(X)
     check_shape("y", y, (N,))
     check_shape("mask", mask, (N,))
+    check_bool_mask("mask", mask)
     check_shape("lengthscales", lengthscales, (D,))
     check_shape("signal_var", signal_var, ())
     check_shape("noise_var", noise_var, ())

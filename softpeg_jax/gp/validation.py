@@ -16,7 +16,10 @@ import numpy as np
 __all__ = [
     "concrete",
     "check_count",
+    "check_real",
+    "check_flag",
     "check_shape",
+    "check_bool_mask",
     "check_positive",
     "check_finite",
     "check_psd",
@@ -46,6 +49,35 @@ def check_count(name: str, value, low: int = 1) -> int:
     return int(value)
 
 
+def check_real(name: str, value, *, low: Optional[float] = None, strict: bool = True,
+               high: Optional[float] = None) -> float:
+    """``value`` as a float if it is a finite real number (Python or NumPy, not a
+    bool) above ``low`` (``>= low`` when not ``strict``) and at most ``high``;
+    ``ValueError`` naming ``name`` otherwise (a config field, not an array)."""
+    ok = (not isinstance(value, (bool, np.bool_)) and isinstance(value, (int, float, np.integer, np.floating))
+          and np.isfinite(value))
+    if ok and low is not None:
+        ok = value > low if strict else value >= low
+    if ok and high is not None:
+        ok = value <= high
+    if not ok:
+        want = "a finite real number"
+        if low is not None:
+            want += f" {'>' if strict else '>='} {low:g}"
+        if high is not None:
+            want += f"{' and' if low is not None else ''} <= {high:g}"
+        raise ValueError(f"{name} must be {want}, got {value!r}")
+    return float(value)
+
+
+def check_flag(name: str, value) -> bool:
+    """``value`` as a bool if it is a Python or NumPy bool; ``ValueError`` naming
+    ``name`` otherwise (the string "no" is not silently true)."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be True or False, got {value!r}")
+    return bool(value)
+
+
 def check_shape(name: str, x, shape: Sequence[Optional[int]]) -> None:
     """Raise ``ValueError`` unless ``x.shape`` matches ``shape`` (None = any)."""
     xs = tuple(np.shape(x))
@@ -55,6 +87,13 @@ def check_shape(name: str, x, shape: Sequence[Optional[int]]) -> None:
         dims = ["*" if s is None else str(s) for s in shape]  # * = any length
         want = f"({dims[0]},)" if len(dims) == 1 else "(" + ", ".join(dims) + ")"
         raise ValueError(f"{name} must have shape {want}, got {xs}")
+
+
+def check_bool_mask(name: str, mask) -> None:
+    """Raise ``ValueError`` unless ``mask`` has a boolean dtype (0.5 is not "in use")."""
+    dtype = mask.dtype if hasattr(mask, "dtype") else np.asarray(mask).dtype  # tracers have one
+    if dtype != np.bool_:
+        raise ValueError(f"{name} must be boolean, got dtype {dtype}")
 
 
 def check_finite(name: str, x) -> None:
@@ -106,7 +145,11 @@ def check_psd(name: str, s, rtol: float = 1e-8) -> None:
 
 def check_gaussian(mean_name: str, m, cov_name: str, s, dim: Optional[int]) -> None:
     """Check a Gaussian ``N(m, s)`` on ``dim`` dimensions (None: any, ``m``'s length):
-    shapes, finiteness, PSD."""
+    real dtypes, shapes, finiteness, PSD."""
+    for name, x in ((mean_name, m), (cov_name, s)):
+        dtype = x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype  # tracers have one
+        if np.issubdtype(dtype, np.complexfloating):
+            raise ValueError(f"{name} must be real, got dtype {dtype}")
     check_shape(mean_name, m, (dim,))
     dim = np.shape(m)[0] if dim is None else dim
     check_shape(cov_name, s, (dim, dim))

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 
 from ..gp.moments import pad_for_pair_sums
 from ..gp.regression import GPModel, _run_optimiser
-from ..gp.validation import check_gaussian
+from ..gp.validation import check_count, check_flag, check_gaussian, check_real
 from ..policy import PolicySpec, validate_policy_params
 from ..policy.linear import init_linear
 from ..policy.rbf import init_rbf
@@ -42,12 +42,13 @@ class PolicyOptConfig:
     remat: bool = False
 
     def __post_init__(self):
-        if self.n_steps < 0 or self.n_restarts < 1 or self.horizon < 1:
-            raise ValueError("PolicyOptConfig: n_steps >= 0, n_restarts >= 1, horizon >= 1 required")
+        for name, low in (("n_steps", 0), ("n_restarts", 1), ("horizon", 1)):
+            object.__setattr__(self, name, check_count(f"PolicyOptConfig.{name}", getattr(self, name), low))
         if self.optimiser not in ("adam", "lbfgs"):
             raise ValueError(f"PolicyOptConfig.optimiser must be 'adam' or 'lbfgs', got {self.optimiser!r}")
-        if not self.learning_rate > 0:
-            raise ValueError("PolicyOptConfig.learning_rate must be > 0")
+        object.__setattr__(self, "learning_rate",
+                           check_real("PolicyOptConfig.learning_rate", self.learning_rate, low=0))
+        object.__setattr__(self, "remat", check_flag("PolicyOptConfig.remat", self.remat))
 
 
 class PolicyOptInfo(NamedTuple):
@@ -127,5 +128,6 @@ def optimise_policy(key, gp_model: GPModel, spec: PolicySpec, m0, s0, target, we
     if init_params is not None:
         validate_policy_params(spec, init_params)
         inits = jax.tree_util.tree_map(lambda a, b: a.at[0].set(jnp.asarray(b, a.dtype)), inits, init_params)
-    validate_rollout_inputs(gp_model, spec, jax.tree_util.tree_map(lambda a: a[0], inits), m0, s0, target, weights)
+    validate_rollout_inputs(gp_model, spec, jax.tree_util.tree_map(lambda a: a[0], inits), m0, s0, target, weights,
+                            names=("m0", "s0"))
     return _optimise_jit(inits, gp_model, spec, m0, s0, target, weights, config)

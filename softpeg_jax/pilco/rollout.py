@@ -52,14 +52,16 @@ def propagate_core(gp_model: GPModel, spec: PolicySpec, policy_params, m, s, pol
     return m_next, s_next
 
 
-def validate_rollout_inputs(gp_model: GPModel, spec: PolicySpec, policy_params, m, s, target=None, weights=None):
-    """Shape checks (always) and value checks (concrete inputs) for propagate/rollout."""
+def validate_rollout_inputs(gp_model: GPModel, spec: PolicySpec, policy_params, m, s, target=None, weights=None,
+                            names=("m", "s")):
+    """Shape checks (always) and value checks (concrete inputs) for propagate/rollout;
+    ``names``: the caller's names of ``m`` and ``s`` in the messages."""
     D, F = spec.state_dim, spec.action_dim
     validate_policy_params(spec, policy_params)
     validate_gp_model(gp_model)
     check_shape("gp_model.X", gp_model.X, (None, D + F))
     check_shape("gp_model.beta", gp_model.beta, (D, np.shape(gp_model.X)[0]))
-    check_gaussian("m", m, "s", s, D)
+    check_gaussian(names[0], m, names[1], s, D)
     if (target is None) != (weights is None):
         raise ValueError("pass the reward's target and weights together")
     if target is not None:
@@ -130,7 +132,7 @@ def rollout(gp_model: GPModel, spec: PolicySpec, policy_params, m0, s0, horizon:
     Returns: :class:`Trajectory` with T+1 entries (index 0 = initial state).
     """
     check_horizon(horizon)
-    validate_rollout_inputs(gp_model, spec, policy_params, m0, s0, target, weights)
+    validate_rollout_inputs(gp_model, spec, policy_params, m0, s0, target, weights, names=("m0", "s0"))
     return _rollout_jit(gp_model, spec, policy_params, jnp.asarray(m0), jnp.asarray(s0), int(horizon),
                         jnp.asarray(target), jnp.asarray(weights))  # rollout_core promotes them
 

@@ -153,7 +153,14 @@ def policy_action(spec: PolicySpec, params, x) -> jnp.ndarray:
 
 
 def policy_moments(spec: PolicySpec, params, m, s):
-    """Moments of the saturated action for x ~ N(m, s).
+    """Moments of the saturated action for x ~ N(m, s), as PILCO approximates them.
+
+    Two stages: the pre-saturation action ũ = π̃(x) is moment-matched to a
+    Gaussian N(m̃, ṽ) (exact mean and covariance of the RBF network or the
+    linear map), then the saturation's moments are exact for that Gaussian
+    (:func:`~softpeg_jax.policy.saturation.saturation_moments`). For an RBF
+    policy ũ is not Gaussian, so the result approximates the true moments of
+    sat(π̃(x)); the two agree when s is small against the basis widths.
 
     Args: m (D,), s (D, D) PSD.
     Returns: mean (F,), cov (F, F), io (D, F) = s⁻¹cov[x, u]
