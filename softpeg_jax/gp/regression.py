@@ -572,8 +572,9 @@ def fit_gp(key, X, Y, mask, config: GPFitConfig = GPFitConfig()) -> Tuple[GPMode
       y_mean = masked target mean; GPFitInfo).
     A single valid row runs (its std falls back to 1), but its centred target
     is 0, which tells the marginal likelihood nothing of the signal's scale:
-    the fit shrinks signal and noise variance towards the floor (some 1e-7,
-    so the model is confident everywhere). Fit on a few rows at least. An
+    the fit shrinks signal and noise variance towards the floor (1e-5 to
+    1e-7 of the raw units in two cases tried, so the model is confident
+    everywhere). Fit on a few rows at least. An
     all-masked buffer gives the prior GP described in the module docstring.
     Raises ValueError (Python boundary) on bad shapes, non-bool mask, or
     non-finite valid rows.
