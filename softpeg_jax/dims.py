@@ -1,7 +1,7 @@
 """Selection of the learned sub-system: the paper's lower-dimensional vs full systems.
 
 Full state x = [y, z, α, ẏ, ż, α̇] (6), full action u = [ẏ_d, ż_d] (2).
-Lower-dimensional systems (paper Sec. IV): fit x=[y, ẏ], u=ẏ_d; align
+Lower-dimensional systems (paper Sec. III-B): fit x=[y, ẏ], u=ẏ_d; align
 x=[α, α̇], u=ẏ_d; insertion x=[z, ż], u=[ẏ_d, ż_d]; the comparison uses all
 dimensions for every primitive (``DimSelection.full()``).
 """
