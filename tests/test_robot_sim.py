@@ -47,6 +47,40 @@ def test_sim_runs_the_whole_skill_graph(tmp_path):
     assert recs[-1]["event"] == "end"
 
 
+def test_the_robot_graph_does_not_start_a_primitive_whose_pre_condition_fails(tmp_path, monkeypatch):
+    """As in the simulated skill graph, a hand-over whose pre-condition does not hold is a
+    failed attempt (a paper-fidelity review: the robot runner only logged it and ran on)."""
+    from softpeg_jax.envs import primitives as prims
+    from softpeg_jax.envs.scripted import SCRIPTED
+
+    real = prims.precondition
+    monkeypatch.setattr(prims, "precondition",
+                        lambda spec, obs: False if spec.name == "align" else real(spec, obs))
+    b = SimBackend(control_hz=RATE)
+    calls = {p: 0 for p in skills.LEARNED}
+
+    def policy(p):
+        f = jax.jit(SCRIPTED[p])
+
+        def act(o):
+            calls[p] += 1
+            return np.asarray(f(jnp.asarray(o)))
+        return act
+
+    log = RunLog(tmp_path / "robot_log.jsonl")
+    with SafeRobot(b, SafetyConfig(period=1 / RATE), log) as r:
+        res = skills.run_skill_graph(r, {p: policy(p) for p in skills.LEARNED},
+                                     {"fit": 4, "align": 3, "insertion": 3},
+                                     skills.SkillConfig(rate=RATE, max_retries=0))
+    log.close()
+    assert not res.success and res.failed_at == "align"
+    assert (res.results[-1].name, res.results[-1].status) == ("align", "fail")
+    assert "pre-condition" in res.results[-1].reason and res.results[-1].n_steps == 0
+    assert calls["fit"] == 4 and calls["align"] == 0 and calls["insertion"] == 0
+    pre = [x for x in read_log(tmp_path / "robot_log.jsonl") if x.get("event") == "precondition"]
+    assert [(x["primitive"], x["satisfied"]) for x in pre] == [("fit", True), ("align", False)]
+
+
 def test_cli_run_with_untrained_policies_retries_and_logs(tmp_path, capsys):
     """The restore path's controller (policy_controller over freshly initialised RBF
     policies): fit cannot transition, so the runner goes back to the pre-condition and retries."""

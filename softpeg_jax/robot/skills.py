@@ -346,8 +346,14 @@ def run_skill_graph(robot, policies: dict, horizons: dict, cfg: SkillConfig) -> 
             except WorkspaceExit as e:  # the error condition, before the first step
                 results.append(_workspace_error(robot, p, e))
                 continue
-            robot.log.event(robot.now(), "precondition", primitive=p,
-                            satisfied=bool(prims.precondition(spec, obs0)), obs=obs0)
+            satisfied = bool(prims.precondition(spec, obs0))
+            robot.log.event(robot.now(), "precondition", primitive=p, satisfied=satisfied, obs=obs0)
+            if not satisfied:  # as in the simulated graph: the hand-over did not hold
+                reason = "pre-condition not met at the start"
+                robot.log.event(robot.now(), "primitive_end", primitive=p, status="fail", reason=reason,
+                                final_obs=obs0)
+                results.append(PrimitiveResult(p, "fail", obs0[None], np.zeros((0, 2)), reason))
+                continue
             r = run_primitive(robot, p, policies[p], horizons[p], cfg, observer)
             results.append(r)
             if r.status == "transition":
