@@ -300,6 +300,8 @@ def test_kernels_validate_their_inputs():
         gp_moments(model, np.full(D, np.nan), np.eye(D))
     with pytest.raises(ValueError, match="m must be real"):  # complex moments came back
         gp_moments(model, np.zeros(D) + 0.1j, np.eye(D))
+    with pytest.raises(ValueError, match="x must be real"):
+        predict(model, np.zeros(D) + 0.1j)
     with pytest.raises(ValueError, match="m must have shape"):
         gp_moments(model, np.zeros(D + 1), np.eye(D + 1))
     with pytest.raises(ValueError, match="signal_var"):

@@ -22,6 +22,7 @@ __all__ = [
     "check_bool_mask",
     "check_positive",
     "check_finite",
+    "check_real_dtype",
     "check_psd",
     "check_gaussian",
 ]
@@ -96,8 +97,16 @@ def check_bool_mask(name: str, mask) -> None:
         raise ValueError(f"{name} must be boolean, got dtype {dtype}")
 
 
+def check_real_dtype(name: str, x) -> None:
+    """Raise ``ValueError`` if ``x`` (an array, a tracer or a nested list) is complex."""
+    dtype = x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype  # tracers have one
+    if np.issubdtype(dtype, np.complexfloating):
+        raise ValueError(f"{name} must be real, got dtype {dtype}")
+
+
 def check_finite(name: str, x) -> None:
-    """Raise ``ValueError`` if a concrete ``x`` has NaN/inf entries."""
+    """Raise ``ValueError`` if ``x`` is complex or a concrete ``x`` has NaN/inf entries."""
+    check_real_dtype(name, x)
     a = concrete(x)
     if a is not None and a.dtype != bool and not np.all(np.isfinite(a)):
         raise ValueError(f"{name} contains NaN or inf")
@@ -146,10 +155,8 @@ def check_psd(name: str, s, rtol: float = 1e-8) -> None:
 def check_gaussian(mean_name: str, m, cov_name: str, s, dim: Optional[int]) -> None:
     """Check a Gaussian ``N(m, s)`` on ``dim`` dimensions (None: any, ``m``'s length):
     real dtypes, shapes, finiteness, PSD."""
-    for name, x in ((mean_name, m), (cov_name, s)):
-        dtype = x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype  # tracers have one
-        if np.issubdtype(dtype, np.complexfloating):
-            raise ValueError(f"{name} must be real, got dtype {dtype}")
+    check_real_dtype(mean_name, m)
+    check_real_dtype(cov_name, s)
     check_shape(mean_name, m, (dim,))
     dim = np.shape(m)[0] if dim is None else dim
     check_shape(cov_name, s, (dim, dim))
