@@ -50,24 +50,17 @@ def check_count(name: str, value, low: int = 1) -> int:
     return int(value)
 
 
-def check_real(name: str, value, *, low: Optional[float] = None, strict: bool = True,
-               high: Optional[float] = None) -> float:
+def check_real(name: str, value, *, low: Optional[float] = None, strict: bool = True) -> float:
     """``value`` as a float if it is a finite real number (Python or NumPy, not a
-    bool) above ``low`` (``>= low`` when not ``strict``) and at most ``high``;
-    ``ValueError`` naming ``name`` otherwise (a config field, not an array)."""
+    bool) above ``low`` (``>= low`` when not ``strict``); ``ValueError`` naming
+    ``name`` otherwise (a config field, not an array)."""
     ok = (not isinstance(value, (bool, np.bool_)) and isinstance(value, (int, float, np.integer, np.floating))
           and np.isfinite(value))
     if ok and low is not None:
         ok = value > low if strict else value >= low
-    if ok and high is not None:
-        ok = value <= high
     if not ok:
-        want = "a finite real number"
-        if low is not None:
-            want += f" {'>' if strict else '>='} {low:g}"
-        if high is not None:
-            want += f"{' and' if low is not None else ''} <= {high:g}"
-        raise ValueError(f"{name} must be {want}, got {value!r}")
+        bound = "" if low is None else f" {'>' if strict else '>='} {low:g}"
+        raise ValueError(f"{name} must be a finite real number{bound}, got {value!r}")
     return float(value)
 
 
@@ -90,16 +83,21 @@ def check_shape(name: str, x, shape: Sequence[Optional[int]]) -> None:
         raise ValueError(f"{name} must have shape {want}, got {xs}")
 
 
+def _dtype(x) -> np.dtype:
+    """The dtype of an array, a tracer (which has one) or a nested list."""
+    return x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype
+
+
 def check_bool_mask(name: str, mask) -> None:
     """Raise ``ValueError`` unless ``mask`` has a boolean dtype (0.5 is not "in use")."""
-    dtype = mask.dtype if hasattr(mask, "dtype") else np.asarray(mask).dtype  # tracers have one
+    dtype = _dtype(mask)
     if dtype != np.bool_:
         raise ValueError(f"{name} must be boolean, got dtype {dtype}")
 
 
 def check_real_dtype(name: str, x) -> None:
     """Raise ``ValueError`` if ``x`` (an array, a tracer or a nested list) is complex."""
-    dtype = x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype  # tracers have one
+    dtype = _dtype(x)
     if np.issubdtype(dtype, np.complexfloating):
         raise ValueError(f"{name} must be real, got dtype {dtype}")
 

@@ -188,10 +188,17 @@ def run_primitive(robot, name: str, controller: Controller, horizon: int, cfg: S
     return PrimitiveResult(name, status, np.asarray(obs_l).reshape(-1, 6), np.asarray(act_l).reshape(-1, 2), reason)
 
 
+def _ended_before_first_step(robot, name: str, status: str, reason: str, obs=None) -> PrimitiveResult:
+    """The result (logged) of a primitive that ended before its first command."""
+    extra = {} if obs is None else {"final_obs": obs}
+    robot.log.event(robot.now(), "primitive_end", primitive=name, status=status, reason=reason, **extra)
+    observed = np.zeros((0, 6)) if obs is None else np.asarray(obs)[None]
+    return PrimitiveResult(name, status, observed, np.zeros((0, 2)), reason)
+
+
 def _workspace_error(robot, name: str, e: WorkspaceExit) -> PrimitiveResult:
     """The result of a primitive that left the box before its first observation: the error condition."""
-    robot.log.event(robot.now(), "primitive_end", primitive=name, status="error", reason=str(e))
-    return PrimitiveResult(name, "error", np.zeros((0, 6)), np.zeros((0, 2)), str(e))
+    return _ended_before_first_step(robot, name, "error", str(e))
 
 
 def approach(robot, cfg: SkillConfig, observer: Observer) -> PrimitiveResult:
@@ -349,10 +356,8 @@ def run_skill_graph(robot, policies: dict, horizons: dict, cfg: SkillConfig) -> 
             satisfied = bool(prims.precondition(spec, obs0))
             robot.log.event(robot.now(), "precondition", primitive=p, satisfied=satisfied, obs=obs0)
             if not satisfied:  # as in the simulated graph: the hand-over did not hold
-                reason = "pre-condition not met at the start"
-                robot.log.event(robot.now(), "primitive_end", primitive=p, status="fail", reason=reason,
-                                final_obs=obs0)
-                results.append(PrimitiveResult(p, "fail", obs0[None], np.zeros((0, 2)), reason))
+                results.append(_ended_before_first_step(robot, p, "fail", "pre-condition not met at the start",
+                                                        obs0))
                 continue
             r = run_primitive(robot, p, policies[p], horizons[p], cfg, observer)
             results.append(r)
