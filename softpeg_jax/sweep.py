@@ -8,8 +8,10 @@ policy optimisation, and one batched MJX step for every variant's episodes
 program (:class:`~softpeg_jax.pipeline.LearnPipeline`: with ``precompile``
 they compile side by side; the device runs them back to back without a host
 round trip). It checkpoints after every ``checkpoint_every`` trials with
-orbax, and writes ``config.json``, ``results.json``, ``fig4.png`` and
-``table.md`` into ``out_dir``. ``resume=True`` continues from the latest checkpoint.
+orbax (a trial's checkpoint is saved once the next trial is dispatched, so the
+save overlaps the device's work, or on the way out of an exception), and
+writes ``config.json``, ``results.json``, ``fig4.png`` and ``table.md`` into
+``out_dir``. ``resume=True`` continues from the latest checkpoint.
 """
 
 from __future__ import annotations
@@ -488,34 +490,56 @@ def run_sweep(
                 done = config.n_random_trials
                 progress(f"[{primitive}] random trials done ({done}) in {timing[f'{primitive}/init_s']:.1f}s")
             t_learn = time.perf_counter()
-            while done < n_trials:
-                if stop_after_trials is not None and trials_this_call >= stop_after_trials:
-                    run.save(_state(pi, done, layout.get(sessions), metrics, policies, timing, trained_on))
-                    progress(f"stopped after {trials_this_call} trials (checkpoint at trial {done})")
-                    run.close()
-                    if compiled is not None:
-                        compiled.close()
-                    return {}
-                t0 = time.perf_counter()
-                out = learn(sessions, env_params_in, prev_in, rows=done * progs.horizon)
-                sessions = {v: o[0] for v, o in out.items()}
-                host = layout.get({v: o[1] for v, o in out.items()})
-                for v, hm in host.items():
-                    m = _metrics_to_host(hm)
-                    for k, a in m.items():
-                        metrics[primitive][v][k][:, done] = a
-                done += 1
-                trials_this_call += 1
-                dt = time.perf_counter() - t0
-                summary = "  ".join(
-                    f"{v}: err {np.nanmean(metrics[primitive][v]['error'][:, done - 1]):.4f}"
-                    f" succ {np.mean(metrics[primitive][v]['success'][:, done - 1]):.2f}"
-                    for v in config.variants
-                )
-                progress(f"[{primitive}] trial {done - config.n_random_trials}/{config.n_learning_trials}"
-                         f" ({dt:.1f}s)  {summary}")
-                if config.checkpoint_every and (done - config.n_random_trials) % config.checkpoint_every == 0:
-                    run.save(_state(pi, done, layout.get(sessions), metrics, policies, timing, trained_on))
+            # A trial's checkpoint is written after the next trial is dispatched, so the
+            # host's save (orbax, the digests) overlaps the device's work instead of
+            # idling it; an exception or interrupt anywhere in the loop still writes it.
+            pending: dict | None = None
+
+            def save(state: dict) -> None:
+                t = time.perf_counter()
+                run.save(state)
+                timing[f"{primitive}/checkpoint_s"] = (
+                    timing.get(f"{primitive}/checkpoint_s", 0.0) + time.perf_counter() - t)
+
+            try:
+                while done < n_trials:
+                    if stop_after_trials is not None and trials_this_call >= stop_after_trials:
+                        state_now, pending = pending, None
+                        save(state_now or _state(pi, done, layout.get(sessions), metrics, policies, timing,
+                                                 trained_on))
+                        progress(f"stopped after {trials_this_call} trials (checkpoint at trial {done})")
+                        run.close()
+                        if compiled is not None:
+                            compiled.close()
+                        return {}
+                    t0 = time.perf_counter()
+                    out = learn(sessions, env_params_in, prev_in, rows=done * progs.horizon)
+                    if pending is not None:  # the previous trial's, while this one runs
+                        state_now, pending = pending, None
+                        save(state_now)
+                    sessions = {v: o[0] for v, o in out.items()}
+                    host = layout.get({v: o[1] for v, o in out.items()})
+                    for v, hm in host.items():
+                        m = _metrics_to_host(hm)
+                        for k, a in m.items():
+                            metrics[primitive][v][k][:, done] = a
+                    done += 1
+                    trials_this_call += 1
+                    dt = time.perf_counter() - t0
+                    if config.checkpoint_every and (done - config.n_random_trials) % config.checkpoint_every == 0:
+                        pending = _state(pi, done, layout.get(sessions), _copy_metrics(metrics), policies,
+                                         dict(timing), trained_on)
+                    summary = "  ".join(
+                        f"{v}: err {np.nanmean(metrics[primitive][v]['error'][:, done - 1]):.4f}"
+                        f" succ {np.mean(metrics[primitive][v]['success'][:, done - 1]):.2f}"
+                        for v in config.variants
+                    )
+                    progress(f"[{primitive}] trial {done - config.n_random_trials}/{config.n_learning_trials}"
+                             f" ({dt:.1f}s)  {summary}")
+            finally:
+                if pending is not None:  # the last trial's, or the one before an exception
+                    state_now, pending = pending, None
+                    save(state_now)
             timing[f"{primitive}/learn_s"] = timing.get(f"{primitive}/learn_s", 0.0) + (
                 time.perf_counter() - t_learn)
             policies[primitive] = layout.get({v: s.policy for v, s in sessions.items()})
@@ -964,6 +988,13 @@ def _previous_policies(config: SweepConfig, primitive: str, policies: dict) -> d
         return {v: () for v in config.variants}
     earlier = LEARNED_PRIMITIVES[: LEARNED_PRIMITIVES.index(primitive)]
     return {v: tuple(policies[p][v] for p in earlier) for v in config.variants}
+
+
+def _copy_metrics(metrics: dict) -> dict:
+    """A copy of the host metrics (primitive -> variant -> name -> array) that later trials'
+    in-place writes do not reach."""
+    return {p: {v: {k: np.array(a) for k, a in m.items()} for v, m in pv.items()}
+            for p, pv in metrics.items()}
 
 
 def _state(pi, trial, sessions, metrics, policies, timing, trained_on) -> dict:

@@ -241,6 +241,47 @@ def test_resume_after_interrupt_equals_uninterrupted(uninterrupted, tmp_path):
         assert resumed["evaluation"]["fit"][v] == results["evaluation"]["fit"][v]
 
 
+def test_a_trials_checkpoint_is_written_while_the_next_trial_runs(uninterrupted, tmp_path, monkeypatch):
+    """Trial k's checkpoint is saved after trial k + 1 is dispatched (the host's save
+    overlaps the device), and an interrupt after the last trial still writes its
+    checkpoint, with the metrics of the uninterrupted run, before the primitive's."""
+    from softpeg_jax.pipeline import LearnPipeline
+
+    out_full, results = uninterrupted
+    out = str(tmp_path / "overlap")
+    seen, at_dispatch = {}, []
+    dispatch = LearnPipeline.__call__
+
+    def recording(self, *args, **kw):
+        at_dispatch.append(RunFolder(out).latest_step())
+        return dispatch(self, *args, **kw)
+
+    monkeypatch.setattr(LearnPipeline, "__call__", recording)
+
+    def progress(line):
+        if "] trial " in line:
+            k = int(line.split("] trial ")[1].split("/")[0])
+            seen[k] = RunFolder(out).latest_step()
+            if k == TINY.n_learning_trials:
+                raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(TINY, out, progress=progress)
+    # steps = primitive * 10_000 + trials done: at trial 1's line nothing learned was saved
+    # yet; trial 1's checkpoint (step 2) was written while trial 2 ran; trial 2's on the way out
+    assert seen == {1: None, 2: 2}
+    assert at_dispatch[-2:] == [None, None]  # the learning trials' dispatches: nothing learned saved yet
+    run = RunFolder(out)
+    assert run.latest_step() == 3
+    state = run.restore_latest()
+    run.close()
+    assert int(state["progress"]["trial"]) == 3 and state["timing"]["fit/checkpoint_s"] > 0
+    for v in ("low", "full"):
+        err = np.asarray(state["metrics"]["fit"][v]["error"])  # (sessions, random + learning trials)
+        np.testing.assert_array_equal(err[:, TINY.n_random_trials:],
+                                      np.asarray(results["results"]["fit"][v]["error"]))
+
+
 def test_report_of_finished_primitives_equals_the_run(uninterrupted, tmp_path):
     out_full, results = uninterrupted
     out = str(tmp_path / "report")
@@ -591,6 +632,20 @@ def test_compile_stages_script_rejects_unknown_primitives(capsys):
         compile_stages.main(["--preset", "quick", "--primitives", "fit,wiggle"])
     assert e.value.code == 2
     assert "'wiggle'" in capsys.readouterr().err
+
+
+def test_checkpoint_benchmark_times_a_save_of_the_presets_state(capsys):
+    from sweeps import benchmark_checkpoint
+
+    assert benchmark_checkpoint.main(["--preset", "quick", "--primitives", "fit", "--reps", "1"]) == 0
+    rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith("| fit |")]
+    assert len(rows) == 1
+    size, median = rows[0].split("|")[2:4]
+    assert float(size.split()[0]) > 0 and float(median.split()[0]) > 0
+    for argv, what in ((["--primitives", "fit,wiggle"], "'fit,wiggle'"), (["--reps", "0"], "--reps")):
+        with pytest.raises(SystemExit) as e:
+            benchmark_checkpoint.main(argv)
+        assert e.value.code == 2 and what in capsys.readouterr().err
 
 
 def test_count_kernels_counts_the_ops_of_each_scan_body(capsys):
