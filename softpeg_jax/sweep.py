@@ -402,7 +402,12 @@ def run_sweep(
         waited for that program).
 
     Returns:
-      ``{"results": {primitive: {variant: {...}}}, "evaluation": ..., "timing": ...}``.
+      ``{"results": {primitive: {variant: {...}}}, "evaluation": ..., "timing": ...}``;
+      ``timing`` (seconds of wall time): ``{primitive}/init_s`` (the random
+      trials), ``{primitive}/learn_s`` (the learning trials, checkpoints
+      included), ``{primitive}/checkpoint_s`` (the host's time in its saves,
+      which overlap the next trial), ``evaluation_s``, and with
+      ``precompile`` the ``background/...`` entries above.
     """
     out_dir = os.path.abspath(out_dir)
     if not isinstance(precompile, (bool, numbers.Integral)) or precompile < 0:
@@ -548,8 +553,10 @@ def run_sweep(
 
         if precompile and compiled is None:  # resumed after the last primitive: the evaluation programs
             compiled = start_background()
+        t0 = time.perf_counter()
         evaluation = evaluate_policies(config, env, env_params, policies, progress, parallel=parallel,
                                        compiled=compiled)
+        timing["evaluation_s"] = time.perf_counter() - t0  # the waits for its programs included
         if compiled is not None:
             compiled.close()
             timing.update({f"background/{k}": v for k, v in compiled.seconds.items()})

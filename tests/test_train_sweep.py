@@ -222,6 +222,10 @@ def test_sweep_writes_the_run_folder(uninterrupted):
         assert 0.0 <= doc["evaluation"]["fit"][v]["success_rate"] <= 1.0
     table = open(os.path.join(out, "table.md")).read()
     assert "| fit | low |" in table and "Mann" in table
+    timing = doc["timing"]
+    for key in ("fit/init_s", "fit/learn_s", "fit/checkpoint_s", "evaluation_s"):
+        assert timing[key] > 0, key
+    assert timing["fit/checkpoint_s"] < timing["fit/learn_s"]
 
 
 def test_resume_after_interrupt_equals_uninterrupted(uninterrupted, tmp_path):
