@@ -500,18 +500,23 @@ def run_sweep(
             # idling it; an exception or interrupt anywhere in the loop still writes it.
             pending: dict | None = None
 
-            def save(state: dict) -> None:
+            def flush() -> None:
+                """Save the pending checkpoint, if any (cleared first: a failed save is not retried)."""
+                nonlocal pending
+                if pending is None:
+                    return
+                state_now, pending = pending, None
                 t = time.perf_counter()
-                run.save(state)
+                run.save(state_now)
                 timing[f"{primitive}/checkpoint_s"] = (
                     timing.get(f"{primitive}/checkpoint_s", 0.0) + time.perf_counter() - t)
 
             try:
                 while done < n_trials:
                     if stop_after_trials is not None and trials_this_call >= stop_after_trials:
-                        state_now, pending = pending, None
-                        save(state_now or _state(pi, done, layout.get(sessions), metrics, policies, timing,
-                                                 trained_on))
+                        if pending is None:
+                            pending = _state(pi, done, layout.get(sessions), metrics, policies, timing, trained_on)
+                        flush()
                         progress(f"stopped after {trials_this_call} trials (checkpoint at trial {done})")
                         run.close()
                         if compiled is not None:
@@ -519,9 +524,7 @@ def run_sweep(
                         return {}
                     t0 = time.perf_counter()
                     out = learn(sessions, env_params_in, prev_in, rows=done * progs.horizon)
-                    if pending is not None:  # the previous trial's, while this one runs
-                        state_now, pending = pending, None
-                        save(state_now)
+                    flush()  # the previous trial's checkpoint, while this one runs
                     sessions = {v: o[0] for v, o in out.items()}
                     host = layout.get({v: o[1] for v, o in out.items()})
                     for v, hm in host.items():
@@ -542,9 +545,7 @@ def run_sweep(
                     progress(f"[{primitive}] trial {done - config.n_random_trials}/{config.n_learning_trials}"
                              f" ({dt:.1f}s)  {summary}")
             finally:
-                if pending is not None:  # the last trial's, or the one before an exception
-                    state_now, pending = pending, None
-                    save(state_now)
+                flush()  # the last trial's, or the one before an exception
             timing[f"{primitive}/learn_s"] = timing.get(f"{primitive}/learn_s", 0.0) + (
                 time.perf_counter() - t_learn)
             policies[primitive] = layout.get({v: s.policy for v, s in sessions.items()})

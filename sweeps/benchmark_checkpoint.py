@@ -17,6 +17,7 @@ hidden behind the device's work. The saves' host time of a real run is
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import sys
 import tempfile
@@ -44,7 +45,7 @@ def main(argv=None) -> int:
     bad = [p for p in prims if p not in base.primitives]
     if bad or not prims:
         ap.error(f"--primitives must be a comma list of {','.join(base.primitives)}, got {a.primitives!r}")
-    config = sw.SweepConfig(**{**sw.dataclasses.asdict(base), "primitives": prims})
+    config = dataclasses.replace(base, primitives=prims)
     n_trials = config.n_random_trials + config.n_learning_trials
     dev = jax.devices()[0]
     print(f"# benchmark_checkpoint: {dev.platform} ({dev.device_kind}), jax {jax.__version__}; "
@@ -64,7 +65,7 @@ def main(argv=None) -> int:
                 metrics = {p: {v: {k: np.zeros((config.n_seeds, n_trials))
                                    for k in sw.TrialMetrics._fields} for v in config.variants}
                            for p in prims[: pi + 1]}
-                state = sw._state(pi, n_trials, sessions, metrics, policies, {"x": 0.0}, {})
+                state = sw._state(pi, n_trials, sessions, metrics, policies, {}, {})
                 nbytes = sum(x.nbytes for x in jax.tree_util.tree_leaves((sessions, metrics, policies)))
                 times = []
                 for r in range(a.reps + 1):  # the first save sets orbax up: not counted
