@@ -4,6 +4,8 @@
 # Writes gpu.txt, paper.log (each line prefixed by the seconds since the start),
 # results.json, table.md, fig4.png, graph.png and graph.gif into OUTDIR.
 # Usage: bash benchmarks/gpu_paper.sh OUTDIR [SECONDS] [extra softpeg sweep flags]
+# SOFTPEG_RUN_DIR=DIR puts the run folder there (e.g. under OUTDIR, so that an
+# unfinished run comes back and can be resumed in a later call).
 set -u
 out=${1:?usage: gpu_paper.sh OUTDIR [SECONDS] [flags]}
 budget=${2:-540}
@@ -13,7 +15,7 @@ export PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$out/gpu.txt" 2>&1
 python3 -c "import jax, sys; print('jax', jax.__version__, jax.devices(), 'python', sys.version.split()[0])" >> "$out/gpu.txt" 2>&1
 tag=$(printf %s "$*" | tr -c "A-Za-z0-9" "_")
-run=/tmp/runs/paper${tag:+_$tag}
+run=${SOFTPEG_RUN_DIR:-/tmp/runs/paper${tag:+_$tag}}
 resume=""
 [ -f "$run/config.json" ] && resume="--resume"
 start=$(date +%s)

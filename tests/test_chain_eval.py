@@ -73,14 +73,17 @@ def _per_stage_reference(env, params, tc_prev, pol_prev, tc, pol, key):
     primitive (the key use ``Trainer.runs.run_chain`` documents)."""
     from softpeg_jax.pilco.train import policy_controller
 
-    def stage(state, ctrl, k_stage, T, split):
+    def stage(state, ctrl, k_stage, T, split, spec):
         def body(carry, _):
-            s, k = carry
+            s, k, stopped = carry
             ks = jax.random.split(k, split)
             obs = env.observe(s, params, ks[1])
-            return (env.step(s, ctrl(obs)[0], params), ks[0]), obs
+            # the stop rule: zero command from the first step whose noise-free start meets success
+            stopped = stopped | P.success(spec, env.observe(s, params))
+            action = jnp.where(stopped, 0.0, ctrl(obs)[0])
+            return (env.step(s, action, params), ks[0], stopped), obs
 
-        (state, k_last), obs = jax.lax.scan(body, (state, k_stage), None, length=T)
+        (state, k_last, _), obs = jax.lax.scan(body, (state, k_stage, jnp.zeros((), bool)), None, length=T)
         return state, k_last, obs
 
     def ctrl_of(c, p):
@@ -90,9 +93,9 @@ def _per_stage_reference(env, params, tc_prev, pol_prev, tc, pol, key):
     k_reset, k = jax.random.split(k_start)
     state = env.reset_to(k_reset, params, "fit")
     k, k_stage = jax.random.split(k)
-    state, _, obs_fit = stage(state, ctrl_of(tc_prev, pol_prev), k_stage, tc_prev.T, 2)
+    state, _, obs_fit = stage(state, ctrl_of(tc_prev, pol_prev), k_stage, tc_prev.T, 2, tc_prev.spec)
     end_fit = env.observe(state, params, jax.random.fold_in(k_stage, 1))
-    state, k_last, obs = stage(state, ctrl_of(tc, pol), k_ep, tc.T, 3)
+    state, k_last, obs = stage(state, ctrl_of(tc, pol), k_ep, tc.T, 3, tc.spec)
     end = env.observe(state, params, jax.random.fold_in(k_last, 1))
     # the error condition, checked before every step and after the last of each stage
     left = [jnp.any(P.error(PRIMITIVES[c.primitive], jnp.concatenate([o, e[None]])))

@@ -15,7 +15,7 @@ N = 6  # same batch as the CLI test: the compiled program is shared
 @pytest.fixture(scope="module")
 def graph():
     p = jittered_params(jax.random.PRNGKey(5), N, 0.003)
-    # envs 4, 5: friction so high that align cannot right the peg in its horizon
+    # envs 4, 5: friction so high that the righted peg jams in the 0.1 mm slot during insertion
     fr = np.full(N, float(p.friction[0]))
     fr[4:] = 2.0
     p = p.replace(friction=jnp.asarray(fr, p.friction.dtype))
@@ -41,9 +41,10 @@ def test_failures_retry_then_stop(graph):
     ok, res = graph
     assert not np.any(ok[4:])
     assert np.all(res.attempts[4:] == 3)  # bounded retries
-    assert np.all(res.stage_success[4:, :3]) and not np.any(res.stage_success[4:, 3:])
-    assert np.all(res.stage_attempts[4:, 0] == 3) and np.all(res.stage_attempts[4:, 3] == 3)
-    assert np.all(res.stage_attempts[4:, 4] == 0)
+    assert np.all(res.stage_success[4:, :4]) and not np.any(res.stage_success[4:, 4])
+    assert np.all(res.stage_attempts[4:, 0] == 3) and np.all(res.stage_attempts[4:, 4] >= 2)
+    assert np.all(res.stage_finishes[4:, 4] == 0)
+    assert np.all(res.final_obs[4:, 1] > -0.014)  # jammed short of the bottom
     assert np.all(np.isfinite(res.obs_trace))
 
 

@@ -205,7 +205,7 @@ class PegParams:
 
 
 def default_params(config: PegConfig | None = None, dtype=None) -> PegParams:
-    """Nominal parameters (peg 10 mm, clearance 1 mm, soft wrist).
+    """Nominal parameters (peg 10 mm, clearance 0.1 mm, soft wrist).
 
     ``dtype`` defaults to JAX's default float (float64 under jax_enable_x64).
     """
@@ -214,7 +214,7 @@ def default_params(config: PegConfig | None = None, dtype=None) -> PegParams:
     return PegParams(
         wrist_stiffness=f([1000.0, 1000.0, 0.4]),
         wrist_damping=f([8.0, 8.0, 0.004]),
-        clearance=f(0.001),
+        clearance=f(0.0001),
         friction=f(0.5),
         hole_y=f(0.0),
         hole_depth=f(0.015),

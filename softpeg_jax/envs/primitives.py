@@ -15,6 +15,17 @@ end of the primitive's horizon (the pre-condition on the state it starts from):
   * transition     ||(x - x_d)[transition_idx]|| < delta, x inside the success
                    box, and not error (-> next primitive, else back to the
                    pre-condition)
+  * done           the success condition, checked before every control step
+                   (:func:`done`); once it has held, the primitive holds still
+                   (zero velocity command) for the rest of its horizon
+                   (:func:`hold_when_done`): a primitive ends when its job is
+                   done ("until the peg fits in the hole"), in training
+                   episodes, the evaluation, the skill graph and on the robot
+                   alike. The designed approach and contact opt out
+                   (``stops_when_done=False``): approach's P-loop converges
+                   on its target and stops by itself, and contact touches the
+                   surface (its success) before its job, the spring pre-load
+                   that the tip state cannot show, is done.
 The boxes hold what a norm ball about x_d cannot: "the peg tip is in the hole"
 is a one-sided bound, z < IN_HOLE_Z, on fit's success and transition and on
 align's and insertion's pre-conditions. Each primitive's success (and
@@ -91,6 +102,11 @@ class PrimitiveSpec:
       action_low / action_high: (2,) bounds of the learned commands; symmetric,
         action_high = u_max of the policy's saturation (checked).
       default_action: (2,) command of the unlearned action dims in the low-dim variant.
+      stops_when_done: the primitive holds still once its success condition has
+        held before a control step (:func:`hold_when_done`); False for the
+        designed approach (its P-loop stops on the target by itself) and
+        contact (its job, the spring pre-load, goes on after the touch its
+        success sees).
     """
 
     name: str
@@ -124,6 +140,7 @@ class PrimitiveSpec:
     success_high: tuple[float, ...] = UNBOUNDED_HIGH
     precondition_low: tuple[float, ...] = UNBOUNDED_LOW
     precondition_high: tuple[float, ...] = UNBOUNDED_HIGH
+    stops_when_done: bool = True
 
     def __post_init__(self):
         def fail(what):
@@ -147,6 +164,8 @@ class PrimitiveSpec:
             if not v or len(set(v)) != len(v) or not all(
                     isinstance(i, int) and not isinstance(i, bool) and 0 <= i < bound for i in v):
                 fail(f"{name} must be distinct indices in 0..{bound - 1}, got {v!r}")
+        if not isinstance(self.stops_when_done, bool):
+            fail(f"stops_when_done must be a bool, got {self.stops_when_done!r}")
         if not (isinstance(self.important_idx, int) and 0 <= self.important_idx < 6):
             fail(f"important_idx must be an index in 0..5, got {self.important_idx!r}")
         for name in ("success_tol", "transition_tol", "precondition_tol"):
@@ -185,6 +204,9 @@ _VEL = (0.5, 0.5, 20.0)  # |ydot| m/s, |zdot| m/s, |alphadot| rad/s operating bo
 
 APPROACH = PrimitiveSpec(
     name="approach", horizon=20, mode=0, learned=False,
+    # its designed P-loop converges on the target and so holds still by itself; a hold at the
+    # success ball's edge (0.5 mm) let the rigid arm settle back out of it (2 of 16 scripted runs)
+    stops_when_done=False,
     low_state_idx=(0, 1), low_action_idx=(0, 1),
     target=(-0.010, 0.004, 0.0, 0.0, 0.0, 0.0),
     reward_weights=(0.0,) * 6, important_idx=1,
@@ -208,6 +230,9 @@ CONTACT = PrimitiveSpec(
     # pre-condition; contact moves z only, so y is approach's (within 0.5 mm of -10 mm)
     success_low=(-0.012,) + UNBOUNDED_LOW[1:], success_high=(-0.008,) + UNBOUNDED_HIGH[1:],
     precondition_idx=(0, 1), precondition_mean=APPROACH.target, precondition_tol=0.001,
+    # the tip touches the surface (success) before the descent has loaded the wrist spring
+    # (its job, which the tip state does not show): contact runs its whole designed descent
+    stops_when_done=False,
     op_low=(-0.03, -0.002, -0.1) + tuple(-v for v in _VEL), op_high=(0.03, 0.03, 0.1) + _VEL,
     init_mean=APPROACH.target, init_std=(0.0,) * 6,
     place_mean=(-0.010, 0.004, 0.0, 0.0, 0.0), place_std=(0.0,) * 5,
@@ -228,7 +253,7 @@ FIT = PrimitiveSpec(
     precondition_idx=(0, 1), precondition_mean=(-0.010, 0.0, 0.0, 0.0, 0.0, 0.0), precondition_tol=0.003,
     precondition_low=(-_BIG, -0.0005) + UNBOUNDED_LOW[2:], precondition_high=(_BIG, 0.0005) + UNBOUNDED_HIGH[2:],
     op_low=(-0.02, -0.005, -0.3) + tuple(-v for v in _VEL), op_high=(0.008, 0.005, 0.3) + _VEL,
-    init_mean=(-0.00999, -0.00003, -0.00008, 0.0, 0.0, 0.0), init_std=(0.00046, 0.00001, 0.00006, 0.0, 0.0, 0.0),
+    init_mean=(-0.01003, -0.00003, -0.00003, 0.0, 0.0, 0.0), init_std=(0.00047, 0.00001, 0.00004, 0.0, 0.0, 0.0),
     place_mean=(-0.010, 0.0, 0.0, 0.0017, 0.0), place_std=(0.0005, 0.0, 0.0, 0.0002, 0.0),
     action_low=(-0.04, -0.02), action_high=(0.04, 0.02), default_action=(0.0, 0.0),
 )
@@ -247,8 +272,9 @@ ALIGN = PrimitiveSpec(
     precondition_idx=(0,), precondition_mean=(0.0, 0.0, 0.0, 0.0, 0.0, 0.0), precondition_tol=0.002,
     precondition_low=_z_below(IN_HOLE_Z)[0], precondition_high=_z_below(IN_HOLE_Z)[1],
     op_low=(-0.003, -0.008, -0.3) + tuple(-v for v in _VEL), op_high=(0.003, 0.0005, 0.1) + _VEL,
-    init_mean=(0.00038, -0.00175, -0.07301, 0.0, 0.0, 0.0), init_std=(0.00002, 0.0001, 0.00428, 0.0, 0.0, 0.0),
-    place_mean=(0.00038, -0.00152, -0.00065, 0.00027, -0.07605), place_std=(0.0001, 0.0, 0.0001, 0.0001, 0.005),
+    init_mean=(-0.00007, -0.00176, -0.07305, 0.0, 0.0, 0.0), init_std=(0.00002, 0.00027, 0.00777, 0.0, 0.0, 0.0),
+    place_mean=(-0.00008, -0.00163, -0.00065, 0.00029, -0.07625),
+    place_std=(0.00009, 0.00033, 0.0001, 0.0003, 0.00997),
     action_low=(-0.03, -0.02), action_high=(0.03, 0.02), default_action=(0.0, 0.0),
 )
 
@@ -265,8 +291,9 @@ INSERTION = PrimitiveSpec(
     precondition_idx=(2,), precondition_mean=(0.0005, -0.002, 0.0, 0.0, 0.0, 0.0), precondition_tol=0.03,
     precondition_low=_z_below(IN_HOLE_Z)[0], precondition_high=_z_below(IN_HOLE_Z)[1],
     op_low=(-0.003, -0.0165, -0.12) + tuple(-v for v in _VEL), op_high=(0.003, 0.0005, 0.12) + _VEL,
-    init_mean=(0.00048, -0.00234, -0.0116, 0.0, 0.0, 0.0), init_std=(0.00001, 0.00013, 0.00335, 0.0, 0.0, 0.0),
-    place_mean=(0.00048, -0.00193, -0.00011, 0.00006, -0.01211), place_std=(0.0001, 0.0, 0.0001, 0.0001, 0.003),
+    init_mean=(0.00001, -0.00243, -0.0175, 0.0, 0.0, 0.0), init_std=(0.00001, 0.00018, 0.00162, 0.0, 0.0, 0.0),
+    place_mean=(0.00002, -0.00214, -0.00016, 0.0, -0.01839),
+    place_std=(0.00001, 0.00019, 0.00002, 0.00001, 0.00196),
     action_low=(-0.02, -0.04), action_high=(0.02, 0.04), default_action=(0.0, 0.0),
 )
 
@@ -336,6 +363,35 @@ def transition(spec: PrimitiveSpec, obs) -> jnp.ndarray:
     to the pre-condition. obs (..., 6) -> bool (...)."""
     return ((_dist(obs, spec.target, spec.transition_idx) < spec.transition_tol)
             & _inside(obs, spec.success_low, spec.success_high) & ~error(spec, obs))
+
+
+def done(spec: PrimitiveSpec, obs) -> jnp.ndarray:
+    """The primitive's job is done: its :func:`success` condition where
+    ``spec.stops_when_done``, never otherwise. obs (..., 6) -> bool (...)."""
+    ok = success(spec, obs)
+    return ok if spec.stops_when_done else jnp.zeros_like(ok)
+
+
+def hold_when_done(held, done_now, action):
+    """The stop rule of every primitive, one control step.
+
+    A primitive whose :func:`done` condition has held on the state before any
+    of its control steps so far holds still: its command is zero velocity for
+    the rest of its horizon (the latch does not reopen if the state drifts
+    out again). The condition is evaluated by the caller (on the noise-free
+    state in simulation, on the observation on a robot) so that one rule
+    serves a fixed spec and a spec picked per step.
+
+    Args:
+      held: (...) bool, the primitive has held still since an earlier step.
+      done_now: (...) bool, :func:`done` on the state before this step.
+      action: (..., F) the controller's command (full or selected dims).
+    Returns:
+      (held (...) bool after this step's check, action (..., F): zero where held).
+    """
+    held = jnp.asarray(held) | jnp.asarray(done_now)
+    action = jnp.asarray(action)
+    return held, jnp.where(held[..., None], jnp.zeros_like(action), action)
 
 
 def reward(spec: PrimitiveSpec, obs) -> jnp.ndarray:

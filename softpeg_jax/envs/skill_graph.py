@@ -9,6 +9,11 @@ with ``lax.switch`` and the node's wrist mode is applied. Node bookkeeping
 
   * every step of a node other than approach: the error condition (operating
     range) aborts the attempt -> back to approach (the pre-condition / retreat),
+  * before every step: once the node's done condition has held on the
+    noise-free state, the node holds still (zero velocity) for the rest of its
+    horizon (:func:`softpeg_jax.envs.primitives.hold_when_done`, the rule the
+    training episodes follow), so the next node starts where a trained
+    successor's episodes started,
   * when a node has run its horizon: transition (or, for insertion, success)
     -> next node, provided the next node's pre-condition holds; otherwise the
     attempt fails -> back to approach,
@@ -182,11 +187,12 @@ def run_skill_graph(env: PegEnv, params: PegParams, key: jax.Array,
         return err, fin, pre
 
     def body(carry, xs):
-        st, node, t_in, attempts, done, inserted, ever, entered, finished, ins_step = carry
+        st, node, t_in, attempts, done, inserted, ever, entered, finished, ins_step, held = carry
         k, step_i = xs
         obs_clean = env.observe(st, params)
         obs = env.observe(st, params, k) if obs_noise else obs_clean
-        action = jax.lax.switch(node, ctrl_fns, obs)
+        node_done = jnp.stack([P.done(s, obs_clean) for s in specs])[node]
+        held, action = P.hold_when_done(held, node_done, jax.lax.switch(node, ctrl_fns, obs))
         st_run = env.step(env.set_mode(st, modes[node]), action, params)
         st = _tree_where(done, st, st_run)
         obs_new = env.observe(st, params)
@@ -211,18 +217,19 @@ def run_skill_graph(env: PegEnv, params: PegParams, key: jax.Array,
         moved = ~done_new & (fail | finish_node)
         entered = entered.at[new_node].add(moved.astype(jnp.int32))
         trace_node = jnp.where(done, -1, node)
-        carry = (st, new_node, new_t, attempts, done_new, inserted, ever, entered, finished, ins_step)
+        held = held & ~(fail | finish_node)  # a node entered anew runs until its job is done
+        carry = (st, new_node, new_t, attempts, done_new, inserted, ever, entered, finished, ins_step, held)
         return carry, (obs_new, trace_node, jnp.where(done, 0.0, action), st.data.qpos)
 
     zi = jnp.zeros((), jnp.int32)
     carry0 = (state0, zi, zi, jnp.ones((), jnp.int32),
               jnp.zeros((), bool), jnp.zeros((), bool), jnp.zeros(n_nodes, bool),
               jnp.zeros(n_nodes, jnp.int32).at[0].set(1), jnp.zeros(n_nodes, jnp.int32),
-              jnp.full((), -1, jnp.int32))
+              jnp.full((), -1, jnp.int32), jnp.zeros((), bool))
     keys = jax.random.split(k_noise, total)
     carry, (obs_tr, node_tr, act_tr, q_tr) = jax.lax.scan(
         body, carry0, (keys, jnp.arange(total, dtype=jnp.int32)))
-    st, _, _, attempts, _, inserted, ever, entered, finished, ins_step = carry
+    st, _, _, attempts, _, inserted, ever, entered, finished, ins_step, _ = carry
     return GraphResult(inserted=inserted, stage_success=ever, stage_attempts=entered,
                        stage_finishes=finished, attempts=attempts, insert_step=ins_step,
                        final_obs=env.observe(st, params), final_state=st,

@@ -23,6 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from softpeg_jax.envs import primitives as P
+
 
 class EpisodePlan(NamedTuple):
     """How one session's episode runs (static; built by ``make_train``).
@@ -42,6 +44,9 @@ class EpisodePlan(NamedTuple):
       act: ``(stage, obs (6,), key, prev, ctrl_args, final) -> (full action (2,),
         selected action (F,))`` for one session; ``final(obs, key, ctrl_args)``
         is this primitive's controller, ``prev`` the earlier primitives' policies.
+      specs: the :class:`~softpeg_jax.envs.primitives.PrimitiveSpec` of each
+        primitive stage (the earlier primitives', then this one's): their done
+        conditions stop them (``primitives.hold_when_done``).
     """
 
     stage_of_step: np.ndarray
@@ -50,11 +55,24 @@ class EpisodePlan(NamedTuple):
     T: int
     start: Callable[..., Any]
     act: Callable[..., Any]
+    specs: tuple
 
     @property
     def schedule(self) -> tuple:
         """What groups run together must share."""
-        return (tuple(self.stage_of_step), tuple(self.settle_end), self.T)
+        return (tuple(self.stage_of_step), tuple(self.settle_end), self.T, tuple(self.specs))
+
+    @property
+    def stage_start(self) -> np.ndarray:
+        """(n_steps,) bool, True at the first step of each stage (the stop latch reopens)."""
+        s = np.asarray(self.stage_of_step)
+        return np.concatenate([[True], s[1:] != s[:-1]])
+
+    def done(self, stage, obs):
+        """The done condition of the stage's primitive on obs (..., 6) -> bool (...);
+        False while settling (stage 0)."""
+        flags = jnp.stack([jnp.zeros(obs.shape[:-1], bool)] + [P.done(sp, obs) for sp in self.specs], axis=-1)
+        return jnp.take(flags, stage, axis=-1)
 
 
 class EpisodeGroup(NamedTuple):
@@ -79,6 +97,12 @@ def _concat(trees):
 def run_episodes(env, env_params, groups: Sequence[EpisodeGroup], with_steps: bool = False):
     """Run every group's episodes in one scan (one batched ``env.step`` per step).
 
+    Every primitive stage stops when its job is done: once its done condition
+    has held on the noise-free state before one of its steps, its command (the
+    full and the selected action) is zero for the rest of the stage
+    (:func:`softpeg_jax.envs.primitives.hold_when_done`), and the selected
+    actions returned are the ones applied.
+
     Returns, per group, ``(final EnvState (B, ...), obs (B, T+1, 6), actions
     (B, T, F), ends (B, n_prev, 6))``: this primitive's observations (the last
     one after its final step) and selected actions, and the observation at
@@ -97,22 +121,30 @@ def run_episodes(env, env_params, groups: Sequence[EpisodeGroup], with_steps: bo
     state = _concat([s for s, _ in starts])
     k_obs, k_act, k_end = (jnp.swapaxes(k, 0, 1) for k in _concat([ks for _, ks in starts]))
     observe = jax.vmap(env.observe, in_axes=(0, None, 0))
+    observe_clean = jax.vmap(env.observe, in_axes=(0, None))
 
-    def body(state, xs):
-        stage, last_settle, ko, ka, ke = xs
+    def body(carry, xs):
+        state, held = carry
+        stage, last_settle, first, ko, ka, ke = xs
         obs = observe(state, env_params, ko)
-        fulls, sels = [], []
+        held = held & ~first  # a stage's first step: its primitive has not held still yet
+        done_now = plan0.done(stage, observe_clean(state, env_params))
+        fulls, sels, helds = [], [], []
         for g, lo, hi in zip(groups, offsets[:-1], offsets[1:]):
             act = lambda o, k, pr, c, g=g: g.plan.act(stage, o, k, pr, c, g.final)  # noqa: E731
             full, sel = jax.vmap(act)(obs[lo:hi], ka[lo:hi], tuple(g.prev), g.ctrl_args)
+            h, full = P.hold_when_done(held[lo:hi], done_now[lo:hi], full)
             fulls.append(full)
-            sels.append(sel)
+            sels.append(P.hold_when_done(held[lo:hi], done_now[lo:hi], sel)[1])
+            helds.append(h)
         state = jax.vmap(env.step, in_axes=(0, 0, None))(state, jnp.concatenate(fulls), env_params)
         state = jax.vmap(env.end_settle, in_axes=(0, None))(state, last_settle)
-        return state, (obs, tuple(sels), observe(state, env_params, ke))
+        return (state, jnp.concatenate(helds)), (obs, tuple(sels), observe(state, env_params, ke))
 
-    xs = (jnp.asarray(plan0.stage_of_step), jnp.asarray(plan0.settle_end), k_obs, k_act, k_end)
-    state, (obs, sels, after) = jax.lax.scan(body, state, xs)
+    xs = (jnp.asarray(plan0.stage_of_step), jnp.asarray(plan0.settle_end), jnp.asarray(plan0.stage_start),
+          k_obs, k_act, k_end)
+    held0 = jnp.zeros((int(offsets[-1]),), bool)
+    (state, _), (obs, sels, after) = jax.lax.scan(body, (state, held0), xs)
     obs, after = jnp.swapaxes(obs, 0, 1), jnp.swapaxes(after, 0, 1)  # (B_all, n_steps, 6)
     T = plan0.T
     out = []
@@ -143,8 +175,6 @@ def left_operating_range(plan: EpisodePlan, specs: Sequence, before, after):
     Returns:
       (..., len(specs)) bool.
     """
-    from softpeg_jax.envs import primitives as P
-
     if len(specs) != len(plan.stage_ends) + 1:
         raise ValueError(f"left_operating_range: {len(specs)} specs for an episode of "
                          f"{len(plan.stage_ends) + 1} primitive stages")
@@ -157,7 +187,7 @@ def left_operating_range(plan: EpisodePlan, specs: Sequence, before, after):
 
 
 def chain_episode(env, T: int, F: int, stage_ctrls: Sequence[Callable], stage_T: Sequence[int], reset_to: str,
-                  dtype) -> EpisodePlan:
+                  dtype, specs: Sequence) -> EpisodePlan:
     """The :class:`EpisodePlan` of a training episode: settle at the reset, run the
     earlier primitives' learned policies (the sequential protocol), then T steps of
     the primitive in training.
@@ -167,7 +197,11 @@ def chain_episode(env, T: int, F: int, stage_ctrls: Sequence[Callable], stage_T:
       stage_ctrls: per earlier primitive, ``(obs (6,), policy) -> full action (2,)``.
       stage_T: their horizons. reset_to: the primitive whose start the episode
         resets to (the first of the chain). dtype: the computation's float dtype.
+      specs: the specs of the earlier primitives, then this one's (len(stage_T) + 1).
     """
+    specs = tuple(specs)
+    if len(specs) != len(stage_T) + 1:
+        raise ValueError(f"chain_episode: {len(specs)} specs for {len(stage_T) + 1} primitive stages")
     # A trial's whole episode — settling at the reset, the earlier learned
     # primitives (start='sequential') and this primitive's T steps — is one
     # ``lax.scan`` with one ``env.step`` in its body: the MJX step is the
@@ -232,4 +266,4 @@ def chain_episode(env, T: int, F: int, stage_ctrls: Sequence[Callable], stage_T:
         branches.append(lambda: final(obs, k, ctrl_args))
         return jax.lax.switch(stage, branches)
 
-    return EpisodePlan(stage_of_step, settle_end, stage_ends, T, episode_start, episode_act)
+    return EpisodePlan(stage_of_step, settle_end, stage_ends, T, episode_start, episode_act, specs)

@@ -278,7 +278,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
 
     episode = chain_episode(env, T, F, tuple(stage_controller(pc) for pc in prev_cfgs),
                             tuple(pc.T for pc in prev_cfgs), prev_names[0] if prev_names else config.primitive,
-                            dtype)
+                            dtype, tuple(pc.spec for pc in prev_cfgs) + (spec,))
 
     def random_controller(obs, k, _):
         u = jax.random.uniform(k, (F,), dtype, act_low, act_high)

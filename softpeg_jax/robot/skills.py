@@ -12,7 +12,10 @@ outside the operating range, transition) come from
   metres so the springs are loaded (the paper's "desired position z_d so that the
   tip touches the ground when switching to the soft mode").
 - **fit / align / insertion** (soft wrist, velocity control): ``T`` steps at the
-  fixed rate of ``obs -> policy(obs) -> send_velocity``; the error condition (or a
+  fixed rate of ``obs -> policy(obs) -> send_velocity``; once the primitive's
+  done condition (its success) holds on an observation, it sends zero velocity
+  for the rest of ``T`` (``primitives.hold_when_done``, the simulator's rule);
+  the error condition (or a
   workspace-box exit from the safety layer) aborts the primitive; after ``T``
   steps the transition condition decides: next primitive, or back to the
   pre-condition and retry (up to ``max_retries``).
@@ -208,6 +211,7 @@ def run_primitive(robot, name: str, controller: Controller, horizon: int, cfg: S
     try:
         robot.set_wrist(bool(spec.mode))
         tick = robot.now()
+        stopped = False  # the primitive's done condition held: it holds still for the rest of T
         for k in range(horizon):
             obs = observer(robot.latest_pose())
             t_obs.append(robot.now())
@@ -215,7 +219,11 @@ def run_primitive(robot, name: str, controller: Controller, horizon: int, cfg: S
             if bool(prims.error(spec, obs)):
                 status, reason = "error", f"outside the operating range of {name} at step {k}"
                 break
-            action = _action(controller, obs, name, robot)
+            was_stopped = stopped
+            stopped, action = prims.hold_when_done(stopped, prims.done(spec, obs), _action(controller, obs, name, robot))
+            stopped, action = bool(stopped), np.asarray(action, np.float64)
+            if stopped and not was_stopped:
+                robot.log.event(robot.now(), "primitive_done", primitive=name, step=int(k), obs=obs)
             sent = robot.send_velocity(action[0], action[1], primitive=name, step=k, obs=obs, cmd_raw=action)
             t_cmd.append(robot.now())
             act_l.append(sent)
