@@ -47,6 +47,34 @@ def test_sim_runs_the_whole_skill_graph(tmp_path):
     assert recs[-1]["event"] == "end"
 
 
+def test_the_robot_runner_holds_a_primitive_still_once_it_is_done(tmp_path):
+    """A fit that never stops by itself (a constant push) sends zero velocity from the
+    step after its done condition (success) held on an observation, as in the simulator."""
+    from softpeg_jax.envs import primitives as P
+    from softpeg_jax.envs.scripted import SCRIPTED
+
+    b = SimBackend(control_hz=RATE)
+    push = 0.0075  # the scripted fit's speed at 5 Hz, without its own stop
+    fns = {p: jax.jit(SCRIPTED[p]) for p in skills.LEARNED}
+    pols = {p: (lambda o, f=f: np.asarray(f(jnp.asarray(o)))) for p, f in fns.items()}
+    pols["fit"] = lambda o: np.array([push, 0.0])
+    cfg = skills.SkillConfig(rate=RATE, max_retries=0)
+    log = RunLog(tmp_path / "robot_log.jsonl")
+    with SafeRobot(b, SafetyConfig(period=1 / RATE), log) as r:
+        res = skills.run_robot_skill_graph(r, pols, {"fit": 8, "align": 3, "insertion": 3}, cfg)
+    log.close()
+    fit = next(x for x in res.results if x.name == "fit")
+    assert fit.status == "transition", fit.reason
+    done = np.asarray(P.done(P.PRIMITIVES["fit"], fit.obs[:-1]))
+    first = int(np.argmax(done))
+    assert done.any() and 0 < first < 7
+    np.testing.assert_allclose(fit.actions[:first, 0], push)
+    np.testing.assert_array_equal(fit.actions[first:], 0.0)
+    recs = read_log(tmp_path / "robot_log.jsonl")
+    ev = [x for x in recs if x["kind"] == "event" and x["event"] == "primitive_done" and x["primitive"] == "fit"]
+    assert len(ev) == 1 and ev[0]["step"] == first
+
+
 def test_the_robot_graph_does_not_start_a_primitive_whose_pre_condition_fails(tmp_path, monkeypatch):
     """As in the simulated skill graph, a hand-over whose pre-condition does not hold is a
     failed attempt (not only logged)."""

@@ -12,6 +12,10 @@ on the MJX peg-in-hole model.
 * reward: the paper's saturating reward exp(-1/2 (x - x_d)^T W (x - x_d)) on the
   noise-free full state (same W for both variants).
 * done: after ``spec.horizon`` steps or when the error condition fires.
+* stop rule: once the primitive's done condition (its success) has held on
+  the noise-free state before a step, the command is zero for the rest of
+  the episode (``primitives.hold_when_done``, as in PILCO's training
+  episodes); ``info["held"]`` carries the latch.
 """
 
 from __future__ import annotations
@@ -69,20 +73,22 @@ class PegPrimitiveEnv(Env):
                                               - self.spec.target[self.spec.important_idx]),
                    "success": zero}
         return State(pipeline_state=es, obs=self._obs(es, k_obs), reward=zero, done=zero,
-                     metrics=metrics, info={"rng": k_next})
+                     metrics=metrics, info={"rng": k_next, "held": jnp.zeros((), bool)})
 
     def step(self, state: State, action: jax.Array) -> State:
         if action.shape[-1:] != (self.action_size,):
             raise ValueError(f"action must have shape ({self.action_size},), got {action.shape}")
         rng, k_obs = jax.random.split(state.info["rng"])
-        es = self.peg.step(state.pipeline_state, self._scale(action), self.params)
+        before = self.peg.observe(state.pipeline_state, self.params)
+        held, command = P.hold_when_done(state.info["held"], P.done(self.spec, before), self._scale(action))
+        es = self.peg.step(state.pipeline_state, command, self.params)
         full = self.peg.observe(es, self.params)
         rew = P.reward(self.spec, full)
         done = (es.step >= self.horizon) | P.error(self.spec, full)
         metrics = {"important_error": jnp.abs(full[self.spec.important_idx]
                                               - self.spec.target[self.spec.important_idx]),
                    "success": P.success(self.spec, full).astype(full.dtype)}
-        info = dict(state.info, rng=rng)
+        info = dict(state.info, rng=rng, held=held)
         return state.replace(pipeline_state=es, obs=self._obs(es, k_obs), reward=rew.astype(full.dtype),
                              done=done.astype(full.dtype), metrics=metrics, info=info)
 

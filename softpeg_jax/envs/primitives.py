@@ -62,8 +62,8 @@ UNBOUNDED_HIGH = (_BIG,) * 6
 # the surface the tip centre stays above z = -0.05 mm (the deepest contact
 # penetration measured there, under a 20 N push; tilted, the centre is above the
 # touching corner), and with |y| < 2 mm a centre below the surface puts the peg
-# between the slot's walls. The scripted fit ends at z = -1.7 mm; a fit whose peg
-# keeps tilting about its caught edge (friction 2) at -0.5 mm.
+# between the slot's walls. The scripted fit ends at z = -1.6 mm; a fit whose peg
+# tilts far about its caught edge (friction 2) at -0.9 mm.
 IN_HOLE_Z = -0.0002
 
 
