@@ -54,7 +54,7 @@ def test_the_robot_runner_holds_a_primitive_still_once_it_is_done(tmp_path):
     from softpeg_jax.envs.scripted import SCRIPTED
 
     b = SimBackend(control_hz=RATE)
-    push = 0.0075  # the scripted fit's speed at 5 Hz, without its own stop
+    push = 0.015  # 3 mm a step at 5 Hz, with no stop of its own
     fns = {p: jax.jit(SCRIPTED[p]) for p in skills.LEARNED}
     pols = {p: (lambda o, f=f: np.asarray(f(jnp.asarray(o)))) for p, f in fns.items()}
     pols["fit"] = lambda o: np.array([push, 0.0])
