@@ -19,8 +19,17 @@ set-up can show:
 - ``inject(fault)``: every later pose message is ``"zero_quaternion"`` (an
   all-zero orientation), ``"no_pose"`` (the ``pose`` field missing) or
   ``"string_field"`` (``pose.position.x`` a string); ``inject(None)`` ends it;
-- ``cmd_flip`` ("y" or "z"): the arm executes that task axis of every command
-  with the opposite sign (a sign error in the command frame mapping).
+- ``cmd_flip`` ("y" or "z"), or ``flip_axis(...)`` while running: the arm
+  executes that task axis of every command with the opposite sign (a sign
+  error in the command frame mapping);
+- ``freeze()``: the bridge hangs with its socket open: nothing it receives is
+  read or applied (kept in ``unread``), no pose goes out; the arm goes on with
+  its last command; ``thaw()`` ends it (what came meanwhile stays unread);
+- ``drop_frames(n)``: the next ``n`` pose frames are not sent (single dropped
+  mocap frames);
+- ``nan_coordinate(axis, frames)``: the mocap position coordinate ``axis``
+  ("x", "y", "z") of the next ``frames`` pose messages (None: all) is NaN (a
+  marker lost for a frame).
 
 Everything the server received is in ``received`` (ops with a monotonic
 receive time, and the connection number) for assertions.
@@ -51,6 +60,11 @@ class RosbridgeFixture:
         self.flip = np.array([-1.0 if cmd_flip == "y" else 1.0, -1.0 if cmd_flip == "z" else 1.0])
         self.fault: str | None = None
         self.received: list[dict] = []
+        self.unread: list[dict] = []  # what arrived while frozen
+        self._frozen = False
+        self._drop = 0
+        self._nan: tuple[str, int | None] | None = None
+        self.frames_sent = 0
         self._lock = threading.Lock()
         self._poses_on = threading.Event()
         self._poses_on.set()
@@ -83,6 +97,23 @@ class RosbridgeFixture:
         if fault not in (None, "zero_quaternion", "no_pose", "string_field"):
             raise ValueError(f"unknown fault {fault!r}")
         self.fault = fault
+
+    def flip_axis(self, axis: str | None) -> None:
+        self.flip = np.array([-1.0 if axis == "y" else 1.0, -1.0 if axis == "z" else 1.0])
+
+    def freeze(self) -> None:
+        self._frozen = True
+
+    def thaw(self) -> None:
+        self._frozen = False
+
+    def drop_frames(self, n: int = 1) -> None:
+        self._drop += int(n)
+
+    def nan_coordinate(self, axis: str | None, frames: int | None = 1) -> None:
+        if axis not in (None, "x", "y", "z"):
+            raise ValueError(f"unknown mocap axis {axis!r}")
+        self._nan = None if axis is None else (axis, frames)
 
     def drop_connections(self) -> None:
         def _abort():
@@ -132,6 +163,11 @@ class RosbridgeFixture:
             del msg["pose"]
         elif self.fault == "string_field":
             msg["pose"]["position"]["x"] = "0.5"
+        if self._nan is not None:
+            axis, left = self._nan
+            msg["pose"]["position"][axis] = float("nan")
+            if left is not None:
+                self._nan = (axis, left - 1) if left > 1 else None
         return msg
 
     # --- server ------------------------------------------------------------------------
@@ -164,6 +200,10 @@ class RosbridgeFixture:
         try:
             async for raw in ws:
                 msg = json.loads(raw)
+                if self._frozen:  # hung: the message is never read
+                    with self._lock:
+                        self.unread.append({**msg, "t_rx": time.monotonic()})
+                    continue
                 self._record(ws, msg)
                 op = msg.get("op")
                 if op == "subscribe":
@@ -200,9 +240,13 @@ class RosbridgeFixture:
             now = time.monotonic()
             self.arm.advance(now - last)
             last = now
-            if not self._poses_on.is_set():
+            if not self._poses_on.is_set() or self._frozen:
+                continue
+            if self._drop > 0:
+                self._drop -= 1
                 continue
             frame = json.dumps({"op": "publish", "topic": self.cfg.pose_topic, "msg": self.faulty(self.pose_msg())})
+            self.frames_sent += 1
             for ws, info in list(self._clients.items()):
                 since = info["since"].get(self.cfg.pose_topic, now)
                 if self.cfg.pose_topic in info["subs"] and now - since >= self.first_pose_delay:

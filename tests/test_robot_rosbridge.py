@@ -37,7 +37,8 @@ BASE = RosbridgeConfig(
     cmd_topic="/arm/twist_cmd", cmd_type="geometry_msgs/TwistStamped", wrist_service="/wrist/set_soft",
     stop_service="/arm/stop", pose_y_axis="-y", pose_z_axis="+z", alpha_axis="+x",
     hole_position=(0.5, 0.1, 0.2), cmd_y_axis="-y", cmd_z_axis="+z", reconnect_grace=5.0)
-SAFE = SafetyConfig(period=0.1, v_max=(0.03, 0.03), a_max=(10.0, 10.0))
+SAFE = SafetyConfig(period=0.1, v_max=(0.03, 0.03), a_max=(10.0, 10.0), stale_periods=2.0,
+                    max_step_fraction=1.0)
 
 
 @pytest.fixture
@@ -316,8 +317,11 @@ def test_a_malformed_pose_message_stops_the_arm_with_one_clear_error(tmp_path, c
                 t_fault = time.monotonic()
                 fx.inject(fault)
                 _drive(r, (0.005, 0.0), 3.0)
-        assert time.monotonic() - t_fault < 1.0
         assert fx.wait_for(lambda: _zero_after(fx, t_fault))
+        first_zero = min(t for t, _, v in fx.twists() if t >= t_fault and np.allclose(v, 0.0))
+        assert first_zero - t_fault < 1.0
+        # the mocap sends nothing usable: the stop is sent but cannot be confirmed
+        assert r.stop_delivered and r.stop_confirmed is False
     out = capfd.readouterr()
     assert "Traceback" not in out.err + out.out
 
@@ -326,8 +330,11 @@ def test_pose_messages_are_validated():
     good = RosbridgeFixture(BASE).pose_msg()
     assert np.isfinite(pose_from_msg(BASE, good, 0.0).as_array()).all()
     nan = json.loads(json.dumps(good))
-    nan["pose"]["position"]["x"] = float("nan")  # lost tracking: passes as NaN, the safety layer stops on it
-    assert np.isnan(pose_from_msg(BASE, nan, 0.0).y)
+    nan["pose"]["position"]["y"] = float("nan")  # lost tracking: passes as NaN, the safety layer stops on it
+    p = pose_from_msg(BASE, nan, 0.0)
+    assert np.isnan(p.y) and np.isfinite([p.z, p.alpha]).all()  # only the lost coordinate (task y = mocap -y)
+    nan["pose"]["position"] = {**good["pose"]["position"], "x": float("nan")}  # a coordinate the task frame omits
+    assert np.isfinite(pose_from_msg(BASE, nan, 0.0).as_array()).all()
     for bad in ({}, {"pose": {"position": {"x": 0, "y": 0}}}, {"pose": None},
                 {"pose": {**good["pose"], "orientation": {"x": True, "y": 0, "z": 0, "w": 1}}}):
         with pytest.raises(MalformedPose):

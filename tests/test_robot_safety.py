@@ -23,7 +23,7 @@ from softpeg_jax.robot.runlog import RunLog, atomic_save_npz, atomic_write_json,
 from softpeg_jax.robot.safety import SafeRobot, SafetyConfig
 from softpeg_jax.robot.skills import Observer
 
-CFG = SafetyConfig(period=0.2, v_max=(0.02, 0.02), a_max=(0.1, 0.1))
+CFG = SafetyConfig(period=0.2, v_max=(0.02, 0.02), a_max=(0.1, 0.1), stale_periods=2.0, max_step_fraction=1.0)
 
 
 def events(path, name=None):

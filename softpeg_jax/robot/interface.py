@@ -49,6 +49,26 @@ class MoveDiverged(RobotError):
     the arm was stopped. Usually a sign error in a frame mapping (``--cmd-axes``)."""
 
 
+class CheckFailed(RobotError):
+    """A bring-up check (``softpeg robot check``) measured something that makes running
+    unsafe (a command axis that moves the arm the wrong way, no surface, a slow pose
+    stream); the arm was stopped."""
+
+
+class AxisMismatch(CheckFailed):
+    """A command axis did not move the measured pose the same way (a sign error or a
+    swapped axis in ``--cmd-axes`` / ``--pose-axes``); the arm was stopped."""
+
+
+class ConfigError(ValueError):
+    """A setting that voids a guarantee. ``field`` names the setting (e.g. ``v_max``),
+    so that a front end can name its own flag for it."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(message)
+        self.field = field
+
+
 class BadPose(RobotError):
     """The pose stream delivered a message that is not a valid pose (missing
     fields, a non-number, an all-zero quaternion); the arm was stopped."""

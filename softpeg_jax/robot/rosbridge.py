@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .interface import ConnectionFailed, ConnectionLost, Pose, RobotError, VelocityServoMixin
+from .interface import ConfigError, ConnectionFailed, ConnectionLost, Pose, RobotError, VelocityServoMixin
 
 _AXES = {"x": 0, "y": 1, "z": 2}
 
@@ -75,30 +75,33 @@ class RosbridgeConfig:
 
     def __post_init__(self):
         if isinstance(self.port, bool) or not isinstance(self.port, int) or not 1 <= self.port <= 65535:
-            raise ValueError(f"port must be an integer in 1..65535, got {self.port!r}")
+            raise ConfigError("port", f"port must be an integer in 1..65535, got {self.port!r}")
         if not self.host:
-            raise ValueError("host must not be empty")
+            raise ConfigError("host", "host must not be empty")
         for name in ("connect_timeout", "service_timeout", "reconnect_grace"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a finite number of seconds > 0, got {v!r}")
+                raise ConfigError(name, f"{name} must be a finite number of seconds > 0, got {v!r}")
         if len(self.hole_position) != 3 or not all(math.isfinite(float(v)) for v in self.hole_position):
-            raise ValueError(f"hole_position needs 3 finite numbers (m), got {self.hole_position}")
+            raise ConfigError("hole_position", f"hole_position needs 3 finite numbers (m), got {self.hole_position}")
         if not math.isfinite(float(self.alpha_offset)):
-            raise ValueError(f"alpha_offset must be finite (rad), got {self.alpha_offset}")
+            raise ConfigError("alpha_offset", f"alpha_offset must be finite (rad), got {self.alpha_offset}")
         for a in (self.pose_y_axis, self.pose_z_axis, self.alpha_axis, self.cmd_y_axis, self.cmd_z_axis):
             parse_axis(a)
-        if abs(parse_axis(self.pose_y_axis) @ parse_axis(self.pose_z_axis)) > 0 or abs(
-            parse_axis(self.cmd_y_axis) @ parse_axis(self.cmd_z_axis)) > 0:
-            raise ValueError("the y and z axes of a frame mapping must be different axes")
+        if abs(parse_axis(self.pose_y_axis) @ parse_axis(self.pose_z_axis)) > 0:
+            raise ConfigError("pose_axes", f"task y ({self.pose_y_axis}) and z ({self.pose_z_axis}) must be "
+                                           "different mocap axes")
+        if abs(parse_axis(self.cmd_y_axis) @ parse_axis(self.cmd_z_axis)) > 0:
+            raise ConfigError("cmd_axes", f"task y ({self.cmd_y_axis}) and z ({self.cmd_z_axis}) must be "
+                                          "different command axes")
         n = parse_axis(self.alpha_axis)
         if abs(n @ parse_axis(self.pose_y_axis)) > 0 or abs(n @ parse_axis(self.pose_z_axis)) > 0:
-            raise ValueError(f"the alpha axis ({self.alpha_axis}) must be the mocap axis normal to the task "
-                             f"y ({self.pose_y_axis}) and z ({self.pose_z_axis}) axes")
+            raise ConfigError("pose_axes", f"the alpha axis ({self.alpha_axis}) must be the mocap axis normal to "
+                                           f"the task y ({self.pose_y_axis}) and z ({self.pose_z_axis}) axes")
         if self.cmd_type.split("/")[-1] not in ("Twist", "TwistStamped"):
-            raise ValueError(f"cmd_type must be a Twist or TwistStamped type, got {self.cmd_type!r}")
+            raise ConfigError("cmd_type", f"cmd_type must be a Twist or TwistStamped type, got {self.cmd_type!r}")
         if self.ros_version not in (1, 2):
-            raise ValueError(f"ros_version must be 1 or 2, got {self.ros_version}")
+            raise ConfigError("ros_version", f"ros_version must be 1 or 2, got {self.ros_version}")
 
     @property
     def url(self) -> str:
@@ -143,9 +146,17 @@ def pose_from_msg(cfg: RosbridgeConfig, msg: dict, t: float) -> Pose:
         raise MalformedPose("the orientation quaternion is all zeros")
     rel = np.array([px, py, pz], dtype=np.float64) - np.asarray(cfg.hole_position)
     qv = np.array([qx, qy, qz], dtype=np.float64)
-    alpha = 2.0 * math.atan2(float(qv @ parse_axis(cfg.alpha_axis)), qw) - cfg.alpha_offset
+    alpha = 2.0 * math.atan2(_component(qv, cfg.alpha_axis), qw) - cfg.alpha_offset
     alpha = (alpha + math.pi) % (2 * math.pi) - math.pi
-    return Pose(t, float(rel @ parse_axis(cfg.pose_y_axis)), float(rel @ parse_axis(cfg.pose_z_axis)), alpha)
+    return Pose(t, _component(rel, cfg.pose_y_axis), _component(rel, cfg.pose_z_axis), alpha)
+
+
+def _component(v: np.ndarray, axis: str) -> float:
+    """The signed component of ``v`` along a signed axis ('-y'): one coordinate, so that a
+    NaN in another coordinate (a dot product would spread it) stays where it is."""
+    u = parse_axis(axis)
+    i = int(np.flatnonzero(u)[0])
+    return float(u[i] * v[i])
 
 
 def twist_msg(cfg: RosbridgeConfig, ydot: float, zdot: float) -> dict:
@@ -223,6 +234,11 @@ class RosbridgeBackend(VelocityServoMixin):
         zero twist (and the stop service) right away on the new connection."""
         self._gen += 1
         if self._lost.is_set():
+            # a new connection knows no publisher yet (roslibpy re-advertises only a second
+            # later): advertise the command topic before the zero twist, or a bridge may drop it
+            proto.send_ros_message(self._roslibpy.Message(
+                {"op": "advertise", "id": f"advertise:{self.cfg.cmd_topic}:reconnect{self._gen}",
+                 "type": self.cfg.cmd_type, "topic": self.cfg.cmd_topic, "latch": False, "queue_size": 100}))
             proto.send_ros_message(self._roslibpy.Message(
                 {"op": "publish", "topic": self.cfg.cmd_topic, "msg": twist_msg(self.cfg, 0.0, 0.0)}))
             if self._stop_srv is not None:
@@ -249,6 +265,13 @@ class RosbridgeBackend(VelocityServoMixin):
     def pose_source(self) -> str:
         """The pose stream, for messages: topic and bridge address."""
         return f"{self.cfg.pose_topic} at {self.cfg.host}:{self.cfg.port}"
+
+    def describe_coordinate(self, name: str) -> str | None:
+        """Where task coordinate ``name`` ('y', 'z', 'alpha') comes from, e.g. ``mocap -x``."""
+        axis = {"y": self.cfg.pose_y_axis, "z": self.cfg.pose_z_axis}.get(name)
+        if axis is not None:
+            return f"mocap {axis}"
+        return f"rotation about mocap {self.cfg.alpha_axis}" if name == "alpha" else None
 
     def pose_fault(self) -> str | None:
         """The first malformed pose message's problem (with the count so far), or None."""
@@ -304,9 +327,7 @@ class RosbridgeBackend(VelocityServoMixin):
                 time.sleep(0.02)
             if not self._reconnected():
                 self._unreachable = True
-                raise ConnectionLost(
-                    f"rosbridge at {self.cfg.host}:{self.cfg.port} unreachable: zero twist NOT delivered "
-                    "(the controller's command timeout must stop the arm)")
+                raise ConnectionLost(f"rosbridge at {self.cfg.host}:{self.cfg.port} unreachable")
         self._cmd_topic.publish(self._roslibpy.Message(twist_msg(self.cfg, 0.0, 0.0)))
         if self._stop_srv is not None:
             try:

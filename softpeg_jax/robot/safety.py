@@ -42,6 +42,7 @@ import numpy as np
 
 from .interface import (
     BadPose,
+    ConfigError,
     ConnectionLost,
     Pose,
     RobotError,
@@ -59,43 +60,68 @@ MAX_PERIOD_S = 5.0
 MAX_STALE_S = 10.0
 
 
+def _show(v) -> str:
+    vals = np.asarray(v, dtype=np.float64).ravel()
+    return ",".join(f"{x:g}" for x in vals)
+
+
 @dataclass(frozen=True)
 class SafetyConfig:
+    """The limits of :class:`SafeRobot`. A bad value raises
+    :class:`~.interface.ConfigError` naming the setting (``field``)."""
+
     period: float = 0.2  # control period (s); 5 Hz as on the paper's UR5
     v_max: tuple[float, float] = (0.03, 0.03)  # m/s per axis (ydot, zdot)
     a_max: tuple[float, float] = (0.3, 0.3)  # m/s^2 per axis
     # workspace box in the task frame, (y, z, alpha) low / high
     box_low: tuple[float, float, float] = (-0.06, -0.03, -0.8)
     box_high: tuple[float, float, float] = (0.06, 0.10, 0.8)
-    stale_periods: float = 2.0
+    # 3 periods: one dropped mocap frame (a gap of 2 periods) leaves one period of margin
+    stale_periods: float = 3.0
     servo_gain: float = 2.0
     servo_tol: float = 1e-3
+    # a command changes by at most this fraction of v_max per step, whatever the rate
+    # (at 5 Hz a_max * period = 0.06 m/s would allow a full reversal in one step)
+    max_step_fraction: float = 0.5
 
     def __post_init__(self):
+        label = {"period": "the control period", "v_max": "the speed limit v_max",
+                 "a_max": "the acceleration limit a_max"}
+
         def finite_positive(name, values):
             vals = np.asarray(values, dtype=np.float64).ravel()
             if vals.size == 0 or not np.all(np.isfinite(vals)) or not np.all(vals > 0):
-                raise ValueError(f"{name} must be finite and > 0, got {values}")
+                raise ConfigError(name, f"{label.get(name, name)} must be finite and > 0, got {_show(values)}")
 
-        finite_positive("control period", self.period)
+        finite_positive("period", self.period)
         finite_positive("stale_periods", self.stale_periods)
         finite_positive("servo_gain", self.servo_gain)
         finite_positive("servo_tol", self.servo_tol)
+        finite_positive("max_step_fraction", self.max_step_fraction)
         for name, v in (("v_max", self.v_max), ("a_max", self.a_max)):
             if len(v) != 2:
-                raise ValueError(f"{name} needs 2 values (ydot, zdot), got {v}")
+                raise ConfigError(name, f"{label[name]} needs 2 values (ydot, zdot), got {_show(v)}")
             finite_positive(name, v)
         if self.period > MAX_PERIOD_S:
-            raise ValueError(f"control period {self.period} s is longer than {MAX_PERIOD_S} s "
-                             f"(control rate below {1 / MAX_PERIOD_S:g} Hz)")
+            raise ConfigError("period", f"control period {self.period:g} s is longer than {MAX_PERIOD_S:g} s "
+                                        f"(control rate below {1 / MAX_PERIOD_S:g} Hz)")
         if self.stale_after > MAX_STALE_S:
-            raise ValueError(f"watchdog limit stale_periods * period = {self.stale_after} s exceeds "
-                             f"{MAX_STALE_S} s: the watchdog would not protect the arm")
+            raise ConfigError("stale_periods", f"the watchdog limit {self.stale_periods:g} periods x {self.period:g} s = "
+                                               f"{self.stale_after:g} s exceeds {MAX_STALE_S:g} s: the watchdog "
+                                               "would not protect the arm")
         if len(self.box_low) != 3 or len(self.box_high) != 3 or not np.all(
                 np.isfinite(np.asarray(self.box_low + self.box_high, dtype=np.float64))) or any(
             lo >= hi for lo, hi in zip(self.box_low, self.box_high)
         ):
-            raise ValueError(f"workspace box needs 3 finite low < high pairs, got {self.box_low} / {self.box_high}")
+            raise ConfigError("workspace", f"the workspace box needs 3 finite low < high pairs (y, z, alpha), got low "
+                                           f"{_show(self.box_low)}, high {_show(self.box_high)}")
+
+    @property
+    def step_limit(self) -> np.ndarray:
+        """m/s per axis: the most a command may change in one control step,
+        ``min(a_max * period, max_step_fraction * v_max)``."""
+        return np.minimum(np.asarray(self.a_max) * self.period,
+                          self.max_step_fraction * np.asarray(self.v_max))
 
     def pose_problem(self, pose: Pose | None, now: float) -> str | None:
         """Why ``pose`` cannot be trusted at backend time ``now`` (None if it can):
@@ -162,6 +188,18 @@ class SafeRobot:
         self._halt = threading.Event()
         self._thread: threading.Thread | None = None
         self._check_box = True
+        self._last_good: Pose | None = None  # the last pose with finite coordinates
+        self._bad_frame_t: float | None = None
+        #: frames with a non-finite coordinate that were skipped
+        self.bad_frames = 0
+        #: None until the final stop was checked; True when the arm's own state confirmed it
+        #: (fresh poses showed it still; on a simulated backend, a delivered stop); False:
+        #: sent, not confirmed (``stop_confirm_detail`` says what was seen).
+        self.stop_confirmed: bool | None = None
+        self.stop_confirm_detail: str | None = None
+        #: backend time of the last stop sent, and of entering the context
+        self.stop_sent_at: float | None = None
+        self.started_at: float | None = None
 
     # --- lifecycle -----------------------------------------------------------------
     def __enter__(self):
@@ -171,7 +209,8 @@ class SafeRobot:
           StalePose: no fresh pose within ``first_pose_timeout`` (arm stopped).
           BadPose, ConnectionLost: as from :meth:`latest_pose`.
         """
-        self.log.event(self._now_safe(), "start", backend=type(self.backend).__name__,
+        self.started_at = self._now_safe()
+        self.log.event(self.started_at, "start", backend=type(self.backend).__name__,
                        safety=self.config.__dict__)
         try:
             self.wait_for_pose(self.first_pose_timeout)
@@ -222,11 +261,17 @@ class SafeRobot:
             self._thread.join(timeout=2 * self.config.period + 1.0)
         try:
             self.stop(reason="exit" if exc_type is None else f"exit on {exc_type.__name__}")
+            self.confirm_stop()
         except Exception as e:
             self.log.event(self._now_safe(), "stop_failed", error=f"{type(e).__name__}: {e}")
             if exc_type is None:
                 raise
             # keep the original error; the failed stop is in the log (and the message says why)
+        except KeyboardInterrupt:  # a second Ctrl-C while confirming: the stop was sent
+            if self.stop_confirmed is None:
+                self.stop_confirmed, self.stop_confirm_detail = False, "interrupted while confirming"
+            if exc_type is None:
+                raise
         finally:
             self.log.event(self._now_safe(), "end")
         return False  # never swallow
@@ -273,8 +318,9 @@ class SafeRobot:
                 self._trip("stale pose", problem=problem)
                 raise StalePose(f"{problem}; arm stopped")
             if not np.all(np.isfinite(pose.as_array())):  # lost tracking: checked even with the box relaxed
-                self.stop(reason="non-finite pose", pose=pose.to_json())
-                raise WorkspaceExit(f"pose {pose.as_array().tolist()} is not finite (tracking lost?); arm stopped")
+                pose = self._skip_bad_frame(pose, now)
+            else:
+                self._last_good = pose
             if self._check_box and not self.config.inside(pose):
                 self.stop(reason="workspace exit", pose=pose.to_json())
                 raise WorkspaceExit(f"pose {pose.as_array().round(4).tolist()} left the workspace box; arm stopped")
@@ -282,6 +328,35 @@ class SafeRobot:
 
     def check(self) -> Pose:
         return self.latest_pose()
+
+    def coordinate_name(self, name: str) -> str:
+        """A task coordinate with its source, e.g. ``y (mocap -x)`` (the backend's
+        ``describe_coordinate``, where it has one)."""
+        describe = getattr(self.backend, "describe_coordinate", None)
+        where = describe(name) if callable(describe) else None
+        return f"{name} ({where})" if where else name
+
+    def _skip_bad_frame(self, pose: Pose, now: float) -> Pose:
+        """A frame with a non-finite coordinate (lost tracking) is skipped: the last finite
+        pose stands in for it while that is fresh (the stale limit bounds the wait for the
+        next good frame). Then, or without a finite pose before it, stop and raise
+        :class:`~.interface.WorkspaceExit` naming the lost coordinate(s)."""
+        lost = [self.coordinate_name(n) for n, v in zip(("y", "z", "alpha"), pose.as_array()) if not np.isfinite(v)]
+        what = f"pose {', '.join(lost)} {'is' if len(lost) == 1 else 'are'} not finite (tracking lost?)"
+        good = self._last_good
+        if good is not None and self.config.pose_problem(good, now) is None:
+            if self._bad_frame_t != pose.t:
+                self._bad_frame_t = pose.t
+                self.bad_frames += 1
+                self.log.event(now, "bad_frame", lost=lost, pose=pose.to_json(), using=good.to_json())
+            return good
+        if good is None:
+            why = what
+        else:
+            why = (f"{what} for {now - good.t:.3f} s: no finite pose within the stale limit "
+                   f"({self.config.stale_after:.3f} s)")
+        self.stop(reason="non-finite pose", pose=pose.to_json(), lost=lost)
+        raise WorkspaceExit(f"{why}; arm stopped")
 
     def send_velocity(self, ydot: float, zdot: float, **log_extra) -> np.ndarray:
         """Clamp and send; returns the command actually sent."""
@@ -294,8 +369,10 @@ class SafeRobot:
             now = self.now()
             v_max = np.asarray(self.config.v_max)
             cmd = np.clip(raw, -v_max, v_max)
+            # per-step limit from the period (min(a_max * period, max_step_fraction * v_max)), scaled by
+            # the share of a period since the last command (a full period after a stop)
             dt = self.config.period if self._s.last_cmd_t is None else min(now - self._s.last_cmd_t, self.config.period)
-            dv = np.asarray(self.config.a_max) * (dt if dt > 0 else 0.0)  # a non-finite clock gives dv = 0
+            dv = self.config.step_limit * ((dt / self.config.period) if dt > 0 else 0.0)  # a NaN clock: dv = 0
             cmd = np.clip(cmd, self._s.last_cmd - dv, self._s.last_cmd + dv)
             if not np.all(np.isfinite(cmd)):  # the limits are checked finite; this is the last line of defence
                 self.stop(reason="non-finite clamped command", cmd_raw=raw.tolist(), cmd=cmd.tolist())
@@ -324,7 +401,56 @@ class SafeRobot:
                                **fields)
                 raise
             self.stop_delivered, self.stop_error = True, None
-            self.log.event(self._now_safe(), "stop", reason=reason, delivered=True, **fields)
+            self.stop_sent_at = self._now_safe()
+            self.log.event(self.stop_sent_at, "stop", reason=reason, delivered=True, **fields)
+
+    def confirm_stop(self, timeout: float | None = None, still_speed: float = 0.002) -> bool:
+        """Whether the arm's own state confirms the last stop: two consecutive fresh poses,
+        received after the stop was sent, at most ``still_speed`` m/s apart. Waits up to
+        ``timeout`` s of wall time (default: 1 s or 5 control periods, whichever is longer).
+        On a simulated backend a delivered stop is confirmed (the model applied it). Sets
+        :attr:`stop_confirmed` and :attr:`stop_confirm_detail`, logs ``stop_confirmed``."""
+        import time
+
+        if self.stop_delivered is not True:
+            self.stop_confirmed, self.stop_confirm_detail = False, "the zero-velocity command was not sent"
+            return False
+        if self.simulated:
+            self.stop_confirmed, self.stop_confirm_detail = True, "simulated backend: the model applied it"
+            self.log.event(self._now_safe(), "stop_confirmed", confirmed=True, detail=self.stop_confirm_detail)
+            return True
+        timeout = max(1.0, 5 * self.config.period) if timeout is None else timeout
+        t_sent = self.stop_sent_at
+        deadline = time.monotonic() + timeout
+        prev, frames, speed = None, 0, None
+        ok = False
+        while time.monotonic() < deadline:
+            try:
+                p = self.backend.latest_pose() if self.backend.connected else None
+            except Exception:  # noqa: BLE001 - a failing backend confirms nothing
+                p = None
+            if p is not None and t_sent is not None and p.t > t_sent and np.all(np.isfinite(p.as_array()[:2])):
+                if prev is None or p.t > prev.t:
+                    frames += 1
+                    if prev is not None:
+                        speed = float(np.hypot(*(p.as_array()[:2] - prev.as_array()[:2])) / (p.t - prev.t))
+                        if speed <= still_speed:
+                            ok = True
+                            break
+                    prev = p
+            time.sleep(0.005)
+        waited = timeout if not ok else None
+        if ok:
+            detail = f"the pose stopped changing ({1e3 * speed:.1f} mm/s)"
+        elif frames == 0:
+            detail = f"no fresh pose in {waited:g} s after the zero-velocity command"
+        elif speed is None:
+            detail = f"only one fresh pose in {waited:g} s after the zero-velocity command"
+        else:
+            detail = f"the pose still moved at {1e3 * speed:.1f} mm/s {waited:g} s after the zero-velocity command"
+        self.stop_confirmed, self.stop_confirm_detail = ok, detail
+        self.log.event(self._now_safe(), "stop_confirmed", confirmed=ok, detail=detail)
+        return ok
 
     def move_to(self, y: float, z: float, tol: float | None = None, timeout: float = 10.0, *,
                 axes: str = "yz") -> bool:
