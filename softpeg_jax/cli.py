@@ -107,8 +107,17 @@ def nonnegative_float(text: str) -> float:
     return value
 
 
+class OneLineErrorParser(argparse.ArgumentParser):
+    """A parser whose errors are one line on stderr (``PROG: error: MESSAGE (see --help)``),
+    exit code 2; the usage block is printed only by ``--help``. Sub-command parsers
+    inherit the class."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="softpeg", description=__doc__.splitlines()[0])
+    parser = OneLineErrorParser(prog="softpeg", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, module in COMMANDS.items():
         importlib.import_module(module).add_parser(sub)

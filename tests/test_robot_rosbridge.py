@@ -372,7 +372,7 @@ def test_a_drop_for_good_reports_that_the_zero_twist_was_not_delivered(tmp_path,
     finally:
         b.close()
     err = capsys.readouterr().err
-    assert rc == 3, err
+    assert rc == 6, err  # the zero twist could not be sent
     assert "NOT delivered" in err and "arm stopped" not in err, err
     assert elapsed < 1.0 + 2.0, elapsed  # one grace period (1 s), not one per stop
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())

@@ -4,9 +4,16 @@ Top-level imports stay light (argparse only): ``--help`` and every check of the
 arguments and of the policy folder run before jax or MJX are imported; the
 backends and jax load in :func:`run`.
 
+``softpeg robot check`` is the guided bring-up (:mod:`.bringup`): pose stream,
+command axes, surface height; it writes the calibration file that ``run`` and
+``learn`` take with ``--calibration FILE``.
+
 Exit codes: 0 success, 1 a primitive failed all its attempts, 2 bad input or an
 unreachable bridge (one line on stderr), 3 the safety layer stopped the run
-(a :class:`~.interface.RobotError`), 4 an error outside the adapter, 130 Ctrl-C.
+(a :class:`~.interface.RobotError`; for ``check``: a check refused), 4 an error
+outside the adapter, 130 Ctrl-C; whatever ended the run, 5 when the zero-velocity
+command was sent but the arm's state did not confirm the stop, 6 when it could not
+be sent at all (the arm's own controller timeout must stop it).
 """
 
 from __future__ import annotations
@@ -15,22 +22,33 @@ import argparse
 import math
 import sys
 
-from softpeg_jax.cli import DefaultsHelpFormatter, nonnegative_int, positive_int
+from softpeg_jax.cli import DefaultsHelpFormatter, nonnegative_int, positive_float, positive_int
 
 BACKENDS = ("sim", "rosbridge", "replay")
 DEFAULT_RATE = 5.0  # Hz, the paper's UR5 (and robot learn's default)
 
 
-def _floats(n: int, what: str):
+EXIT_NOT_CONFIRMED = 5  # the zero velocity was sent; the arm's state did not confirm the stop
+EXIT_NOT_DELIVERED = 6  # the zero velocity could not be sent
+
+# settings (SafetyConfig / RosbridgeConfig fields) -> the flag that sets them
+FLAGS = {"period": "--rate", "v_max": "--v-max", "a_max": "--a-max", "stale_periods": "--stale-periods",
+         "workspace": "--workspace", "pose_axes": "--pose-axes", "cmd_axes": "--cmd-axes", "port": "--port",
+         "host": "--host", "connect_timeout": "--connect-timeout", "hole_position": "--hole",
+         "alpha_offset": "--alpha-offset", "cmd_type": "--cmd-type", "ros_version": "--ros-version"}
+
+
+def _floats(n: int, what: str = ""):
+    """argparse type: ``n`` comma-separated finite numbers (argparse names the flag)."""
     def parse(text: str) -> tuple[float, ...]:
         try:
             vals = tuple(float(v) for v in text.split(","))
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{what}: expected {n} comma-separated numbers, got {text!r}") from None
+            raise argparse.ArgumentTypeError(f"expected {n} comma-separated numbers, got {text!r}") from None
         if len(vals) != n:
-            raise argparse.ArgumentTypeError(f"{what}: expected {n} comma-separated numbers, got {len(vals)}")
+            raise argparse.ArgumentTypeError(f"expected {n} comma-separated numbers, got {len(vals)} in {text!r}")
         if not all(math.isfinite(v) for v in vals):
-            raise argparse.ArgumentTypeError(f"{what}: expected finite numbers, got {text!r}")
+            raise argparse.ArgumentTypeError(f"expected finite numbers, got {text!r}")
         return vals
     return parse
 
@@ -97,8 +115,9 @@ def _common(p: argparse.ArgumentParser) -> None:
     s.add_argument("--a-max", type=_floats(2, "--a-max"), default=(0.3, 0.3), help="m/s^2 per axis")
     s.add_argument("--workspace", type=_floats(6, "--workspace"), default=(-0.06, 0.06, -0.03, 0.10, -0.8, 0.8),
                    help="box ylo,yhi,zlo,zhi,alo,ahi in the task frame (m, rad)")
-    s.add_argument("--stale-periods", type=positive_float, default=2.0,
-                   help="watchdog: stop when the pose is older than this many control periods")
+    s.add_argument("--stale-periods", type=positive_float, default=3.0,
+                   help="watchdog: stop when the pose is older than this many control periods (3: one "
+                        "dropped frame leaves a period of margin)")
     s.add_argument("--first-pose-timeout", type=positive_float, default=5.0,
                    help="s to wait after connecting for the first fresh pose")
     r = p.add_argument_group("rosbridge backend")
@@ -122,10 +141,28 @@ def _common(p: argparse.ArgumentParser) -> None:
     r.add_argument("--ros-version", type=int, choices=(1, 2), default=1, help="TwistStamped stamp layout")
 
 
+def _calibration_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--calibration", metavar="FILE",
+                   help="calibration file of softpeg robot check: its hole, --pose-axes, --cmd-axes and "
+                        "--alpha-offset are used (a different explicit flag is refused)")
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("robot", help="run the skill graph or learn a primitive on an arm (sim / ROS / replay)",
                        formatter_class=DefaultsHelpFormatter)
-    rsub = p.add_subparsers(dest="robot_command", required=True, metavar="{run,learn}")
+    rsub = p.add_subparsers(dest="robot_command", required=True, metavar="{check,run,learn}")
+
+    c = rsub.add_parser("check", help="guided bring-up: pose stream, command axes (rigid, crawl), surface "
+                                      "height (soft, guarded descent); writes a calibration file",
+                        formatter_class=DefaultsHelpFormatter)
+    _common(c)
+    c.add_argument("--out", default="robot_calibration.json", metavar="FILE",
+                   help="calibration file to write (atomically; only when every check passed)")
+    c.add_argument("--crawl-speed", type=positive_float, default=0.005, help="m/s of the axis check")
+    c.add_argument("--travel", type=positive_float, default=0.003, help="m each command axis is moved (and back)")
+    c.add_argument("--descent-speed", type=positive_float, default=0.002, help="m/s of the guarded descent")
+    c.add_argument("--max-descent", type=positive_float, default=0.03,
+                   help="m below the start: no surface there stops the check")
 
     r = rsub.add_parser("run", help="run approach -> contact -> fit -> align -> insertion with trained policies",
                         formatter_class=DefaultsHelpFormatter)
@@ -147,6 +184,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "folder's horizons)")
     r.add_argument("--replay", dest="replay_log", help="replay backend: robot_log.jsonl (or its folder) to play back")
     r.add_argument("--out", help="folder for robot_log.jsonl and summary.json (default robot_runs/<UTC time>)")
+    _calibration_flag(r)
 
     lp = rsub.add_parser("learn", help="PILCO for one primitive on the arm, one trial at a time (resumable)",
                          formatter_class=DefaultsHelpFormatter)
@@ -164,6 +202,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     lp.add_argument("--gp-steps", type=positive_int, default=100, help="GP fit Adam steps")
     lp.add_argument("--opt-steps", type=positive_int, default=50, help="policy optimisation steps")
     lp.add_argument("--opt-restarts", type=positive_int, default=2, help="policy optimisation restarts")
+    _calibration_flag(lp)
 
 
 # --------------------------------------------------------------------------- run
@@ -220,14 +259,16 @@ def make_backend(args):
 def run(args: argparse.Namespace) -> int:
     """``softpeg robot run|learn``; returns the exit code (see the module docstring)."""
     try:
-        pre = (_check_run_args if args.robot_command == "run" else _check_learn_args)(args)
+        checks = {"run": _check_run_args, "learn": _check_learn_args, "check": _check_check_args}
+        pre = _apply_calibration(args)
+        if pre is None:
+            pre = _check_frames(args)
+        if pre is None:
+            pre = checks[args.robot_command](args)
         if pre is None:
             pre = _resolve(args)
-        if pre is None and args.backend == "rosbridge":
-            try:
-                rosbridge_config(args)
-            except ValueError as e:
-                pre = str(e)
+        if pre is None:
+            pre = _check_limits(args)
         if pre is not None:
             return _err(pre)
         import jax
@@ -241,7 +282,8 @@ def run(args: argparse.Namespace) -> int:
         # everything that can be checked without the arm is checked (and compiled) before connecting
         try:
             safety = _safety(args)
-            job = (_prepare_graph if args.robot_command == "run" else _prepare_learn)(args)
+            prepare = {"run": _prepare_graph, "learn": _prepare_learn, "check": _prepare_check}
+            job = prepare[args.robot_command](args)
         except (RobotError, ValueError, FileNotFoundError) as e:
             return _err(str(e))
         try:
@@ -258,6 +300,72 @@ def run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:  # before the arm was connected, or while closing
         print("softpeg robot: interrupted (Ctrl-C)", file=sys.stderr)
         return 130
+
+
+def _flag_error(e: ValueError) -> str:
+    """A config error, led by the flag that sets the offending setting."""
+    flag = FLAGS.get(getattr(e, "field", None))
+    return f"{flag}: {e}" if flag else str(e)
+
+
+def _check_frames(args) -> str | None:
+    """The rosbridge settings (frames, port, ...), checked first; the message names the flag."""
+    try:
+        if args.backend == "rosbridge":
+            rosbridge_config(args)
+    except ValueError as e:
+        return _flag_error(e)
+    return None
+
+
+def _check_limits(args) -> str | None:
+    """The safety limits (once the rate is known), checked before anything heavy is imported;
+    the message names the flag."""
+    try:
+        _safety(args)
+    except ValueError as e:
+        return _flag_error(e)
+    return None
+
+
+def _apply_calibration(args) -> str | None:
+    """``--calibration FILE``: its hole, axis maps and alpha offset replace the flags' defaults;
+    an explicit flag that differs is refused."""
+    path = getattr(args, "calibration", None)
+    if path is None:
+        return None
+    from softpeg_jax.robot.bringup import read_calibration
+
+    try:
+        cal = read_calibration(path, args.backend)
+    except ValueError as e:
+        return f"--calibration: {e}"
+    if args.backend != "rosbridge":
+        args.calibration_data = cal
+        return None
+    defaults = {"hole": (0.0, 0.0, 0.0), "pose_axes": {"y": "+x", "z": "+z", "alpha": "+y"},
+                "cmd_axes": {"y": "+x", "z": "+z"}, "alpha_offset": 0.0}
+    for dest, flag in (("hole", "--hole"), ("pose_axes", "--pose-axes"), ("cmd_axes", "--cmd-axes"),
+                       ("alpha_offset", "--alpha-offset")):
+        given, measured = getattr(args, dest), cal[dest]
+        if dest == "hole":
+            given, measured = tuple(given), tuple(float(v) for v in measured)
+        if given != defaults[dest] and given != measured:
+            return (f"{flag} differs from the calibration {path} ({measured}); drop {flag} or run "
+                    "softpeg robot check again")
+        setattr(args, dest, measured)
+    args.calibration_data = cal
+    return None
+
+
+def _check_check_args(args) -> str | None:
+    if args.backend == "replay":
+        return "--backend replay cannot be checked (a replay does not respond to commands): sim or rosbridge"
+    import os
+
+    if os.path.isdir(args.out):
+        return f"--out {args.out} is a folder; give the calibration file's path"
+    return None
 
 
 def _check_run_args(args) -> str | None:
@@ -299,6 +407,9 @@ def _resolve(args) -> str | None:
     from softpeg_jax.robot.runinfo import choose_variant, read_run_settings
 
     args.settings = None
+    if args.robot_command == "check":
+        args.rate = DEFAULT_RATE if args.rate is None else args.rate
+        return None
     if args.robot_command == "learn":
         rates = []
         try:
@@ -354,23 +465,46 @@ def _outside(e: BaseException) -> str:
     return "" if isinstance(e, (RobotError, KeyboardInterrupt)) else " after an error outside the adapter"
 
 
+def _stop_state(robot) -> tuple[str, int | None]:
+    """What the last stop achieved, and the exit code that overrides the run's (None: keep it)."""
+    if robot is None or robot.stop_delivered is None:
+        return "stopped before any command", None
+    if robot.stop_delivered is False:
+        return ("zero velocity NOT delivered, the arm's own controller timeout must stop it "
+                f"({robot.stop_error})"), EXIT_NOT_DELIVERED
+    if robot.stop_confirmed is False:
+        at = ""
+        if robot.stop_sent_at is not None and robot.started_at is not None:
+            at = f" at t = {robot.stop_sent_at - robot.started_at:.2f} s"
+        return f"zero velocity sent{at}, not confirmed ({robot.stop_confirm_detail})", EXIT_NOT_CONFIRMED
+    if robot.stop_confirmed:
+        return f"arm stopped (confirmed: {robot.stop_confirm_detail})", None
+    return "arm stopped (zero velocity sent)", None
+
+
 def _stopped(robot, e: BaseException, log_path, extra: str = "") -> str:
-    """The one-line report of a run that ended on ``e``: what the last stop delivered."""
+    """The one-line report of a run that ended on ``e``: what the last stop achieved."""
     what = "interrupted (Ctrl-C)" if isinstance(e, KeyboardInterrupt) else f"{type(e).__name__}: {e}"
-    if robot is not None and robot.stop_delivered is False:
-        head = ("the zero-velocity command was NOT delivered (the arm's own controller timeout must stop it; "
-                f"{robot.stop_error})")
-    elif robot is not None and robot.stop_delivered:
-        head = "arm stopped (zero velocity delivered)"
-    else:
-        head = "stopped before any command"
+    head, _ = _stop_state(robot)
+    if robot is not None and robot.stop_delivered is False and robot.stop_error == what:
+        head = "zero velocity NOT delivered, the arm's own controller timeout must stop it"  # said once
     return f"softpeg robot: {head}{_outside(e)}: {what}{extra} (log: {log_path})"
 
 
-def _code(e: BaseException) -> int:
+def _code(e: BaseException, robot=None) -> int:
     from softpeg_jax.robot.interface import RobotError
 
-    return 130 if isinstance(e, KeyboardInterrupt) else 3 if isinstance(e, RobotError) else 4
+    code = 130 if isinstance(e, KeyboardInterrupt) else 3 if isinstance(e, RobotError) else 4
+    return _stop_state(robot)[1] or code
+
+
+def _normal_end(robot, code: int, log_path) -> int:
+    """A run that ended without an error: its code, unless the final stop is not confirmed."""
+    head, override = _stop_state(robot)
+    if override is not None:
+        print(f"softpeg robot: warning: {head} (log: {log_path})", file=sys.stderr)
+        return override
+    return code
 
 
 def _run_graph(args, backend, safety, cfg, pols) -> int:
@@ -395,18 +529,32 @@ def _run_graph(args, backend, safety, cfg, pols) -> int:
         atomic_write_json(out / "summary.json", {
             "success": False, "stopped": stopped,
             "message": "interrupted (Ctrl-C)" if isinstance(e, KeyboardInterrupt) else str(e),
-            "stop_delivered": robot.stop_delivered, "stop_error": robot.stop_error})
+            "stop_delivered": robot.stop_delivered, "stop_error": robot.stop_error,
+            "stop_confirmed": robot.stop_confirmed, "stop_confirm_detail": robot.stop_confirm_detail,
+            "stop_sent_at": _since_start(robot)})
         print(_stopped(robot, e, log.path), file=sys.stderr)
-        return _code(e)
+        return _code(e, robot)
     finally:
         log.close()
     summary = {"success": res.success, "failed_at": res.failed_at, "attempts": res.attempts,
                "primitives": [{"name": r.name, "status": r.status, "n_steps": r.n_steps, "reason": r.reason,
-                               "final_obs": r.obs[-1].tolist() if len(r.obs) else None} for r in res.results]}
+                               "final_obs": r.obs[-1].tolist() if len(r.obs) else None} for r in res.results],
+               "stop_delivered": robot.stop_delivered, "stop_confirmed": robot.stop_confirmed,
+               "stop_confirm_detail": robot.stop_confirm_detail}
     atomic_write_json(out / "summary.json", summary)
-    print(f"skill graph {'succeeded' if res.success else 'failed at ' + str(res.failed_at)}; "
+    why = ""
+    if not res.success:
+        last = [r for r in res.results if r.name == res.failed_at]
+        why = f" ({last[-1].reason})" if last and last[-1].reason else ""
+    print(f"skill graph {'succeeded' if res.success else 'failed at ' + str(res.failed_at) + why}; "
           f"attempts {res.attempts}; log {log.path}")
-    return 0 if res.success else 1
+    return _normal_end(robot, 0 if res.success else 1, log.path)
+
+
+def _since_start(robot):
+    if robot.stop_sent_at is None or robot.started_at is None:
+        return None
+    return robot.stop_sent_at - robot.started_at
 
 
 def _prepare_learn(args):
@@ -442,8 +590,59 @@ def _learn(args, backend, safety, learner, prev, horizons, cfg) -> int:
                       f"error {info['error']:.4g}, predicted return {info['predicted_return']:.4g}", flush=True)
     except (Exception, KeyboardInterrupt) as e:  # noqa: BLE001 - the safety layer's (3) or another error (4)
         print(_stopped(robot, e, log.path, "; saved trials are kept, re-run to resume"), file=sys.stderr)
-        return _code(e)
+        return _code(e, robot)
     finally:
         log.close()
     print(f"{args.primitive}: {learner.cfg.n_total} trials in {learner.dir}")
+    return _normal_end(robot, 0, log.path)
+
+
+def _prepare_check(args):
+    from softpeg_jax.robot.bringup import CheckConfig
+
+    ccfg = CheckConfig(crawl_speed=args.crawl_speed, travel=args.travel, descent_speed=args.descent_speed,
+                       max_descent=args.max_descent)  # each checked > 0 by its flag
+    return lambda backend, safety: _check(args, backend, safety, ccfg)
+
+
+def _check(args, backend, safety, ccfg) -> int:
+    """``softpeg robot check``: the bring-up steps, then the calibration file (only if all passed)."""
+    from pathlib import Path
+
+    from softpeg_jax.robot import bringup
+    from softpeg_jax.robot.runlog import RunLog
+    from softpeg_jax.robot.safety import SafeRobot
+
+    out = Path(args.out)
+    log = RunLog(out.with_name(out.stem + "_log.jsonl"))
+    robot = SafeRobot(backend, safety, log, first_pose_timeout=args.first_pose_timeout)
+    print(f"softpeg robot check: {args.backend} backend, control rate {args.rate:g} Hz; Ctrl-C stops the arm",
+          flush=True)
+    try:
+        with robot:
+            results = bringup.run_checks(robot, ccfg)
+    except (Exception, KeyboardInterrupt) as e:  # noqa: BLE001 - a refused check (3) or another error (4)
+        print(_stopped(robot, e, log.path, f"; no calibration written to {out}"), file=sys.stderr)
+        return _code(e, robot)
+    finally:
+        log.close()
+    extra = {}
+    if args.backend == "rosbridge":
+        extra = {"pose_axes": args.pose_axes, "cmd_axes": args.cmd_axes, "hole": tuple(args.hole),
+                 "alpha_offset": args.alpha_offset}
+    data = bringup.calibration(results, backend=args.backend, control_hz=args.rate, **extra)
+    head, override = _stop_state(robot)
+    if override is not None:  # the checks passed, but the arm's state did not confirm the final stop
+        print(f"softpeg robot: warning: {head}; no calibration written to {out} (log: {log.path})",
+              file=sys.stderr)
+        return override
+    out.parent.mkdir(parents=True, exist_ok=True)
+    bringup.write_calibration(out, data)
+    dz = 1e3 * data["surface_z_measured"]
+    hole = f"; hole corrected to {','.join(f'{v:.4f}' for v in data['hole'])} (--hole)" if "hole" in data else ""
+    print(f"all checks passed: surface at z = {dz:+.2f} mm in the given frame{hole}; calibration written to {out} "
+          f"(use: --calibration {out})")
+    if abs(dz) > 0.5 and "hole" not in data:
+        print("note: the surface is more than 0.5 mm from z = 0: fit's pre-condition needs the hole height "
+              "to 0.5 mm", file=sys.stderr)
     return 0

@@ -412,7 +412,9 @@ class RobotLearner:
             raise RobotError(f"could not reach the start of {self.cfg.primitive} (an earlier primitive "
                              "failed its transition); trial not recorded, run again to retry")
         robot.log.event(robot.now(), "learn_trial_start", primitive=self.cfg.primitive, trial=i, kind=kind)
-        res = run_primitive(robot, self.cfg.primitive, controller, self.cfg.T, skill_cfg, observer)
+        # a random trial explores (no progress check); a policy trial is stopped when it goes the wrong way
+        trial_cfg = dataclasses.replace(skill_cfg, progress_check=skill_cfg.progress_check and kind != "random")
+        res = run_primitive(robot, self.cfg.primitive, controller, self.cfg.T, trial_cfg, observer)
         robot.stop(reason="trial end")
         if len(res.obs) == 0:
             raise RobotError(f"{self.cfg.primitive} stopped before its first observation ({res.reason}); "

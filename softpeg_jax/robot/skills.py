@@ -79,6 +79,8 @@ class SkillConfig:
       lift: m lifted before going back to a pre-condition.
       hold_tol: fraction of a period a step's hold may deviate and still be training data.
       on_failure: 'stop' the graph, or 'continue' to the next primitive (evaluation).
+      progress_check, wrong_way, wrong_way_angle, wrong_way_slack, wrong_way_angle_slack,
+        wrong_way_time: the learned primitives' progress check (:class:`ProgressCheck`).
     """
 
     rate: float = 5.0
@@ -92,6 +94,15 @@ class SkillConfig:
     lift: float = 0.008  # m, before going back to a pre-condition
     hold_tol: float = 0.25  # fraction of a control period
     on_failure: str = "stop"  # 'stop' the graph, or 'continue' to the next primitive (evaluation)
+    # progress check of the learned primitives (ProgressCheck): stop when the important state
+    # is farther from the target than at the start by wrong_way (m; wrong_way_angle rad for
+    # alpha), or by more than the slack for longer than wrong_way_time s
+    progress_check: bool = True
+    wrong_way: float = 0.003
+    wrong_way_angle: float = 0.1
+    wrong_way_slack: float = 0.0005
+    wrong_way_angle_slack: float = 0.02
+    wrong_way_time: float = 0.5
 
     def __post_init__(self):
         if self.rate <= 0:
@@ -153,6 +164,8 @@ class PrimitiveResult:
     reason: str = ""
     held: np.ndarray | None = None
     valid: np.ndarray | None = None
+    #: the progress check stopped it: the important state went the wrong way
+    wrong_way: bool = False
 
     def __post_init__(self):
         n = len(self.actions)
@@ -199,6 +212,63 @@ def _action(controller: Controller, obs, name: str, robot) -> np.ndarray:
     return action
 
 
+class ProgressCheck:
+    """The progress check of a learned primitive: its important state must not go the wrong
+    way. With d the distance of the important state from its target and d0 that at the
+    primitive's first observation, it trips when ``d - d0`` exceeds ``cfg.wrong_way`` (m;
+    ``cfg.wrong_way_angle`` rad for alpha), or exceeds the slack (pose noise) on every
+    observation for longer than ``max(cfg.wrong_way_time, 2 periods)``.
+    Checked beside the done rule, on the same observations."""
+
+    def __init__(self, spec, cfg: SkillConfig):
+        self.i = int(spec.important_idx)
+        self.target = float(spec.target[self.i])
+        angle = self.i == 2
+        self.limit = cfg.wrong_way_angle if angle else cfg.wrong_way
+        self.slack = cfg.wrong_way_angle_slack if angle else cfg.wrong_way_slack
+        self.time = max(cfg.wrong_way_time, 2 * cfg.period)
+        self.unit, self.scale = ("rad", 1.0) if angle else ("mm", 1e3)
+        self.name = ("y", "z", "alpha")[self.i] if self.i < 3 else f"state {self.i}"
+        self.on = cfg.progress_check
+        self.d0: float | None = None
+        self.since: float | None = None
+        self.tripped = False
+
+    def problem(self, obs, t: float) -> str | None:
+        if not self.on:
+            return None
+        d = abs(float(obs[self.i]) - self.target)
+        if self.d0 is None:
+            self.d0 = d
+            return None
+        away = d - self.d0
+        if away <= self.slack:
+            self.since = None
+            return None
+        self.since = t if self.since is None else self.since
+        if away > self.limit or t - self.since > self.time:
+            self.tripped = True
+            return (f"moving the wrong way: {self.name} is {self.scale * away:.3g} {self.unit} farther from its "
+                    f"target than at the start ({self.scale * d:.3g} vs {self.scale * self.d0:.3g} {self.unit}), "
+                    f"for {t - self.since:.2f} s")
+        return None
+
+
+def _sleep_checking(robot, tick: float, progress: ProgressCheck, period: float) -> str | None:
+    """``robot.sleep_until(tick)`` in quarter periods, with the progress check on the pose
+    between them (a wrong-way motion is stopped within a step, not at its end). Returns
+    the check's problem, or None. The pose read is the safety layer's (fresh, in the box)."""
+    if not progress.on:
+        robot.sleep_until(tick)
+        return None
+    while robot.now() < tick:
+        robot.sleep_until(min(tick, robot.now() + period / 4))
+        why = progress.problem(robot.latest_pose().as_array(), robot.now())
+        if why is not None:
+            return why
+    return None
+
+
 def run_primitive(robot, name: str, controller: Controller, horizon: int, cfg: SkillConfig,
                   observer: Observer) -> PrimitiveResult:
     """``horizon`` steps of ``controller`` at ``cfg.rate``; conditions from the primitive spec.
@@ -208,6 +278,7 @@ def run_primitive(robot, name: str, controller: Controller, horizon: int, cfg: S
     robot.log.event(robot.now(), "primitive_start", primitive=name, horizon=horizon)
     obs_l, act_l, t_obs, t_cmd = [], [], [], []
     status, reason = None, ""
+    progress = ProgressCheck(spec, cfg)  # the important state must not go the wrong way
     try:
         robot.set_wrist(bool(spec.mode))
         tick = robot.now()
@@ -219,6 +290,9 @@ def run_primitive(robot, name: str, controller: Controller, horizon: int, cfg: S
             if bool(prims.error(spec, obs)):
                 status, reason = "error", f"outside the operating range of {name} at step {k}"
                 break
+            if (wrong := progress.problem(obs, t_obs[-1])) is not None:
+                status, reason = "error", f"{name} at step {k}: {wrong}"
+                break
             was_stopped = stopped
             stopped, action = prims.hold_when_done(stopped, prims.done(spec, obs), _action(controller, obs, name, robot))
             stopped, action = bool(stopped), np.asarray(action, np.float64)
@@ -228,7 +302,9 @@ def run_primitive(robot, name: str, controller: Controller, horizon: int, cfg: S
             t_cmd.append(robot.now())
             act_l.append(sent)
             tick = next_tick(robot, tick, cfg.period)
-            robot.sleep_until(tick)
+            if (wrong := _sleep_checking(robot, tick, progress, cfg.period)) is not None:
+                status, reason = "error", f"{name} during step {k}: {wrong}"
+                break
         else:
             obs_l.append(observer(robot.latest_pose()))
             t_obs.append(robot.now())
@@ -253,7 +329,7 @@ def run_primitive(robot, name: str, controller: Controller, horizon: int, cfg: S
     robot.log.event(robot.now(), "primitive_end", primitive=name, status=status, reason=reason, final_obs=final,
                     success=final is not None and bool(prims.success(spec, final)))
     return PrimitiveResult(name, status, np.asarray(obs_l).reshape(-1, 6), np.asarray(act_l).reshape(-1, 2), reason,
-                           held=held, valid=valid)
+                           held=held, valid=valid, wrong_way=progress.tripped)
 
 
 def _ended_before_first_step(robot, name: str, status: str, reason: str, obs=None) -> PrimitiveResult:
@@ -364,6 +440,24 @@ def lift(robot, cfg: SkillConfig) -> None:
             robot.move_to(goal[0], goal[1], tol=1e-3, timeout=cfg.move_timeout)
 
 
+def check_command_axes(robot, spec) -> None:
+    """Rigid wrist: crawl each command axis of ``spec``'s learned actions a few mm and back
+    (:func:`~.bringup.crawl`), up in the air after the recovery lift.
+
+    Raises:
+      AxisMismatch: an axis moved the pose the wrong way (arm stopped).
+    """
+    from .bringup import AXES, CheckConfig, crawl
+
+    axes = [AXES[j] for j in spec.low_action_idx if j < 2] or list(AXES)
+    robot.log.event(robot.now(), "axis_check", primitive=spec.name, axes=axes)
+    robot.set_wrist(False)
+    cfg = CheckConfig(travel=0.002)
+    for a in axes:
+        fwd = crawl(robot, a, +1.0, cfg)
+        crawl(robot, a, -1.0, cfg, travel=fwd["moved"])
+
+
 def reach_start(robot, primitive: str, policies: dict, horizons: dict, cfg: SkillConfig,
                 observer: Observer, results: list | None = None) -> bool:
     """Run approach, contact and the learned primitives before ``primitive``; True if all
@@ -449,10 +543,19 @@ def run_robot_skill_graph(robot, policies: dict, horizons: dict, cfg: SkillConfi
     for i, p in enumerate(LEARNED):
         spec = prims.get_spec(p)
         done = False
+        wrong_ways = 0
         for attempt in range(cfg.max_retries + 1):
             if attempt > 0:  # back to the pre-condition
+                last = results[-1] if results else None
+                went_wrong = last is not None and last.name == p and last.wrong_way
+                wrong_ways += went_wrong
+                if wrong_ways >= 2:  # the axes were checked after the first: the policy drives it so
+                    robot.log.event(robot.now(), "no_retry", primitive=p, reason="wrong way twice")
+                    break
                 robot.log.event(robot.now(), "back_to_precondition", primitive=p, attempt=attempt)
                 lift(robot, cfg)
+                if went_wrong:  # never repeat a wrong-way motion: check its command axes first
+                    check_command_axes(robot, spec)
                 sub: list = []
                 reached = reach_start(robot, p, policies, horizons, cfg, observer, sub)
                 results.extend(sub)
@@ -517,7 +620,7 @@ def horizons_for(policies: dict, cfg: SkillConfig) -> dict:
     return {p: int(cfg.horizons.get(p, policies[p].horizon)) for p in LEARNED}
 
 
-__all__ = ["SkillConfig", "Observer", "run_primitive", "next_tick", "warm_up", "run_robot_skill_graph",
+__all__ = ["SkillConfig", "Observer", "ProgressCheck", "check_command_axes", "run_primitive", "next_tick", "warm_up", "run_robot_skill_graph",
            "RobotGraphResult", "PrimitiveResult", "reach_start", "approach",
            "contact", "lift", "warmed", "horizons_for", "LoadedPolicy",
            "REAL_ROBOT_HORIZONS"]
