@@ -292,13 +292,15 @@ def test_the_acceleration_clamp_acts_at_the_5_hz_defaults(tmp_path):
     with RunLog(tmp_path / "l.jsonl") as log, SafeRobot(b, RATE5, log) as r:
         r.stop()
         r.sleep_until(0.002)
-        assert r.send_velocity(0.03, 0.0)[0] == pytest.approx(0.015)  # not 0 -> 30 mm/s in one step
+        assert r.send_velocity(0.03, 0.0)[0] == pytest.approx(0.0225)  # not 0 -> 30 mm/s in one step
+        r.sleep_until(0.202)
+        assert r.send_velocity(0.03, 0.0)[0] == pytest.approx(0.03)
         sent = []
-        for k in range(1, 7):
+        for k in range(2, 7):
             r.sleep_until(0.002 + 0.2 * k)
             sent.append(r.send_velocity(-0.03, 0.0)[0])
-    assert sent[:4] == pytest.approx([0.0, -0.015, -0.03, -0.03])  # a reversal takes steps
-    assert np.all(np.abs(np.diff([c[1] for c in b.sent[1:-1]])) <= 0.015 + 1e-12)
+    assert sent[:4] == pytest.approx([0.0075, -0.015, -0.03, -0.03])  # a reversal takes 3 steps
+    assert np.all(np.abs(np.diff([c[1] for c in b.sent[1:-1]])) <= 0.0225 + 1e-12)
 
 
 def test_the_acceleration_clamp_on_the_wire_at_5_hz(tmp_path):
@@ -309,7 +311,7 @@ def test_the_acceleration_clamp_on_the_wire_at_5_hz(tmp_path):
         assert fx.wait_for(lambda: np.allclose(fx.twists()[-1][2], 0.0))
         ys = [v[0] for _, _, v in fx.twists()]
     moving = ys[:-1]  # the last is the stop (exempt)
-    assert max(np.abs(np.diff([0.0] + moving))) <= 0.015 + 1e-9, ys
+    assert max(np.abs(np.diff([0.0] + moving))) <= 0.0225 + 1e-9, ys
 
 
 # --------------------------------------------------------------------------- 5. messages, reconnect

@@ -155,6 +155,9 @@ def check_stream(robot, cfg: CheckConfig = CheckConfig(), out=None) -> dict:
     period = robot.config.period
     _say(out, f"[stream] arm still, counting pose frames for {cfg.stream_time:g} s "
               f"(control rate {1 / period:g} Hz, stale limit {robot.config.stale_after:g} s)")
+    p0 = robot.latest_pose()
+    _say(out, f"[stream] pose now: y = {1e3 * p0.y:+.1f} mm, z = {1e3 * p0.z:+.1f} mm, alpha = {p0.alpha:+.3f} rad "
+              "(task frame; beside and above the hole: y about -10 mm, z 5..20 mm)")
     stamps = []
     t0 = robot.now()
     while robot.now() - t0 < cfg.stream_time:

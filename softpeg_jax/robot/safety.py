@@ -5,8 +5,9 @@ the learner only ever talk to it. What it guarantees:
 
 - **Velocity clamp**: each command axis is clipped to ``|v| <= v_max``.
 - **Acceleration clamp**: a command differs from the previous one by at most
-  ``a_max * dt`` per axis (dt = time since the previous command, capped at one
-  control period). Stopping is exempt: :meth:`stop` always sends zero at once.
+  the per-step limit ``min(a_max * period, max_step_fraction * v_max)`` per axis,
+  scaled by the share of a period since the previous command (so it acts at every
+  rate). Stopping is exempt: :meth:`stop` always sends zero at once.
 - **Workspace box** on (y, z, alpha): a pose outside it stops the arm and raises
   :class:`~.interface.WorkspaceExit` (the skill graph's error condition: the
   runner then goes back to the pre-condition, through :meth:`recover_motion`,
@@ -80,9 +81,10 @@ class SafetyConfig:
     stale_periods: float = 3.0
     servo_gain: float = 2.0
     servo_tol: float = 1e-3
-    # a command changes by at most this fraction of v_max per step, whatever the rate
-    # (at 5 Hz a_max * period = 0.06 m/s would allow a full reversal in one step)
-    max_step_fraction: float = 0.5
+    # a command changes by at most this fraction of v_max per step, whatever the rate (at
+    # 5 Hz a_max * period = 0.06 m/s would allow a full reversal in one step): from rest to
+    # v_max takes 2 steps, a reversal 3
+    max_step_fraction: float = 0.75
 
     def __post_init__(self):
         label = {"period": "the control period", "v_max": "the speed limit v_max",

@@ -258,14 +258,15 @@ def _sleep_checking(robot, tick: float, progress: ProgressCheck, period: float) 
     """``robot.sleep_until(tick)`` in quarter periods, with the progress check on the pose
     between them (a wrong-way motion is stopped within a step, not at its end). Returns
     the check's problem, or None. The pose read is the safety layer's (fresh, in the box)."""
-    if not progress.on:
-        robot.sleep_until(tick)
-        return None
-    while robot.now() < tick:
-        robot.sleep_until(min(tick, robot.now() + period / 4))
-        why = progress.problem(robot.latest_pose().as_array(), robot.now())
-        if why is not None:
-            return why
+    if progress.on:
+        for part in (0.75, 0.5, 0.25):  # a bounded number of checks, each at most once
+            t = tick - part * period
+            if robot.now() < t:
+                robot.sleep_until(t)
+                why = progress.problem(robot.latest_pose().as_array(), robot.now())
+                if why is not None:
+                    return why
+    robot.sleep_until(tick)
     return None
 
 
