@@ -159,13 +159,14 @@ def check_stream(robot, cfg: CheckConfig = CheckConfig(), out=None) -> dict:
     _say(out, f"[stream] pose now: y = {1e3 * p0.y:+.1f} mm, z = {1e3 * p0.z:+.1f} mm, alpha = {p0.alpha:+.3f} rad "
               "(task frame; beside and above the hole: y about -10 mm, z 5..20 mm)")
     stamps = []
-    t0 = robot.now()
+    t0 = tick = robot.now()
     while robot.now() - t0 < cfg.stream_time:
         p = robot.latest_pose()  # checked: fresh and finite
         if not stamps or p.t > stamps[-1]:
             stamps.append(p.t)
-        if robot.simulated:
-            robot.sleep_until(robot.now() + period / 4)
+        if robot.simulated:  # time passes only by sleeping: a schedule, not "now + dt" (a model steps whole periods)
+            tick += period / 4
+            robot.sleep_until(tick)
         else:
             time.sleep(0.002)
     if len(stamps) < 2:
