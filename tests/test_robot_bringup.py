@@ -130,6 +130,39 @@ def test_robot_check_runs_end_to_end_on_the_sim_backend(tmp_path, capsys):
     assert "[axes] task y" in cap.out and "[surface] contact" in cap.out
 
 
+def test_ctrl_c_during_the_check_stops_the_arm_and_writes_nothing(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "cal.json"
+    real = bringup.find_surface
+
+    def interrupted(robot, *a, **k):
+        drive(robot, (0.0, -0.002), 0.2, 0.05)  # moving when Ctrl-C comes
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(bringup, "find_surface", interrupted)
+    fx = RosbridgeFixture(BASE, KinematicArm(y=-0.01, z=0.01)).start()
+    try:
+        rc = cli.main(["robot", "check", *ros_flags(fx.port), "--out", str(out)])
+        assert fx.wait_for(lambda: np.allclose(fx.twists()[-1][2], 0.0))
+    finally:
+        fx.close()
+    err = capsys.readouterr().err
+    assert rc == 130 and "arm stopped (confirmed" in err and "interrupted (Ctrl-C)" in err, err
+    assert not out.exists() and real is not bringup.find_surface
+
+
+def test_a_failed_graph_prints_the_reason(tmp_path, capsys, monkeypatch):
+    from softpeg_jax.robot import cli as robot_cli
+
+    failed = skills.RobotGraphResult(False, {"fit": 1}, [skills.PrimitiveResult(
+        "fit", "fail", np.zeros((1, 6)), np.zeros((0, 2)), "pre-condition not met at the start")], "fit")
+    monkeypatch.setattr(skills, "run_robot_skill_graph", lambda *a, **k: failed)
+    args = types.SimpleNamespace(out=str(tmp_path / "out"), rate=5.0)
+    pols = {p: skills.LoadedPolicy(lambda obs: np.zeros(2), 3, 5.0, "test") for p in skills.LEARNED}
+    rc = robot_cli._run_graph(args, KinematicBackend(), RATE5, skills.SkillConfig(rate=5.0), pols)
+    assert rc == 1
+    assert "failed at fit (pre-condition not met at the start)" in capsys.readouterr().out
+
+
 def test_a_failed_check_leaves_an_existing_calibration_untouched(tmp_path, capsys):
     out = tmp_path / "cal.json"
     out.write_text('{"kind": "old"}')
@@ -301,6 +334,12 @@ def test_the_acceleration_clamp_acts_at_the_5_hz_defaults(tmp_path):
             sent.append(r.send_velocity(-0.03, 0.0)[0])
     assert sent[:4] == pytest.approx([0.0075, -0.015, -0.03, -0.03])  # a reversal takes 3 steps
     assert np.all(np.abs(np.diff([c[1] for c in b.sent[1:-1]])) <= 0.0225 + 1e-12)
+
+
+def test_the_per_step_limit_acts_at_every_rate():
+    for hz in (0.5, 1.0, 5.0):
+        assert SafetyConfig(period=1 / hz).step_limit == pytest.approx([0.0225, 0.0225])  # 0.75 v_max
+    assert SafetyConfig(period=0.05).step_limit == pytest.approx([0.015, 0.015])  # a_max * period at 20 Hz
 
 
 def test_the_acceleration_clamp_on_the_wire_at_5_hz(tmp_path):

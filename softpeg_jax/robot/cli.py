@@ -485,6 +485,8 @@ def _stop_state(robot) -> tuple[str, int | None]:
 def _stopped(robot, e: BaseException, log_path, extra: str = "") -> str:
     """The one-line report of a run that ended on ``e``: what the last stop achieved."""
     what = "interrupted (Ctrl-C)" if isinstance(e, KeyboardInterrupt) else f"{type(e).__name__}: {e}"
+    if robot is not None:  # the head says what the stop achieved (the exception's own "arm stopped" would not)
+        what = what.removesuffix("; arm stopped")
     head, _ = _stop_state(robot)
     if robot is not None and robot.stop_delivered is False and robot.stop_error == what:
         head = "zero velocity NOT delivered, the arm's own controller timeout must stop it"  # said once
