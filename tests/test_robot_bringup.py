@@ -88,6 +88,13 @@ def test_robot_check_measures_the_surface_and_writes_a_calibration_that_run_take
     # robot run / learn take it; an explicit flag that differs is refused in one line
     data = bringup.read_calibration(out, "rosbridge")
     assert data["hole"] == cal["hole"]
+    from softpeg_jax.robot import cli as robot_cli
+
+    args = cli.build_parser().parse_args(["robot", "learn", "--primitive", "fit", "--backend", "rosbridge",
+                                          "--out", str(tmp_path / "s"), "--calibration", str(out)])
+    assert robot_cli._apply_calibration(args) is None
+    rc_cfg = robot_cli.rosbridge_config(args)
+    assert rc_cfg.hole_position == tuple(cal["hole"]) and (rc_cfg.cmd_y_axis, rc_cfg.pose_y_axis) == ("-y", "-y")
     rc = cli.main(["robot", "run", *ros_flags(1, hole="0.5,0.1,0.3"), "--run", str(tmp_path),
                    "--calibration", str(out)])
     err = capsys.readouterr().err
