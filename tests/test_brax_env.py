@@ -33,17 +33,18 @@ def rollout():
     n, t = 2, 17  # run past one episode to exercise auto-reset
     st = reset(jax.random.split(jax.random.PRNGKey(0), n))
     first = st
-    rewards, dones, ys = [], [], []
+    rewards, dones, ys, held = [], [], [], []
     for _ in range(t):
         st = step(st, jnp.ones((n, 1)))  # full speed +y
         rewards.append(np.asarray(st.reward))
         dones.append(np.asarray(st.done))
         ys.append(np.asarray(st.obs[:, 0]))
-    return first, np.array(rewards), np.array(dones), np.array(ys)
+        held.append(np.asarray(st.info["held"]))
+    return first, np.array(rewards), np.array(dones), np.array(ys), np.array(held)
 
 
 def test_brax_rollout(rollout):
-    first, rewards, dones, ys = rollout
+    first, rewards, dones, ys, held = rollout
     assert first.obs.shape == (2, 2)
     assert np.all(np.isfinite(rewards)) and np.all((rewards >= 0) & (rewards <= 1))
     # moving +y at u_max drives the peg into the slot: reward rises from ~0
@@ -51,3 +52,12 @@ def test_brax_rollout(rollout):
     assert np.all(dones[PRIMITIVES["fit"].horizon - 1] == 1.0)
     # auto-reset puts y back near the fit start after the episode ended
     assert np.all(ys[-1] < -0.005)
+    # the stop rule: full speed +y drops the peg in over the slot, then the command is zero, so
+    # y stays over the hole until the episode ends; the new episode after the auto-reset moves again
+    T = PRIMITIVES["fit"].horizon
+    assert held[:T].any(axis=0).all()
+    first_held = held[:T].argmax(axis=0)
+    for b in range(held.shape[1]):
+        assert held[first_held[b]:T, b].all()
+        assert np.ptp(ys[first_held[b]:T - 1, b]) < 5e-4  # (step T - 1 shows the auto-reset's start)
+    assert not held[T:].any() and ys[-1].max() > ys[T].max()

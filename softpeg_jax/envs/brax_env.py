@@ -80,7 +80,10 @@ class PegPrimitiveEnv(Env):
             raise ValueError(f"action must have shape ({self.action_size},), got {action.shape}")
         rng, k_obs = jax.random.split(state.info["rng"])
         before = self.peg.observe(state.pipeline_state, self.params)
-        held, command = P.hold_when_done(state.info["held"], P.done(self.spec, before), self._scale(action))
+        # the latch belongs to the episode: brax's auto-reset swaps in a fresh start (step 0)
+        # without touching info
+        held_before = state.info["held"] & (state.pipeline_state.step > 0)
+        held, command = P.hold_when_done(held_before, P.done(self.spec, before), self._scale(action))
         es = self.peg.step(state.pipeline_state, command, self.params)
         full = self.peg.observe(es, self.params)
         rew = P.reward(self.spec, full)
