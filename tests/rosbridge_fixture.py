@@ -254,3 +254,13 @@ class RosbridgeFixture:
                         await ws.send(frame)
                     except Exception:  # noqa: BLE001 - client went away
                         pass
+
+
+def drive(robot, v, seconds, period=0.1):
+    """Send the velocity ``v`` (ẏ, ż) through ``robot`` every ``period`` s for ``seconds`` s."""
+    t = robot.now()
+    end = t + seconds
+    while robot.now() < end:
+        robot.send_velocity(*v)
+        t += period
+        robot.sleep_until(t)

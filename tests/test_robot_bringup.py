@@ -16,7 +16,7 @@ import types
 import numpy as np
 import pytest
 
-from rosbridge_fixture import RosbridgeFixture
+from rosbridge_fixture import RosbridgeFixture, drive
 from softpeg_jax import cli
 from softpeg_jax.robot import bringup, skills
 from softpeg_jax.robot.interface import AxisMismatch, StalePose, WorkspaceExit
@@ -53,15 +53,6 @@ def ros_flags(port, hole="0.5,0.1,0.2"):
     return ["--backend", "rosbridge", "--host", "127.0.0.1", "--port", str(port), "--pose-topic", BASE.pose_topic,
             "--cmd-topic", BASE.cmd_topic, "--wrist-service", BASE.wrist_service,
             "--pose-axes", "y=-y,z=+z,alpha=+x", "--cmd-axes", "y=-y,z=+z", f"--hole={hole}"]
-
-
-def drive(robot, v, seconds, period):
-    t = robot.now()
-    end = t + seconds
-    while robot.now() < end:
-        robot.send_velocity(*v)
-        t += period
-        robot.sleep_until(t)
 
 
 # --------------------------------------------------------------------------- 1. robot check

@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from rosbridge_fixture import RosbridgeFixture
+from rosbridge_fixture import RosbridgeFixture, drive
 from softpeg_jax import cli
 from softpeg_jax.robot import skills
 from softpeg_jax.robot.interface import (
@@ -50,15 +50,6 @@ def bridge():
     yield fx, backend
     backend.close()
     fx.close()
-
-
-def _drive(robot, v, seconds, period=0.1):
-    t = robot.now()
-    end = t + seconds
-    while robot.now() < end:
-        robot.send_velocity(*v)
-        t += period
-        robot.sleep_until(t)
 
 
 def _zero_after(fx, t0, conn=None):
@@ -106,10 +97,10 @@ def test_watchdog_stops_when_the_mocap_stream_freezes(bridge, tmp_path):
     log = RunLog(tmp_path / "l.jsonl")
     with pytest.raises((StalePose, RobotError)):
         with SafeRobot(b, SAFE, log) as r:
-            _drive(r, (0.005, 0.0), 0.3)
+            drive(r, (0.005, 0.0), 0.3)
             t_pause = time.monotonic()
             fx.pause_poses()
-            _drive(r, (0.005, 0.0), 2.0)  # must not get far
+            drive(r, (0.005, 0.0), 2.0)  # must not get far
     log.close()
     assert fx.wait_for(lambda: _zero_after(fx, t_pause))
     moving_after = [t - t_pause for t, _, v in fx.twists() if t > t_pause and not np.allclose(v, 0.0)]
@@ -135,7 +126,7 @@ def test_workspace_exit_stops_the_arm(bridge, tmp_path):
     box = dataclasses.replace(SAFE, box_low=(-0.05, -0.03, -0.8), box_high=(0.006, 0.1, 0.8))
     with pytest.raises(WorkspaceExit):
         with RunLog(tmp_path / "l.jsonl") as log, SafeRobot(b, box, log) as r:
-            _drive(r, (0.02, 0.0), 3.0)
+            drive(r, (0.02, 0.0), 3.0)
     assert fx.arm.tip()[0] > 0.006
     assert fx.wait_for(lambda: np.allclose(fx.twists()[-1][2], 0.0))
     assert fx.ops("call_service", BASE.stop_service)
@@ -146,10 +137,10 @@ def test_disconnect_stops_the_arm_after_reconnecting(bridge, tmp_path):
     log = RunLog(tmp_path / "l.jsonl")
     with pytest.raises(ConnectionLost):
         with SafeRobot(b, SAFE, log) as r:
-            _drive(r, (0.005, 0.0), 0.3)
+            drive(r, (0.005, 0.0), 0.3)
             t_drop = time.monotonic()
             fx.drop_connections()
-            _drive(r, (0.005, 0.0), 3.0)
+            drive(r, (0.005, 0.0), 3.0)
     log.close()
     # roslibpy reconnects (connection 2); the stop reaches the server there
     assert fx.wait_for(lambda: _zero_after(fx, t_drop, conn=2), timeout=6.0)
@@ -313,10 +304,10 @@ def test_a_malformed_pose_message_stops_the_arm_with_one_clear_error(tmp_path, c
     with _bridge() as (fx, b):
         with pytest.raises(BadPose, match=message):
             with RunLog(tmp_path / "l.jsonl") as log, SafeRobot(b, SAFE, log) as r:
-                _drive(r, (0.005, 0.0), 0.3)
+                drive(r, (0.005, 0.0), 0.3)
                 t_fault = time.monotonic()
                 fx.inject(fault)
-                _drive(r, (0.005, 0.0), 3.0)
+                drive(r, (0.005, 0.0), 3.0)
         assert fx.wait_for(lambda: _zero_after(fx, t_fault))
         first_zero = min(t for t, _, v in fx.twists() if t >= t_fault and np.allclose(v, 0.0))
         assert first_zero - t_fault < 1.0
@@ -358,10 +349,10 @@ def test_a_drop_for_good_reports_that_the_zero_twist_was_not_delivered(tmp_path,
     dropped = {}
 
     def graph(robot, *a, **k):
-        _drive(robot, (0.005, 0.0), 0.3)
+        drive(robot, (0.005, 0.0), 0.3)
         fx.close()
         dropped["t"] = time.monotonic()
-        _drive(robot, (0.005, 0.0), 3.0)
+        drive(robot, (0.005, 0.0), 3.0)
 
     monkeypatch.setattr(skills, "run_robot_skill_graph", graph)
     args = types.SimpleNamespace(out=str(tmp_path / "out"), rate=10.0)
