@@ -265,6 +265,9 @@ def test_resting_contacts_settle_at_every_learned_start(env):
     ("contact_probe", ["--command", "nan,0"], "finite"), ("contact_probe", ["--seconds", "1", "--creep-from", "1"], "--creep-from"),
     ("fit_windup", ["--speeds", "50"], "fit's action bound"), ("fit_windup", ["--speeds", "x"], "comma-separated"),
     ("fit_windup", ["--solimp", "0,0.9,0.001"], "contact_solimp"),
+    ("insertion_push", ["--lateral", "60"], "command limit"), ("insertion_push", ["--down", "0"], "command limit"),
+    ("insertion_push", ["--lateral", "nan"], "finite"), ("insertion_push", ["--starts", "0"], "--starts"),
+    ("insertion_push", ["--hz", "-5"], "--hz"), ("insertion_push", ["--down", "x"], "comma-separated"),
 ])
 def test_model_probes_reject_bad_flags(script, argv, match):
     import importlib

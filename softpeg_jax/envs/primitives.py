@@ -294,7 +294,9 @@ INSERTION = PrimitiveSpec(
     init_mean=(0.00001, -0.00243, -0.0175, 0.0, 0.0, 0.0), init_std=(0.00001, 0.00018, 0.00162, 0.0, 0.0, 0.0),
     place_mean=(0.00002, -0.00214, -0.00016, 0.0, -0.01839),
     place_std=(0.00001, 0.00019, 0.00002, 0.00001, 0.00196),
-    action_low=(-0.02, -0.04), action_high=(0.02, 0.04), default_action=(0.0, 0.0),
+    # lateral ±5 mm/s: in the 0.1 mm slot a sideways push of 10 mm/s (0.5 mm of arm travel per
+    # step) jams the descending peg within T (docs/model.md, "Insertion's lateral bound")
+    action_low=(-0.005, -0.04), action_high=(0.005, 0.04), default_action=(0.0, 0.0),
 )
 
 PRIMITIVES: dict[str, PrimitiveSpec] = {
