@@ -70,49 +70,91 @@ def solved(states, last=10, tol=0.2):
     return bool(np.all(err < tol) and np.all(np.abs(states[-last:, 0]) < tol))
 
 
-def make(horizon=40, trials=10, n_basis=10, gp_steps=100, opt_steps=100, opt_restarts=1):
+def make(horizon=40, trials=10, n_basis=10, gp_steps=100, opt_steps=100, opt_restarts=1, optimiser="adam",
+         learning_rate=0.05, gp_optimiser="adam", gp_restarts=2, width=0.25, centre_cov=0.1, policy_ls=1.0):
     config = LearnerConfig(
         state_dim=4, action_dim=1, horizon=horizon, max_rollouts=trials + 1, u_max=(U_MAX,), n_basis=n_basis,
         inputs=TrigInputs(4, angle_idx=(3,), gp_idx=(0, 1, 2, 4, 5), policy_idx=(0, 1, 2, 4, 5)),
-        gp=GPFitConfig(n_restarts=2, n_steps=gp_steps),
-        opt=PolicyOptConfig(n_steps=opt_steps, n_restarts=opt_restarts, learning_rate=0.05))
+        gp=GPFitConfig(n_restarts=gp_restarts, n_steps=gp_steps, optimiser=gp_optimiser),
+        opt=PolicyOptConfig(n_steps=opt_steps, n_restarts=opt_restarts, learning_rate=learning_rate,
+                            optimiser=optimiser))
     # z = [x, ẋ, θ̇, θ, sin θ, cos θ]; tip − target = (x + l sin θ, −l (cos θ + 1))
     W = np.zeros((6, 6))
     W[0, 0], W[0, 4], W[4, 0], W[4, 4], W[5, 5] = 1.0, L, L, L**2, L**2
     task = Task(m0=jnp.zeros(4), s0=0.01 * jnp.eye(4), target=jnp.array([0.0, 0, 0, 0, 0, -1.0]),
-                weights=jnp.asarray(W / 0.25**2),
-                restarts=RestartDistribution(centre_cov=0.1 * jnp.eye(5), lengthscales=jnp.ones(5)))
+                weights=jnp.asarray(W / width**2),
+                restarts=RestartDistribution(centre_cov=centre_cov * jnp.eye(5),
+                                             lengthscales=policy_ls * jnp.ones(5)))
     return make_learner(config), task
 
 
-def main(trials=10, horizon=40, seed=0, verbose=True, **sizes):
+def main(trials=10, horizon=40, seed=0, seeds=1, verbose=True, **sizes):
+    """Run ``seeds`` independent learning sessions (seeds ``seed .. seed+seeds-1``), vmapped:
+    each learning trial of all sessions is one jitted call.
+
+    Returns a list (one dict per learning trial) with per-session arrays (seeds,):
+    predicted, real, solved, and the trial's wall time in s (all sessions together).
+    """
+    if int(seeds) < 1:
+        raise ValueError(f"seeds must be >= 1, got {seeds}")
+    if int(trials) < 1:
+        raise ValueError(f"trials must be >= 1, got {trials}")
     learner, task = make(horizon, trials, **sizes)
     jt = make_jax_trial(learner, reset, step)
-    key = jax.random.PRNGKey(seed)
-    key, k0, k1 = jax.random.split(key, 3)
-    state, _, _ = jax.jit(jt.random_trial)(learner.init(k0, task), k1)
-    learn = jax.jit(jt.learn_trial)
+    keys = jnp.stack([jax.random.PRNGKey(seed + i) for i in range(seeds)])
+    keys = jax.vmap(lambda k: jax.random.split(k, 3))(keys)  # per session: loop key, init key, random-trial key
+
+    def first(k0, k1):
+        return jt.random_trial(learner.init(k0, task), k1)[0]
+
+    state = jax.jit(jax.vmap(first))(keys[:, 1], keys[:, 2])
+    key = keys[:, 0]
+    learn = jax.jit(jax.vmap(jt.learn_trial, in_axes=(0, None, 0)))
+    ret_fn = jax.jit(jax.vmap(learner.episode_return, in_axes=(0, None)))
+    split = jax.vmap(jax.random.split)
     log = []
     for trial in range(1, trials + 1):
-        key, k = jax.random.split(key)
+        key, k = (a[:, 0] for a in jnp.split(split(key), 2, axis=1))
         t0 = time.perf_counter()
         state, info, states, _ = jax.block_until_ready(learn(state, task, k))
         seconds = time.perf_counter() - t0
-        ret = float(learner.episode_return(states, task))
-        log.append(dict(trial=trial, predicted=float(info.predicted_return), real=ret, solved=solved(states),
+        real = np.asarray(ret_fn(states, task))
+        ok = np.array([solved(s) for s in np.asarray(states)])
+        log.append(dict(trial=trial, predicted=np.asarray(info.predicted_return), real=real, solved=ok,
                         seconds=seconds))
         if verbose:
-            print(f"trial {trial:2d}  predicted J {log[-1]['predicted']:6.2f}  real {ret:6.2f}  "
-                  f"solved {log[-1]['solved']!s:5}  trial {seconds:6.1f} s", flush=True)
+            print(f"trial {trial:2d}  solved {int(ok.sum())}/{seeds}  " + " ".join("S" if o else "." for o in ok)
+                  + f"  real mean {real.mean():6.2f} max {real.max():6.2f}  predicted mean "
+                  f"{log[-1]['predicted'].mean():6.2f}  trial {seconds:6.1f} s", flush=True)
     return log
+
+
+def summary(log, seed=0):
+    """Per session: the first learning trial solved and whether every later trial is solved too."""
+    solved_ = np.stack([r["solved"] for r in log])  # (trials, seeds)
+    rows = []
+    for i in range(solved_.shape[1]):
+        hits = np.flatnonzero(solved_[:, i])
+        first = int(hits[0]) + 1 if hits.size else None
+        stays = bool(first is not None and np.all(solved_[first - 1:, i]))
+        rows.append(dict(seed=seed + i, first=first, stays=stays, real=[float(r["real"][i]) for r in log]))
+    return rows
 
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--trials", type=int, default=10)
     p.add_argument("--horizon", type=int, default=40)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="first seed")
+    p.add_argument("--seeds", type=int, default=1, help="independent sessions, vmapped in one call")
     a = p.parse_args()
-    log = main(a.trials, a.horizon, a.seed)
-    first = next((r["trial"] for r in log if r["solved"]), None)
-    print(f"first solved at learning trial {first} (after 1 random trial)")
+    if a.seeds < 1:
+        p.error(f"--seeds must be >= 1, got {a.seeds}")
+    log = main(a.trials, a.horizon, a.seed, a.seeds)
+    rows = summary(log, a.seed)
+    for r in rows:
+        print(f"seed {r['seed']}: first solved at learning trial {r['first']} (after 1 random trial), "
+              f"solved in every later trial: {r['stays']}")
+    print(f"solved within {a.trials} learning trials: {sum(r['first'] is not None for r in rows)}/{a.seeds}; "
+          f"wall per learning trial {np.mean([r['seconds'] for r in log[1:]] or [log[0]['seconds']]):.1f} s "
+          f"({a.seeds} sessions, first trial {log[0]['seconds']:.1f} s with compilation)")

@@ -11,6 +11,7 @@ from .moments import gp_moments, moment_match, predict_moments
 from .trig import TrigInputs, trig_features, trig_moments
 from .fit import GPFitConfig, GPFitInfo, fit_gp, masked_mean_std
 from .regression import GPHyperparams, GPModel, make_gp_model, nlml, predict, validate_gp_data
+from .sparse import SparseGPConfig, select_inducing, sparse_gp_model, sparse_nlml
 
 __all__ = [
     "pair_sums",
@@ -27,6 +28,10 @@ __all__ = [
     "trig_features",
     "trig_moments",
     "fit_gp",
+    "SparseGPConfig",
+    "sparse_gp_model",
+    "sparse_nlml",
+    "select_inducing",
     "nlml",
     "masked_mean_std",
     "validate_gp_data",

@@ -12,7 +12,7 @@ y_mean 0), no error.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple, Tuple
+from typing import NamedTuple, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -21,6 +21,7 @@ import optax
 
 from ..checks import check_count, check_flag, check_real, warn_float32
 from .regression import GPHyperparams, GPModel, make_gp_model, nlml, validate_gp_data
+from .sparse import SparseGPConfig, select_inducing, sparse_gp_model, sparse_nlml
 
 __all__ = ["GPFitConfig", "GPFitInfo", "fit_gp", "masked_mean_std", "run_optimiser"]
 
@@ -39,6 +40,10 @@ class GPFitConfig:
     ls_ratio, snr_max, penalty_power: the MATLAB PILCO "curb" penalty
       ``Σ_d ((log ℓ_d − log std_d)/log ls_ratio)^p + ((log s − log σ)/log snr_max)^p``.
     normalise_inputs / normalise_targets: z-score with masked statistics.
+    sparse: None (exact GP, O(N³) per fit step, a model of N rows) or a
+      :class:`~softpeg_jax.gp.sparse.SparseGPConfig`: VFE or FITC with M
+      inducing inputs drawn from the valid rows at each fit; the loss is the
+      sparse objective (O(N M²)) and the model has M rows.
     """
 
     n_restarts: int = 3
@@ -53,6 +58,7 @@ class GPFitConfig:
     penalty_power: int = 30
     normalise_inputs: bool = True
     normalise_targets: bool = True
+    sparse: Optional[SparseGPConfig] = None
 
     def __post_init__(self):
         def put(name, value):
@@ -73,6 +79,13 @@ class GPFitConfig:
             raise ValueError(f"GPFitConfig.penalty_power must be even, got {self.penalty_power}")
         for name in ("normalise_inputs", "normalise_targets"):
             put(name, check_flag(f"GPFitConfig.{name}", getattr(self, name)))
+        if self.sparse is not None and not isinstance(self.sparse, SparseGPConfig):
+            raise ValueError(f"GPFitConfig.sparse must be a SparseGPConfig or None, got {type(self.sparse).__name__}")
+
+    @property
+    def model_rows(self) -> Optional[int]:
+        """Rows of the fitted model: M for a sparse GP, None for the exact one (the data's N)."""
+        return None if self.sparse is None else self.sparse.n_inducing
 
 
 class GPFitInfo(NamedTuple):
@@ -211,12 +224,21 @@ def _fit_gp_core(key, X, Y, mask, config: GPFitConfig):
     log_ref_y = jnp.log(y_std / y_scale)  # (E,)
     floor = jnp.asarray(config.noise_floor, dtype)
     p = config.penalty_power
+    sp = config.sparse
+    if sp is None:
+        objective = lambda y, ell, sf2, sn2: nlml(Xn, y, mask, ell, sf2, sn2)  # noqa: E731
+    else:
+        key, k_z = jax.random.split(key)
+        Z, z_mask = select_inducing(k_z, Xs, mask, sp.n_inducing)
+        Zn = jnp.where(z_mask[:, None], (Z - x_mean_used) / x_scale, 0.0)
+        objective = lambda y, ell, sf2, sn2: sparse_nlml(  # noqa: E731
+            Xn, y, mask, Zn, z_mask, ell, sf2, sn2, sp.method, sp.jitter)
 
     def loss_parts(h: GPHyperparams, y):
         ell = jnp.exp(h.log_lengthscales)
         sf2 = jnp.exp(2 * h.log_signal_std)
         sn2 = jnp.exp(2 * h.log_noise_std) + floor
-        val = nlml(Xn, y, mask, ell, sf2, sn2)
+        val = objective(y, ell, sf2, sn2)
         pen = jnp.sum(((h.log_lengthscales - log_ref_x) / np.log(config.ls_ratio)) ** p)
         pen = pen + ((h.log_signal_std - 0.5 * jnp.log(sn2)) / np.log(config.snr_max)) ** p
         return val, pen
@@ -258,14 +280,17 @@ def _fit_gp_core(key, X, Y, mask, config: GPFitConfig):
     ell_n = jnp.exp(h.log_lengthscales)
     sf2_n = jnp.exp(2 * h.log_signal_std)
     sn2_n = jnp.exp(2 * h.log_noise_std) + floor
-    final_nlml = jax.vmap(lambda e, s_, n_, y: nlml(Xn, y, mask, e, s_, n_), in_axes=(0, 0, 0, 1))(
+    final_nlml = jax.vmap(lambda e, s_, n_, y: objective(y, e, s_, n_), in_axes=(0, 0, 0, 1))(
         ell_n, sf2_n, sn2_n, Yn
     )
     final_loss = jnp.min(best_v, axis=0)
     ell = ell_n * x_scale[None, :]
     sf2 = sf2_n * y_scale**2
     sn2 = sn2_n * y_scale**2
-    model = make_gp_model(Xs, Ys, mask, ell, sf2, sn2, y_mean_used)
+    if sp is None:
+        model = make_gp_model(Xs, Ys, mask, ell, sf2, sn2, y_mean_used)
+    else:
+        model = sparse_gp_model(Xs, Ys, mask, Z, z_mask, ell, sf2, sn2, y_mean_used, sp.method, sp.jitter)
     info = GPFitInfo(
         final_nlml, final_loss, best_v, r_best, h, ell, sf2, sn2, x_mean, x_std, y_mean, y_std
     )
@@ -288,7 +313,9 @@ def fit_gp(key, X, Y, mask, config: GPFitConfig = GPFitConfig()) -> Tuple[GPMode
       mask: (N,) bool valid rows. config: static :class:`GPFitConfig`.
     Returns:
       (GPModel in raw units: lengthscales × x_std, signal/noise var × y_std²,
-      y_mean = masked target mean; GPFitInfo).
+      y_mean = masked target mean; GPFitInfo). With ``config.sparse`` the
+      model's rows are the M inducing inputs (:mod:`softpeg_jax.gp.sparse`)
+      and ``GPFitInfo.nlml`` is the sparse objective.
     A single valid row runs (its std falls back to 1), but its centred target
     is 0, which tells the marginal likelihood nothing of the signal's scale:
     the fit shrinks signal and noise variance towards the floor (1e-5 to

@@ -115,7 +115,9 @@ class LearnerConfig:
         policy see (sin, cos) features of the angle dims (exact moments); the
         reward is then of z = [x, sin x_A, cos x_A].
       normalise: run PILCO in x̃ = (x − m0)/std (module docstring).
-      gp: :class:`~softpeg_jax.gp.GPFitConfig`. opt:
+      gp: :class:`~softpeg_jax.gp.GPFitConfig` (``sparse=SparseGPConfig(...)``:
+        VFE or FITC dynamics with M inducing inputs, :mod:`softpeg_jax.gp.sparse`,
+        for long data sets; default the exact GP). opt:
         :class:`~softpeg_jax.pilco.PolicyOptConfig` (its horizon is replaced by T).
     """
 
@@ -298,8 +300,9 @@ def make_learner(config: LearnerConfig) -> Learner:
         norm = Normaliser(start_shift(task.m0), jnp.ones((D,), dtype()))
         gp_dim = config.gp_input_dim
         one = jnp.ones((D,), dtype())
-        prior = make_gp_model(jnp.zeros((config.capacity, gp_dim), dtype()), jnp.zeros((config.capacity, D), dtype()),
-                              buffer.mask, jnp.ones((D, gp_dim), dtype()), one, 1e-2 * one)
+        rows = config.gp.model_rows or config.capacity  # a sparse GP's model has its M inducing rows
+        prior = make_gp_model(jnp.zeros((rows, gp_dim), dtype()), jnp.zeros((rows, D), dtype()),
+                              jnp.zeros((rows,), bool), jnp.ones((D, gp_dim), dtype()), one, 1e-2 * one)
         zero = jnp.zeros((), jnp.int32)
         return LearnerState(key, buffer, norm, initial_policy(k_pol, norm, task), prior, zero, zero)
 
