@@ -9,10 +9,18 @@ functions. The GP and the policy see [x, ẋ, θ̇, sin θ, cos θ]; the reward 
 of the squared distance of the pole's tip to upright above x = 0,
 (x + l sin θ)² + l² (cos θ + 1)², width 0.25 m (a full weight matrix W on z).
 
+The dynamics GP is FITC with 200 inducing inputs drawn from the data (the
+exact GP while there are at most 200 transitions, i.e. the first 5 learning
+trials); the policy takes 300 Adam steps per trial, warm-started from the
+previous trial's.
+
 Solved: |θ − π| < 0.2 rad (mod 2π) and |x| < 0.2 m at every step of the last
 second of the episode.
 
-    python examples/cartpole.py [--trials 10] [--horizon 40] [--seed 0]
+    python examples/cartpole.py [--trials 10] [--horizon 40] [--seed 0] [--seeds 1] [--gp fitc] [--inducing 200]
+
+``--seeds K`` runs K independent sessions (seeds seed..seed+K−1) vmapped: each
+learning trial of all K is one jitted call.
 """
 
 from __future__ import annotations
@@ -27,12 +35,13 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from softpeg_jax.gp import GPFitConfig, TrigInputs  # noqa: E402
+from softpeg_jax.gp import GPFitConfig, SparseGPConfig, TrigInputs  # noqa: E402
 from softpeg_jax.pilco import (  # noqa: E402
     LearnerConfig, PolicyOptConfig, RestartDistribution, Task, make_jax_trial, make_learner,
 )
 
 DT, U_MAX, L = 0.1, 10.0, 0.5
+GP, N_INDUCING = "fitc", 200  # as MATLAB PILCO's cart-pole (FITC, 300 inducing inputs there)
 MC, MP, B, G = 0.5, 0.5, 0.1, 9.82
 
 
@@ -70,12 +79,16 @@ def solved(states, last=10, tol=0.2):
     return bool(np.all(err < tol) and np.all(np.abs(states[-last:, 0]) < tol))
 
 
-def make(horizon=40, trials=10, n_basis=10, gp_steps=100, opt_steps=100, opt_restarts=1, optimiser="adam",
-         learning_rate=0.05, gp_optimiser="adam", gp_restarts=2, width=0.25, centre_cov=0.1, policy_ls=1.0):
+def make(horizon=40, trials=10, n_basis=10, gp_steps=100, opt_steps=300, opt_restarts=1, optimiser="adam",
+         learning_rate=0.05, gp_optimiser="adam", gp_restarts=2, width=0.25, centre_cov=0.1, policy_ls=1.0,
+         sparse=GP, n_inducing=N_INDUCING):
+    """The learner and the task; ``sparse``: None/'none' (exact GP), 'vfe' or 'fitc' with
+    ``n_inducing`` inducing inputs (exact while the valid rows are at most that many)."""
+    sparse = None if sparse in (None, "none") else SparseGPConfig(sparse, n_inducing)
     config = LearnerConfig(
         state_dim=4, action_dim=1, horizon=horizon, max_rollouts=trials + 1, u_max=(U_MAX,), n_basis=n_basis,
         inputs=TrigInputs(4, angle_idx=(3,), gp_idx=(0, 1, 2, 4, 5), policy_idx=(0, 1, 2, 4, 5)),
-        gp=GPFitConfig(n_restarts=gp_restarts, n_steps=gp_steps, optimiser=gp_optimiser),
+        gp=GPFitConfig(n_restarts=gp_restarts, n_steps=gp_steps, optimiser=gp_optimiser, sparse=sparse),
         opt=PolicyOptConfig(n_steps=opt_steps, n_restarts=opt_restarts, learning_rate=learning_rate,
                             optimiser=optimiser))
     # z = [x, ẋ, θ̇, θ, sin θ, cos θ]; tip − target = (x + l sin θ, −l (cos θ + 1))
@@ -95,10 +108,10 @@ def main(trials=10, horizon=40, seed=0, seeds=1, verbose=True, **sizes):
     Returns a list (one dict per learning trial) with per-session arrays (seeds,):
     predicted, real, solved, and the trial's wall time in s (all sessions together).
     """
-    if int(seeds) < 1:
-        raise ValueError(f"seeds must be >= 1, got {seeds}")
-    if int(trials) < 1:
-        raise ValueError(f"trials must be >= 1, got {trials}")
+    if isinstance(seeds, bool) or int(seeds) != seeds or seeds < 1:
+        raise ValueError(f"seeds must be an int >= 1, got {seeds!r}")
+    if isinstance(trials, bool) or int(trials) != trials or trials < 1:
+        raise ValueError(f"trials must be an int >= 1, got {trials!r}")
     learner, task = make(horizon, trials, **sizes)
     jt = make_jax_trial(learner, reset, step)
     keys = jnp.stack([jax.random.PRNGKey(seed + i) for i in range(seeds)])
@@ -141,16 +154,28 @@ def summary(log, seed=0):
     return rows
 
 
+def positive_int(text):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
+
+
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--trials", type=int, default=10)
-    p.add_argument("--horizon", type=int, default=40)
+    p.add_argument("--trials", type=positive_int, default=10)
+    p.add_argument("--horizon", type=positive_int, default=40)
     p.add_argument("--seed", type=int, default=0, help="first seed")
-    p.add_argument("--seeds", type=int, default=1, help="independent sessions, vmapped in one call")
+    p.add_argument("--seeds", type=positive_int, default=1, help="independent sessions, vmapped in one call")
+    p.add_argument("--gp", choices=("exact", "vfe", "fitc"), default=GP,
+                   help=f"dynamics GP (default {GP}; vfe/fitc: sparse, --inducing M inputs)")
+    p.add_argument("--inducing", type=positive_int, default=N_INDUCING, help="inducing inputs of a sparse GP")
     a = p.parse_args()
-    if a.seeds < 1:
-        p.error(f"--seeds must be >= 1, got {a.seeds}")
-    log = main(a.trials, a.horizon, a.seed, a.seeds)
+    log = main(a.trials, a.horizon, a.seed, a.seeds, sparse=None if a.gp == "exact" else a.gp,
+               n_inducing=a.inducing)
     rows = summary(log, a.seed)
     for r in rows:
         print(f"seed {r['seed']}: first solved at learning trial {r['first']} (after 1 random trial), "

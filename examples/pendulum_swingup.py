@@ -10,7 +10,7 @@ W = diag(4, 4) on them (width 0.5 m).
 Solved: |θ − π| < 0.2 rad (mod 2π) at every step of the last second of the
 episode (the last 10 of T steps).
 
-    python examples/pendulum_swingup.py [--trials 10] [--horizon 40] [--seed 0]
+    python examples/pendulum_swingup.py [--trials 10] [--horizon 40] [--seed 0] [--seeds 1]
 """
 
 from __future__ import annotations
@@ -26,9 +26,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from softpeg_jax.gp import GPFitConfig, TrigInputs  # noqa: E402
-from softpeg_jax.pilco import (  # noqa: E402
-    LearnerConfig, PolicyOptConfig, RestartDistribution, Task, make_learner, run_python_rollout,
-)
+from softpeg_jax.pilco import LearnerConfig, PolicyOptConfig, RestartDistribution, Task, make_learner  # noqa: E402
 
 DT, U_MAX = 0.1, 2.5
 
@@ -78,36 +76,98 @@ def make(horizon=40, trials=10, n_basis=10, gp_steps=100, opt_steps=100, opt_res
     return make_learner(config), task
 
 
-def main(trials=10, horizon=40, seed=0, verbose=True, **sizes):
+def rollouts(learner, state, envs, random=False, act=None):
+    """One episode of every pendulum in lockstep (session i's policy drives ``envs[i]``).
+
+    ``act``: the jitted vmapped ``learner.act``, one call per step for all sessions.
+    Returns (states (K, T+1, 2), actions (K, T, 1)) numpy arrays.
+    """
+    xs = np.stack([env.reset() for env in envs])
+    states, actions = [xs], []
+    for _ in range(learner.config.horizon):
+        if random:
+            us = np.stack([env.rng.uniform(-U_MAX, U_MAX, 1) for env in envs])
+        else:
+            us = np.asarray(act(state, jnp.asarray(xs)))
+        xs = np.stack([env.step(u) for env, u in zip(envs, us)])
+        states.append(xs)
+        actions.append(us)
+    return np.stack(states, 1), np.stack(actions, 1)
+
+
+def main(trials=10, horizon=40, seed=0, seeds=1, verbose=True, **sizes):
+    """Run ``seeds`` independent learning sessions (seeds ``seed .. seed+seeds-1``):
+    each improvement of all sessions is one jitted, vmapped call; the numpy
+    pendulums step in lockstep, one vmapped policy call per step.
+
+    Returns a list (one dict per learning trial) with per-session arrays (seeds,):
+    predicted, real, solved, and the improvement's wall time in s (all sessions together).
+    """
+    if isinstance(seeds, bool) or int(seeds) != seeds or seeds < 1:
+        raise ValueError(f"seeds must be an int >= 1, got {seeds!r}")
+    if isinstance(trials, bool) or int(trials) != trials or trials < 1:
+        raise ValueError(f"trials must be an int >= 1, got {trials!r}")
     learner, task = make(horizon, trials, **sizes)
-    rng = np.random.default_rng(seed)
-    env = Pendulum(rng)
-    state = learner.init(jax.random.PRNGKey(seed), task)
-    act, improve = jax.jit(learner.act), jax.jit(learner.improve)
-    states, actions = run_python_rollout(learner, state, env.reset, env.step, random=True, rng=rng, act=act)
-    state = learner.add_rollout(state, states, actions)
+    envs = [Pendulum(np.random.default_rng(seed + i)) for i in range(seeds)]
+    keys = jnp.stack([jax.random.PRNGKey(seed + i) for i in range(seeds)])
+    state = jax.vmap(learner.init, in_axes=(0, None))(keys, task)
+    act = jax.jit(jax.vmap(learner.act))
+    improve = jax.jit(jax.vmap(learner.improve, in_axes=(0, None)))
+    add = jax.jit(jax.vmap(learner.add_rollout))
+    ret_fn = jax.jit(jax.vmap(learner.episode_return, in_axes=(0, None)))
+    state = add(state, *rollouts(learner, state, envs, random=True))
     log = []
     for trial in range(1, trials + 1):
         t0 = time.perf_counter()
         state, info = jax.block_until_ready(improve(state, task))
         seconds = time.perf_counter() - t0
-        states, actions = run_python_rollout(learner, state, env.reset, env.step, rng=rng, act=act)
-        state = learner.add_rollout(state, states, actions)
-        ret = float(learner.episode_return(states, task))
-        log.append(dict(trial=trial, predicted=float(info.predicted_return), real=ret, solved=solved(states),
+        states, actions = rollouts(learner, state, envs, act=act)
+        state = add(state, states, actions)
+        real = np.asarray(ret_fn(states, task))
+        ok = np.array([solved(s) for s in states])
+        log.append(dict(trial=trial, predicted=np.asarray(info.predicted_return), real=real, solved=ok,
                         seconds=seconds))
         if verbose:
-            print(f"trial {trial:2d}  predicted J {log[-1]['predicted']:6.2f}  real {ret:6.2f}  "
-                  f"solved {log[-1]['solved']!s:5}  improve {seconds:6.1f} s", flush=True)
+            print(f"trial {trial:2d}  solved {int(ok.sum())}/{seeds}  " + " ".join("S" if o else "." for o in ok)
+                  + f"  real mean {real.mean():6.2f} max {real.max():6.2f}  predicted mean "
+                  f"{log[-1]['predicted'].mean():6.2f}  improve {seconds:6.1f} s", flush=True)
     return log
+
+
+def summary(log, seed=0):
+    """Per session: the first learning trial solved and whether every later trial is solved too."""
+    solved_ = np.stack([r["solved"] for r in log])  # (trials, seeds)
+    rows = []
+    for i in range(solved_.shape[1]):
+        hits = np.flatnonzero(solved_[:, i])
+        first = int(hits[0]) + 1 if hits.size else None
+        stays = bool(first is not None and np.all(solved_[first - 1:, i]))
+        rows.append(dict(seed=seed + i, first=first, stays=stays, real=[float(r["real"][i]) for r in log]))
+    return rows
+
+
+def positive_int(text):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
 
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--trials", type=int, default=10)
-    p.add_argument("--horizon", type=int, default=40)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--trials", type=positive_int, default=10)
+    p.add_argument("--horizon", type=positive_int, default=40)
+    p.add_argument("--seed", type=int, default=0, help="first seed")
+    p.add_argument("--seeds", type=positive_int, default=1, help="independent sessions, vmapped in one call")
     a = p.parse_args()
-    log = main(a.trials, a.horizon, a.seed)
-    first = next((r["trial"] for r in log if r["solved"]), None)
-    print(f"first solved at learning trial {first} (after 1 random trial)")
+    log = main(a.trials, a.horizon, a.seed, a.seeds)
+    rows = summary(log, a.seed)
+    for r in rows:
+        print(f"seed {r['seed']}: first solved at learning trial {r['first']} (after 1 random trial), "
+              f"solved in every later trial: {r['stays']}")
+    print(f"solved within {a.trials} learning trials: {sum(r['first'] is not None for r in rows)}/{a.seeds}; "
+          f"improve per learning trial {np.mean([r['seconds'] for r in log[1:]] or [log[0]['seconds']]):.1f} s "
+          f"({a.seeds} sessions, first {log[0]['seconds']:.1f} s with compilation)")

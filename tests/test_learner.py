@@ -111,8 +111,14 @@ def test_jax_trials_vmap_over_sessions_and_learn():
 
 
 def test_small_pendulum_example_learns():
-    ex = _example("pendulum_swingup")
-    log = ex.main(trials=2, horizon=12, seed=0, verbose=False, n_basis=5, gp_steps=40, opt_steps=40,
+    ex, cartpole = _example("pendulum_swingup"), _example("cartpole")
+    for bad in (0, 1.5, True):  # before anything is built
+        for main in (ex.main, cartpole.main):
+            with pytest.raises(ValueError, match="seeds"):
+                main(seeds=bad)
+    # two sessions, each improvement one vmapped call
+    log = ex.main(trials=2, horizon=12, seed=0, seeds=2, verbose=False, n_basis=5, gp_steps=40, opt_steps=40,
                   opt_restarts=1)
-    assert len(log) == 2 and all(np.isfinite(r["predicted"]) for r in log)
-    assert log[-1]["real"] > log[0]["real"] or log[-1]["real"] > 1.0
+    assert len(log) == 2 and all(r["real"].shape == (2,) and np.all(np.isfinite(r["predicted"])) for r in log)
+    assert [r["first"] is None or 1 <= r["first"] <= 2 for r in ex.summary(log)] == [True, True]
+    assert log[-1]["real"][0] > log[0]["real"][0] or log[-1]["real"][0] > 1.0

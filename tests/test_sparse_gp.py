@@ -90,15 +90,41 @@ def test_bad_sparse_config_raises():
         select_inducing(jax.random.PRNGKey(0), jnp.zeros((4, 2)), jnp.ones(4, bool), 0)
 
 
-@pytest.mark.parametrize("method", ["vfe", "fitc"])
-def test_sparse_fit_gives_a_model_of_the_inducing_rows(method):
-    X, Y, _, _, _ = _data(n=80)
-    mask = jnp.ones(80, bool).at[70:].set(False)
-    cfg = GPFitConfig(n_restarts=2, n_steps=60, sparse=SparseGPConfig(method, n_inducing=25))
-    model, info = fit_gp(jax.random.PRNGKey(0), X, Y, mask, cfg)
-    assert model.X.shape == (25, 3) and model.iK.shape == (2, 25, 25) and bool(jnp.all(model.mask))
-    assert np.all(np.isfinite(np.asarray(info.nlml)))
-    exact, _ = fit_gp(jax.random.PRNGKey(0), X, Y, mask, GPFitConfig(n_restarts=2, n_steps=60))
-    m, s = jnp.zeros(3), 0.1 * jnp.eye(3)
-    mean_sparse, mean_exact = gp_moments(model, m, s)[0], gp_moments(exact, m, s)[0]
-    np.testing.assert_allclose(np.asarray(mean_sparse), np.asarray(mean_exact), atol=0.1)
+def test_sparse_fit_with_every_row_inducing_is_the_exact_fit():
+    # M >= the valid rows: Z is all of them, the VFE objective is the exact NLML, and
+    # one restart (the default start, no random perturbation) gives the exact fit, up to
+    # the inducing jitter (relative 1e-8 on K_ZZ, about 1e-5 of the fitted noise variance)
+    X, Y, _, _, _ = _data(n=40, e=1)
+    mask = jnp.ones(40, bool).at[34:].set(False)
+    cfg = GPFitConfig(n_restarts=1, n_steps=30)
+    sparse, info = fit_gp(jax.random.PRNGKey(0), X, Y, mask,
+                          GPFitConfig(n_restarts=1, n_steps=30, sparse=SparseGPConfig("vfe", n_inducing=36)))
+    exact, exact_info = fit_gp(jax.random.PRNGKey(0), X, Y, mask, cfg)
+    assert sparse.X.shape == (36, 3) and int(jnp.sum(sparse.mask)) == 34 and sparse.iK.shape == (1, 36, 36)
+    np.testing.assert_allclose(np.asarray(info.nlml), np.asarray(exact_info.nlml), rtol=1e-3)
+    np.testing.assert_allclose(np.asarray(sparse.lengthscales), np.asarray(exact.lengthscales), rtol=1e-3)
+    m, s = jnp.array([0.2, -0.5, 0.1]), 0.2 * jnp.eye(3)
+    for a, b in zip(gp_moments(exact, m, s), gp_moments(sparse, m, s)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-3, atol=1e-5)
+
+
+def test_learner_with_sparse_dynamics_runs_vmapped_sessions():
+    from softpeg_jax.pilco import LearnerConfig, PolicyOptConfig, Task, make_jax_trial, make_learner
+    from softpeg_jax.gp import TrigInputs
+
+    def step(x, u, key):  # a damped pendulum, x = [θ̇, θ]
+        dth = x[0] + 0.1 * (u[0] - 0.1 * x[0] - 4.9 * jnp.sin(x[1]))
+        return jnp.array([dth, x[1] + 0.1 * dth]) + 0.01 * jax.random.normal(key, (2,))
+
+    cfg = LearnerConfig(state_dim=2, action_dim=1, horizon=6, max_rollouts=3, u_max=(2.0,), n_basis=3,
+                        inputs=TrigInputs(2, (1,), gp_idx=(0, 2, 3), policy_idx=(0, 2, 3)),
+                        gp=GPFitConfig(n_restarts=1, n_steps=5, sparse=SparseGPConfig("fitc", n_inducing=8)),
+                        opt=PolicyOptConfig(n_steps=5, n_restarts=1))
+    learner = make_learner(cfg)
+    task = Task(jnp.zeros(2), 0.01 * jnp.eye(2), jnp.array([0.0, 0.0, 0.0, -1.0]), jnp.array([0.0, 0.0, 4.0, 4.0]))
+    trials = make_jax_trial(learner, lambda k: 0.1 * jax.random.normal(k, (2,)), step)
+    state, log = jax.jit(jax.vmap(lambda k: trials.train(k, task, 1, 2)))(jax.random.split(jax.random.PRNGKey(0), 2))
+    # the second fit has 12 valid rows > 8 inducing inputs: the model holds the 8
+    assert state.gp.X.shape == (2, 8, 4) and state.gp.iK.shape == (2, 2, 8, 8)
+    assert np.all(np.asarray(state.gp.mask)) and np.all(np.asarray(log.gp_ok)) and np.all(np.asarray(log.policy_ok))
+    assert np.all(np.isfinite(np.asarray(log.predicted_return)))

@@ -42,7 +42,9 @@ class TrainConfig:
       saturation: 'sin' (the paper's u_max·sin) | 'sin3' (9/8 sin x + 1/8 sin 3x).
       start: 'direct' (reset straight to the primitive's start distribution) or
         'sequential' (run the earlier primitives' learned policies first).
-      gp, opt: GP fitting and policy optimisation budgets.
+      gp, opt: GP fitting and policy optimisation budgets
+        (``gp=GPFitConfig(sparse=SparseGPConfig(...))``: VFE or FITC dynamics
+        with M inducing inputs, :mod:`softpeg_jax.gp.sparse`).
       env: the MJX model's static configuration (control rate, substeps).
     """
 
