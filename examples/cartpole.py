@@ -82,9 +82,9 @@ def solved(states, last=10, tol=0.2):
 def make(horizon=40, trials=10, n_basis=10, gp_steps=100, opt_steps=300, opt_restarts=1, optimiser="adam",
          learning_rate=0.05, gp_optimiser="adam", gp_restarts=2, width=0.25, centre_cov=0.1, policy_ls=1.0,
          sparse=GP, n_inducing=N_INDUCING):
-    """The learner and the task; ``sparse``: None/'none' (exact GP), 'vfe' or 'fitc' with
+    """The learner and the task; ``sparse``: None/"exact" (exact GP), 'vfe' or 'fitc' with
     ``n_inducing`` inducing inputs (exact while the valid rows are at most that many)."""
-    sparse = None if sparse in (None, "none") else SparseGPConfig(sparse, n_inducing)
+    sparse = None if sparse in (None, "none", "exact") else SparseGPConfig(sparse, n_inducing)
     config = LearnerConfig(
         state_dim=4, action_dim=1, horizon=horizon, max_rollouts=trials + 1, u_max=(U_MAX,), n_basis=n_basis,
         inputs=TrigInputs(4, angle_idx=(3,), gp_idx=(0, 1, 2, 4, 5), policy_idx=(0, 1, 2, 4, 5)),
