@@ -100,7 +100,7 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from softpeg_jax.envs import PRIMITIVES
+    from softpeg_jax.envs import LEARNED, PRIMITIVES
 
     fam = families(args.hz, args.runs, _range(args.fit_speeds, "--fit-speeds"),
                    _range(args.align_gains, "--align-gains"))
@@ -110,7 +110,7 @@ def main(argv=None) -> int:
         print(f"{nm}: {int(fam[ok].sum())}/{args.runs} predecessors succeeded; placement mean {a.mean(0)} "
               f"std {a.std(0)}")
     obs = reset_statistics(args.hz)
-    for nm in ("fit", "align", "insertion"):
+    for nm in LEARNED:
         b = obs[nm]
         print(f"{nm}: reset_to obs mean {b.mean(0)} std {b.std(0)}")
         print(f"{nm}: spec init_mean {np.asarray(PRIMITIVES[nm].init_mean)} init_std "

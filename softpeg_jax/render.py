@@ -24,6 +24,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from softpeg_jax.names import LEARNED, ORDER
+
 NODE_COLORS = ("#dddddd", "#f2e6c9", "#cfe3f5", "#d8f0d0", "#f5d0d0")  # approach .. insertion
 
 
@@ -133,8 +135,6 @@ def write_clip(path: str, qpos_trace, node_trace=None, obs_trace=None, config=No
     """
     from matplotlib.animation import PillowWriter
 
-    from softpeg_jax.envs.primitives import ORDER
-
     plt = _plt()
     c, _ = _geometry(config, params)
     dt = c.dt if dt is None else float(dt)
@@ -175,8 +175,6 @@ def plot_trajectory(path: str, obs_trace, node_trace, dt: float, depth: float,
     Args: path (.png); obs_trace (S, 6); node_trace (S,) (-1 steps left out);
     dt control period, s; depth hole depth, m (dotted line on z).
     """
-    from softpeg_jax.envs.primitives import ORDER
-
     plt = _plt()
     nodes = np.asarray(node_trace).reshape(-1)
     keep = nodes >= 0
@@ -214,7 +212,6 @@ def render_snapshots(path: str, qpos_trace, node_trace, config=None) -> bool:
 
     from softpeg_jax.envs import model as pm
     from softpeg_jax.envs.model import PegConfig
-    from softpeg_jax.envs.primitives import ORDER
 
     plt = _plt()
     m = pm.build_mj_model(config if config is not None else PegConfig())
@@ -249,7 +246,7 @@ def render_snapshots(path: str, qpos_trace, node_trace, config=None) -> bool:
 
 
 def plot_graph_success(path: str, summaries: Mapping[str, Mapping],
-                       primitives: Sequence[str] = ("fit", "align", "insertion"),
+                       primitives: Sequence[str] = LEARNED,
                        title: str = "Learned skill graph: success per primitive (Wilson 95 % CI)") -> None:
     """Bar chart: per variant, each learned primitive's success from where the earlier
     nodes left the peg, and the end-to-end graph success, with Wilson intervals.

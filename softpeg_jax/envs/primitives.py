@@ -49,11 +49,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from softpeg_jax.checks import check_count
+from softpeg_jax.names import LEARNED, ORDER
 
 FULL_STATE_IDX = (0, 1, 2, 3, 4, 5)
 FULL_ACTION_IDX = (0, 1)
-LEARNED = ("fit", "align", "insertion")
-ORDER = ("approach", "contact", "fit", "align", "insertion")
 STATE_NAMES = ("y", "z", "alpha", "ydot", "zdot", "alphadot")
 _BIG = 1.0e3
 UNBOUNDED_LOW = (-_BIG,) * 6

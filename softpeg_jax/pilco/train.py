@@ -59,13 +59,13 @@ from softpeg_jax.pilco.data import (
     normalise_data, normalise_task, observed_start, tree_where,
 )
 from softpeg_jax.pilco.train_config import (
-    LEARNED_PRIMITIVES, START_MODES, START_STD_FLOOR, VARIANTS, TrainConfig, make_policy_spec, variant_dims,
+    LEARNED, START_MODES, START_STD_FLOOR, VARIANTS, TrainConfig, make_policy_spec, variant_dims,
 )
 from softpeg_jax.policy import PolicySpec, init_policy, policy_action
 from softpeg_jax.reward import expected_reward
 
 __all__ = [
-    "LEARNED_PRIMITIVES", "VARIANTS", "START_MODES", "TrainConfig", "variant_dims", "make_policy_spec",
+    "LEARNED", "VARIANTS", "START_MODES", "TrainConfig", "variant_dims", "make_policy_spec",
     "TrainedPolicy", "Session", "TrialMetrics", "TrialPlan", "TrialStages", "PolicyRuns", "Trainer",
     "make_train", "policy_controller", "init_groups", "learn_groups", "act_groups",
 ]

@@ -6,6 +6,7 @@ import dataclasses
 
 from softpeg_jax.checks import check_count
 from softpeg_jax.dims import DimSelection
+from softpeg_jax.names import LEARNED, VARIANTS
 from softpeg_jax.envs.model import PegConfig
 from softpeg_jax.envs.primitives import PRIMITIVES
 from softpeg_jax.gp.fit import GPFitConfig
@@ -13,8 +14,6 @@ from softpeg_jax.pilco.optimise import PolicyOptConfig
 from softpeg_jax.policy import PolicySpec
 
 
-LEARNED_PRIMITIVES = ("fit", "align", "insertion")
-VARIANTS = ("low", "full", "low_pos", "full_pos")
 START_MODES = ("direct", "sequential")
 _N_POSITIONS = 3  # obs = [y, z, α | ẏ, ż, α̇]
 #: floor of the start distribution's std estimated from observed starts, per obs dim
@@ -60,9 +59,9 @@ class TrainConfig:
     env: PegConfig = dataclasses.field(default_factory=PegConfig)
 
     def __post_init__(self) -> None:
-        if self.primitive not in LEARNED_PRIMITIVES:
+        if self.primitive not in LEARNED:
             raise ValueError(
-                f"unknown primitive {self.primitive!r}; learned primitives are {LEARNED_PRIMITIVES}"
+                f"unknown primitive {self.primitive!r}; learned primitives are {LEARNED}"
             )
         if self.variant not in VARIANTS:
             raise ValueError(f"unknown variant {self.variant!r}; expected one of {VARIANTS}")
@@ -74,11 +73,11 @@ class TrainConfig:
         if self.horizon is not None:
             object.__setattr__(self, "horizon", check_count("TrainConfig.horizon", self.horizon))
         if self.horizons is not None:
-            if not isinstance(self.horizons, (tuple, list)) or len(self.horizons) != len(LEARNED_PRIMITIVES):
-                raise ValueError(f"TrainConfig.horizons must be the T of {LEARNED_PRIMITIVES}, "
+            if not isinstance(self.horizons, (tuple, list)) or len(self.horizons) != len(LEARNED):
+                raise ValueError(f"TrainConfig.horizons must be the T of {LEARNED}, "
                                  f"got {self.horizons!r}")
             object.__setattr__(self, "horizons", tuple(
-                check_count(f"TrainConfig.horizons[{p}]", h) for p, h in zip(LEARNED_PRIMITIVES, self.horizons)))
+                check_count(f"TrainConfig.horizons[{p}]", h) for p, h in zip(LEARNED, self.horizons)))
         if self.saturation not in ("sin", "sin3"):
             raise ValueError(f"unknown saturation {self.saturation!r}; expected 'sin' or 'sin3'")
 
@@ -92,7 +91,7 @@ class TrainConfig:
         if self.horizon is not None:
             return self.horizon
         if self.horizons is not None:
-            return self.horizons[LEARNED_PRIMITIVES.index(self.primitive)]
+            return self.horizons[LEARNED.index(self.primitive)]
         return int(self.spec.horizon)
 
     @property
@@ -116,7 +115,7 @@ class TrainConfig:
         """The learned primitives run before this one under ``start='sequential'``."""
         if self.start == "direct":
             return ()
-        return LEARNED_PRIMITIVES[: LEARNED_PRIMITIVES.index(self.primitive)]
+        return LEARNED[: LEARNED.index(self.primitive)]
 
 
 def variant_dims(primitive: str, variant: str) -> DimSelection:

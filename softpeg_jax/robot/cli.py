@@ -23,6 +23,7 @@ import math
 import sys
 
 from softpeg_jax.cli import DefaultsHelpFormatter, nonnegative_int, positive_float, positive_int
+from softpeg_jax.names import LEARNED, VARIANTS
 
 BACKENDS = ("sim", "rosbridge", "replay")
 DEFAULT_RATE = 5.0  # Hz, the paper's UR5 (and robot learn's default)
@@ -97,7 +98,7 @@ _port = _int_in(1, 65535, "port in 1..65535")
 
 def _horizon_kv(text: str) -> tuple[str, int]:
     name, _, t = text.partition("=")
-    if name not in ("fit", "align", "insertion") or not t.isdigit() or int(t) < 1:
+    if name not in LEARNED or not t.isdigit() or int(t) < 1:
         raise argparse.ArgumentTypeError(f"expected PRIMITIVE=T with fit, align or insertion and T >= 1, got {text!r}")
     return name, int(t)
 
@@ -189,12 +190,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     lp = rsub.add_parser("learn", help="PILCO for one primitive on the arm, one trial at a time (resumable)",
                          formatter_class=DefaultsHelpFormatter)
     _common(lp)
-    lp.add_argument("--primitive", required=True, choices=("fit", "align", "insertion"), help="what to learn")
+    lp.add_argument("--primitive", required=True, choices=LEARNED, help="what to learn")
     lp.add_argument("--out", required=True, help="session folder (re-run with the same --out to resume)")
     lp.add_argument("--random-trials", type=positive_int, default=1, help="random trials first")
     lp.add_argument("--trials", type=nonnegative_int, default=5, help="learning trials")
     lp.add_argument("--horizon", type=positive_int, help="T (default: the paper's 10/10/15)")
-    lp.add_argument("--variant", choices=("low_pos", "low", "full_pos", "full"), default="low_pos",
+    lp.add_argument("--variant", choices=VARIANTS, default="low_pos",
                     help="state/action dims learned")
     lp.add_argument("--run", dest="run_dir",
                     help="policy folder for earlier primitives not learned in --out (a training run or a session)")

@@ -52,12 +52,12 @@ from pathlib import Path
 import numpy as np
 
 import softpeg_jax.envs.primitives as prims
+from softpeg_jax.names import LEARNED, VARIANTS
 
 from .interface import RobotError
 from .runinfo import DEFAULT_LEARN_HZ, LEARN_FILE
 from .runlog import atomic_save_npz, atomic_write_json
 from .skills import (
-    LEARNED,
     REAL_ROBOT_HORIZONS,
     LoadedPolicy,
     Observer,
@@ -90,7 +90,7 @@ class LearnConfig:
     def __post_init__(self):
         if self.primitive not in LEARNED:
             raise ValueError(f"unknown primitive {self.primitive!r}; learned primitives are {LEARNED}")
-        if self.variant not in ("low", "full", "low_pos", "full_pos"):
+        if self.variant not in VARIANTS:
             raise ValueError(f"unknown variant {self.variant!r}")
         if self.random_trials < 1 or self.trials < 0:
             raise ValueError("need random_trials >= 1 and trials >= 0")

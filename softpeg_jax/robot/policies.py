@@ -12,9 +12,11 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from softpeg_jax.names import LEARNED
+
 from .interface import RobotError
 from .learn import latest_policy_file, load_learned_policy
-from .runinfo import LEARN_FILE, LEARNED, RunSettings, read_run_settings
+from .runinfo import LEARN_FILE, RunSettings, read_run_settings
 from .skills import LoadedPolicy, warmed
 
 

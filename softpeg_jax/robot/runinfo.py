@@ -24,7 +24,8 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-LEARNED = ("fit", "align", "insertion")
+from softpeg_jax.names import LEARNED
+
 #: rate of a training run folder that does not record one (the simulator's default), Hz
 DEFAULT_SWEEP_HZ = 20.0
 #: rate of a robot learning session that does not record one (``robot learn``'s default), Hz

@@ -53,11 +53,11 @@ from typing import Callable
 
 import numpy as np
 
+from softpeg_jax.names import LEARNED, ORDER
+
 from .imports import primitives as _primitives
 from .interface import Pose, ProgressMonitor, RobotError, WorkspaceExit
 
-LEARNED = ("fit", "align", "insertion")
-ORDER = ("approach", "contact") + LEARNED
 #: T of the paper's real-robot experiment at 5 Hz (Sec. V-B).
 REAL_ROBOT_HORIZONS = {"fit": 10, "align": 10, "insertion": 15}
 

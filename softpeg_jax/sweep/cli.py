@@ -7,6 +7,7 @@ import dataclasses
 import shlex
 import sys
 
+from softpeg_jax.names import LEARNED, VARIANTS
 
 # the presets of softpeg_jax.sweep.config.PRESETS (named here: the parser imports no JAX)
 PRESET_NAMES = ("quick", "paper", "robot")
@@ -40,8 +41,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "that the interrupted run in --out has finished (evaluates their policies)")
     p.add_argument("--seeds", type=positive_int, help="sessions per variant (overrides the preset)")
     p.add_argument("--trials", type=positive_int, help="learning trials (overrides the preset)")
-    p.add_argument("--primitives", type=_csv(("fit", "align", "insertion")))
-    p.add_argument("--variants", type=_csv(("low", "full", "low_pos", "full_pos")))
+    p.add_argument("--primitives", type=_csv(LEARNED))
+    p.add_argument("--variants", type=_csv(VARIANTS))
     p.add_argument("--protocol", choices=("direct", "sequential"))
     p.add_argument("--master-seeds", type=_seed_list, metavar="S1,S2,...",
                    help="master seeds, each with --seeds sessions per variant, all trained together "

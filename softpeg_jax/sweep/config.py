@@ -7,7 +7,8 @@ import dataclasses
 from softpeg_jax.checks import check_count, check_flag, check_real
 from softpeg_jax.gp import GPFitConfig
 from softpeg_jax.pilco.optimise import PolicyOptConfig
-from softpeg_jax.pilco.train import LEARNED_PRIMITIVES, START_MODES, VARIANTS, TrainConfig
+from softpeg_jax.names import LEARNED, VARIANTS
+from softpeg_jax.pilco.train import START_MODES, TrainConfig
 
 
 # the training block of config.json: TrainConfig fields the sweep sets, with these JSON names
@@ -79,7 +80,7 @@ class SweepConfig:
       float64: compute in float64 (needs ``jax_enable_x64``; the CLI sets it).
     """
 
-    primitives: tuple[str, ...] = LEARNED_PRIMITIVES
+    primitives: tuple[str, ...] = LEARNED
     variants: tuple[str, ...] = ("low", "full")
     n_seeds: int = 30
     protocol: str = "direct"
@@ -102,12 +103,12 @@ class SweepConfig:
         if not self.primitives:
             raise ValueError("SweepConfig.primitives is empty")
         for p in self.primitives:
-            if p not in LEARNED_PRIMITIVES:
-                raise ValueError(f"unknown primitive {p!r}; expected some of {LEARNED_PRIMITIVES}")
+            if p not in LEARNED:
+                raise ValueError(f"unknown primitive {p!r}; expected some of {LEARNED}")
         if len(set(self.primitives)) != len(self.primitives):
             raise ValueError(f"duplicate primitives in {self.primitives}")
         if self.protocol == "sequential":
-            want = LEARNED_PRIMITIVES[: len(self.primitives)]
+            want = LEARNED[: len(self.primitives)]
             if tuple(self.primitives) != want:
                 raise ValueError(
                     f"the sequential protocol learns primitives in order {want}, got {self.primitives}"
@@ -235,7 +236,7 @@ def _train_json(train: TrainConfig) -> dict:
     the model's control rate; the horizons by primitive)."""
     out = {k: getattr(train, k) for k in _TRAIN_FIELDS}
     out["control_hz"] = train.env.control_hz
-    out["horizons"] = {p: dataclasses.replace(train, primitive=p).T for p in LEARNED_PRIMITIVES}
+    out["horizons"] = {p: dataclasses.replace(train, primitive=p).T for p in LEARNED}
     out["gp"] = dataclasses.asdict(train.gp)
     out["opt"] = {k: getattr(train.opt, k) for k in _OPT_FIELDS}
     return out
@@ -250,10 +251,10 @@ def _train_from_json(block: dict) -> TrainConfig:
         raise ValueError(f"unknown training settings {sorted(unknown)}")
     horizons = block.get("horizons")
     if horizons is not None:
-        if not isinstance(horizons, dict) or set(horizons) != set(LEARNED_PRIMITIVES):
-            raise ValueError(f"training horizons must name {list(LEARNED_PRIMITIVES)}, got {horizons!r}")
-        horizons = tuple(horizons[p] for p in LEARNED_PRIMITIVES)
-        defaults = tuple(TrainConfig(primitive=p).T for p in LEARNED_PRIMITIVES)
+        if not isinstance(horizons, dict) or set(horizons) != set(LEARNED):
+            raise ValueError(f"training horizons must name {list(LEARNED)}, got {horizons!r}")
+        horizons = tuple(horizons[p] for p in LEARNED)
+        defaults = tuple(TrainConfig(primitive=p).T for p in LEARNED)
         horizons = None if horizons == defaults else horizons
     gp, opt = block.get("gp", {}), block.get("opt", {})
     if not isinstance(gp, dict) or not isinstance(opt, dict):

@@ -10,7 +10,7 @@ import numpy as np
 
 from softpeg_jax import distributed as dist
 from softpeg_jax.envs import primitives as P
-from softpeg_jax.pilco.train import LEARNED_PRIMITIVES
+from softpeg_jax.names import LEARNED
 from softpeg_jax.sweep.config import SweepConfig
 from softpeg_jax.sweep.programs import PrimitivePrograms, previous_policies, primitive_programs
 
@@ -21,7 +21,7 @@ def _log(msg: str) -> None:
 
 def evaluation_config(config: SweepConfig) -> SweepConfig:
     """The evaluation's protocol: sequential whenever the primitives are the learned chain's prefix."""
-    if tuple(config.primitives) == LEARNED_PRIMITIVES[: len(config.primitives)]:
+    if tuple(config.primitives) == LEARNED[: len(config.primitives)]:
         return dataclasses.replace(config, protocol="sequential")
     return config
 

@@ -19,16 +19,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from softpeg_jax.names import LEARNED
 from softpeg_jax.envs import default_params
 from softpeg_jax.envs.learned_graph import make_learned_graph
 from softpeg_jax.envs.skill_graph import graph_horizons, summarise_graph
-from softpeg_jax.pilco.train import LEARNED_PRIMITIVES, policy_controller
+from softpeg_jax.pilco.train import policy_controller
 from softpeg_jax.sweep.config import SweepConfig
 from softpeg_jax.sweep.programs import sweep_env
 
 def has_graph(config: SweepConfig) -> bool:
     """Whether the sweep learns every primitive the graph needs."""
-    return all(p in config.primitives for p in LEARNED_PRIMITIVES)
+    return all(p in config.primitives for p in LEARNED)
 
 
 def graph_keys(config: SweepConfig, runs: int) -> dict[str, jax.Array]:
@@ -46,7 +47,7 @@ def graph_keys(config: SweepConfig, runs: int) -> dict[str, jax.Array]:
 
 def _controllers_factory(config: SweepConfig, variant: str):
     """policies {primitive: TrainedPolicy} -> {primitive: obs (6,) -> (action (2,), u)}."""
-    cfgs = {p: config.train_config(p, variant) for p in LEARNED_PRIMITIVES}
+    cfgs = {p: config.train_config(p, variant) for p in LEARNED}
 
     def factory(policies):
         dtype = jnp.zeros(()).dtype
@@ -69,7 +70,7 @@ def graph_program(config: SweepConfig, retries: int):
     inserted the peg (else of the first run of the first session) and its (session, run).
     """
     env = sweep_env(config)
-    horizons = graph_horizons(config.control_hz, [config.horizon(p) for p in LEARNED_PRIMITIVES])
+    horizons = graph_horizons(config.control_hz, [config.horizon(p) for p in LEARNED])
     graphs = {v: make_learned_graph(env, _controllers_factory(config, v), horizons, max_attempts=retries + 1)
               for v in config.variants}
 
@@ -113,12 +114,12 @@ def evaluate_graph(config: SweepConfig, policies: dict, runs: int | None = None,
     from softpeg_jax.checks import check_count
 
     if not has_graph(config):
-        raise ValueError(f"the skill graph needs {', '.join(LEARNED_PRIMITIVES)}; the sweep learned "
+        raise ValueError(f"the skill graph needs {', '.join(LEARNED)}; the sweep learned "
                          f"{', '.join(config.primitives)}")
     runs = check_count("graph runs", config.graph_runs if runs is None else runs)
     retries = check_count("graph retries", config.graph_retries if retries is None else retries, 0)
     program, horizons, dt = graph_program(config, retries)
-    pols = {v: {p: policies[p][v] for p in LEARNED_PRIMITIVES} for v in config.variants}
+    pols = {v: {p: policies[p][v] for p in LEARNED} for v in config.variants}
     outcome, clip = jax.device_get(program(pols, default_params(), graph_keys(config, runs)))
     graph, clips = {}, {}
     for v in config.variants:
@@ -129,7 +130,7 @@ def evaluate_graph(config: SweepConfig, policies: dict, runs: int | None = None,
         ps = summary["primitive_success"]
         progress(f"[graph {v}] inserted {summary['inserted']}/{summary['runs']} "
                  f"({summary['success_rate']:.2f}, 95 % CI {summary['ci95'][0]:.2f}-{summary['ci95'][1]:.2f}); "
-                 + ", ".join(f"{p} {'—' if ps[p] is None else f'{ps[p]:.2f}'}" for p in LEARNED_PRIMITIVES)
+                 + ", ".join(f"{p} {'—' if ps[p] is None else f'{ps[p]:.2f}'}" for p in LEARNED)
                  + f"; mean attempts {summary['mean_attempts']:.2f}")
     return graph, clips
 

@@ -31,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
     from softpeg_jax.checkpoint import CheckpointError, RunFolder, json_text
     from softpeg_jax.fileio import atomic_write_files
     from softpeg_jax.sweep.graph import evaluate_graph, has_graph
-    from softpeg_jax.pilco.train_config import LEARNED_PRIMITIVES
+    from softpeg_jax.names import LEARNED
     from softpeg_jax.sweep.report import clip_gif, graph_png, graph_section
     from softpeg_jax.sweep.state import policies_from_tree, read_sweep_config
 
@@ -41,14 +41,14 @@ def run(args: argparse.Namespace) -> int:
         jax.config.update("jax_enable_x64", config.float64)
         if not has_graph(config):
             raise ValueError(f"run {args.run} did not learn every primitive of the graph "
-                             f"({', '.join(LEARNED_PRIMITIVES)}); it learned {', '.join(config.primitives)}")
+                             f"({', '.join(LEARNED)}); it learned {', '.join(config.primitives)}")
         try:
             state = run_folder.restore_latest()
         finally:
             run_folder.close()
         if state is None:
             raise CheckpointError(f"run folder {args.run} has no checkpoint yet")
-        missing = [p for p in LEARNED_PRIMITIVES if p not in state["policies"]]
+        missing = [p for p in LEARNED if p not in state["policies"]]
         if missing:
             raise ValueError(f"run {args.run} has not finished {', '.join(missing)} yet")
         policies = policies_from_tree(state["policies"], config)

@@ -12,7 +12,8 @@ from jax.sharding import NamedSharding, PartitionSpec
 from softpeg_jax import distributed as dist
 from softpeg_jax.envs import PRIMITIVES, make_peg_env
 from softpeg_jax.pilco.episodes import left_operating_range, run_episodes
-from softpeg_jax.pilco.train import LEARNED_PRIMITIVES, act_groups, make_train
+from softpeg_jax.names import LEARNED
+from softpeg_jax.pilco.train import act_groups, make_train
 from softpeg_jax.pipeline import LearnPipeline
 from softpeg_jax.sweep.config import SweepConfig, row_buckets
 
@@ -234,6 +235,6 @@ def programs_for(config, primitive, parallel, mesh, layout, env_params_in, prev_
 def previous_policies(config: SweepConfig, primitive: str, policies: dict) -> dict[str, tuple]:
     if config.protocol != "sequential":
         return {v: () for v in config.variants}
-    earlier = LEARNED_PRIMITIVES[: LEARNED_PRIMITIVES.index(primitive)]
+    earlier = LEARNED[: LEARNED.index(primitive)]
     return {v: tuple(policies[p][v] for p in earlier) for v in config.variants}
 

@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 
+from softpeg_jax.names import LEARNED
 from softpeg_jax.fileio import atomic_write_bytes
 
 TABLE_TRIALS = (1, 5, 10, 20)
@@ -381,7 +382,7 @@ def graph_section(results: dict) -> str:
     for v, g in graph.items():
         counts = g["primitive_counts"]
         cells = [v, _rate(g["inserted"], g["runs"]), f"{g['ci95'][0]:.0%}–{g['ci95'][1]:.0%}"]
-        cells += [_rate(*counts[p]) for p in ("fit", "align", "insertion")]
+        cells += [_rate(*counts[p]) for p in LEARNED]
         t = g.get("time_to_insertion_s")
         cells += [f"{g['mean_attempts']:.2f}", "—" if t is None else f"{t:.1f} s"]
         lines.append("| " + " | ".join(cells) + " |")
