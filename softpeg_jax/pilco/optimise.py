@@ -30,9 +30,7 @@ from ..checks import (
     check_count, check_finite, check_flag, check_gaussian, check_positive, check_real, check_shape, warn_float32,
 )
 from ..gp.trig import TrigInputs, trig_moments_core
-from ..policy import PolicySpec, validate_policy_params
-from ..policy.linear import init_linear
-from ..policy.rbf import init_rbf
+from ..policy import PolicySpec, policy_kind, validate_policy_params
 from .rollout import expected_return_core, rollout_dtype, validate_rollout_inputs
 
 __all__ = ["PolicyOptConfig", "PolicyOptInfo", "RestartDistribution", "optimise_policy", "select_best",
@@ -130,11 +128,8 @@ def select_best(values, params):
 
 def _random_inits(key, spec, m0, s0, R):
     keys = jax.random.split(key, R)
-    if spec.kind == "rbf":
-        f = lambda k: init_rbf(k, spec.n_basis, spec.action_dim, m0, s0)  # noqa: E731
-    else:
-        f = lambda k: init_linear(k, spec.action_dim, m0, s0)  # noqa: E731
-    return jax.vmap(f)(keys)
+    init = policy_kind(spec).init
+    return jax.vmap(lambda k: init(k, spec, m0, s0))(keys)
 
 
 def restart_inits(key, spec: PolicySpec, m0, s0, n_restarts: int, restarts: Optional[RestartDistribution] = None,

@@ -1,7 +1,10 @@
 """Policies (RBF / linear) with saturation, deterministic and moment-matched.
 
 ``policy_action`` is what runs in the simulator/robot; ``policy_moments`` is
-what PILCO propagates. Both apply the spec's saturation.
+what PILCO propagates. Both apply the spec's saturation. Each kind of policy is
+one :class:`~softpeg_jax.policy.kind.PolicyKind`, a tuple of pure functions
+(:data:`POLICY_KINDS`); the functions here look the spec's kind up once
+(:func:`policy_kind`) and add the checks and the saturation.
 """
 
 from __future__ import annotations
@@ -15,15 +18,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..checks import check_count, check_finite, check_gaussian, check_shape, warn_float32
-from .linear import LinearPolicyParams, init_linear, linear_action, linear_moments
-from .rbf import RBFPolicyParams, init_rbf, rbf_action, rbf_moments, rbf_weights
+from .kind import PolicyKind
+from .linear import LINEAR_POLICY, LinearPolicyParams
+from .rbf import RBF_POLICY, RBFPolicyParams, rbf_weights
 from .saturation import SATURATIONS, _saturation_moments_core, saturate, saturation_moments, sin_moments
 
 __all__ = [
     "PolicySpec",
     "PolicyParams",
+    "PolicyKind",
+    "POLICY_KINDS",
     "RBFPolicyParams",
     "LinearPolicyParams",
+    "policy_kind",
     "init_policy",
     "policy_action",
     "policy_moments",
@@ -35,6 +42,9 @@ __all__ = [
     "rbf_weights",
     "validate_policy_params",
 ]
+
+#: the kinds of policy by the name a :class:`PolicySpec` gives
+POLICY_KINDS: dict[str, PolicyKind] = {"rbf": RBF_POLICY, "linear": LINEAR_POLICY}
 
 PolicyParams = Union[RBFPolicyParams, LinearPolicyParams]
 
@@ -59,8 +69,8 @@ class PolicySpec:
 
     def __post_init__(self):
         object.__setattr__(self, "u_max", tuple(float(u) for u in np.atleast_1d(self.u_max)))
-        if self.kind not in ("rbf", "linear"):
-            raise ValueError(f"PolicySpec.kind must be 'rbf' or 'linear', got {self.kind!r}")
+        if self.kind not in POLICY_KINDS:
+            raise ValueError(f"PolicySpec.kind must be one of {tuple(POLICY_KINDS)}, got {self.kind!r}")
         if self.saturation not in SATURATIONS:
             raise ValueError(f"PolicySpec.saturation must be one of {SATURATIONS}, got {self.saturation!r}")
         for name in ("state_dim", "action_dim", "n_basis"):
@@ -73,20 +83,17 @@ class PolicySpec:
             raise ValueError(f"PolicySpec.noise_var must be finite and > 0, got {self.noise_var!r}")
 
 
+def policy_kind(spec: PolicySpec) -> PolicyKind:
+    """The functions of ``spec``'s kind of policy."""
+    return POLICY_KINDS[spec.kind]
+
+
 def validate_policy_params(spec: PolicySpec, params) -> None:
     """Raise ValueError if ``params`` does not match ``spec`` (shapes, finiteness)."""
-    D, F, H = spec.state_dim, spec.action_dim, spec.n_basis
-    if spec.kind == "rbf":
-        if not isinstance(params, RBFPolicyParams):
-            raise ValueError(f"rbf policy needs RBFPolicyParams, got {type(params).__name__}")
-        check_shape("params.centres", params.centres, (H, D))
-        check_shape("params.targets", params.targets, (H, F))
-        check_shape("params.log_lengthscales", params.log_lengthscales, (F, D))
-    else:
-        if not isinstance(params, LinearPolicyParams):
-            raise ValueError(f"linear policy needs LinearPolicyParams, got {type(params).__name__}")
-        check_shape("params.weight", params.weight, (F, D))
-        check_shape("params.bias", params.bias, (F,))
+    kind = policy_kind(spec)
+    if not isinstance(params, kind.params):
+        raise ValueError(f"{spec.kind} policy needs {kind.params.__name__}, got {type(params).__name__}")
+    kind.check(spec, params)
     for name, leaf in params._asdict().items():
         check_finite(f"params.{name}", leaf)
 
@@ -103,12 +110,15 @@ def init_policy(key, spec: PolicySpec, init_mean, init_cov) -> PolicyParams:
         init_mean = init_mean.astype(jnp.float32)
     check_gaussian("init_mean", init_mean, "init_cov", init_cov, spec.state_dim)
     init_cov = jnp.asarray(init_cov, init_mean.dtype)
-    if spec.kind == "rbf":
-        return _init_rbf_jit(key, spec.n_basis, spec.action_dim, init_mean, init_cov)
-    return init_linear(key, spec.action_dim, init_mean, init_cov)
+    init = _init_jit if policy_kind(spec).jit_init else _init
+    return init(key, spec, init_mean, init_cov)
 
 
-_init_rbf_jit = jax.jit(init_rbf, static_argnums=(1, 2))
+def _init(key, spec, init_mean, init_cov):
+    return policy_kind(spec).init(key, spec, init_mean, init_cov)
+
+
+_init_jit = jax.jit(_init, static_argnums=(1,))
 
 
 def _u_max(spec, dtype):
@@ -117,10 +127,7 @@ def _u_max(spec, dtype):
 
 @partial(jax.jit, static_argnames=("spec",))
 def policy_action_core(spec: PolicySpec, params, x):
-    if spec.kind == "rbf":
-        u = rbf_action(params, spec.noise_var, x)
-    else:
-        u = linear_action(params, x)
+    u = policy_kind(spec).action(spec, params, x)
     return saturate(spec.saturation, u, _u_max(spec, u.dtype))
 
 
@@ -129,17 +136,14 @@ def policy_weights_core(spec: PolicySpec, params):
     β (F, H) (:func:`rbf_weights`); None for the linear policy. A rollout
     computes it once, outside its step loop, so that the gradient flows
     through the H×H inverse once rather than at every step."""
-    return rbf_weights(params, spec.noise_var) if spec.kind == "rbf" else None
+    return policy_kind(spec).weights(spec, params)
 
 
 @partial(jax.jit, static_argnames=("spec",))
 def policy_moments_core(spec: PolicySpec, params, m, s, weights=None):
     """Saturated action moments (see :func:`policy_moments`); ``weights``:
     :func:`policy_weights_core` of ``params`` or None (computed here)."""
-    if spec.kind == "rbf":
-        mu, su, cu = rbf_moments(params, spec.noise_var, m, s, weights)
-    else:
-        mu, su, cu = linear_moments(params, m, s)
+    mu, su, cu = policy_kind(spec).moments(spec, params, m, s, weights)
     mean, cov, cs = _saturation_moments_core(spec.saturation, mu, su, _u_max(spec, mu.dtype))
     return mean, cov, cu @ cs
 

@@ -7,9 +7,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ..checks import check_shape
 from ..gp.kernels import symmetrise
+from .kind import PolicyKind
 
-__all__ = ["LinearPolicyParams", "linear_action", "linear_moments", "init_linear"]
+__all__ = ["LinearPolicyParams", "linear_action", "linear_moments", "init_linear", "LINEAR_POLICY"]
 
 
 class LinearPolicyParams(NamedTuple):
@@ -37,3 +39,20 @@ def init_linear(key, action_dim, init_mean, init_cov, scale=0.1) -> LinearPolicy
     W = scale * jax.random.normal(k1, (action_dim, D), init_mean.dtype)
     b = scale * jax.random.normal(k2, (action_dim,), init_mean.dtype)
     return LinearPolicyParams(W, b)
+
+
+def _check(spec, params) -> None:
+    check_shape("params.weight", params.weight, (spec.action_dim, spec.state_dim))
+    check_shape("params.bias", params.bias, (spec.action_dim,))
+
+
+#: the linear policy's functions (see :class:`~softpeg_jax.policy.kind.PolicyKind`)
+LINEAR_POLICY = PolicyKind(
+    params=LinearPolicyParams,
+    init=lambda key, spec, init_mean, init_cov: init_linear(key, spec.action_dim, init_mean, init_cov),
+    jit_init=False,
+    check=_check,
+    action=lambda spec, params, x: linear_action(params, x),
+    weights=lambda spec, params: None,
+    moments=lambda spec, params, m, s, weights: linear_moments(params, m, s),
+)

@@ -14,10 +14,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ..checks import check_shape
 from ..gp.kernels import masked_gram, se_kernel, spd_inverse
 from ..gp.moments import moment_match
+from .kind import PolicyKind
 
-__all__ = ["RBFPolicyParams", "rbf_weights", "rbf_action", "rbf_moments", "init_rbf"]
+__all__ = ["RBFPolicyParams", "rbf_weights", "rbf_action", "rbf_moments", "init_rbf", "RBF_POLICY"]
 
 
 class RBFPolicyParams(NamedTuple):
@@ -92,3 +94,22 @@ def init_rbf(key, n_basis, action_dim, init_mean, init_cov) -> RBFPolicyParams:
     std = jnp.where(std > 0, std, 1.0)
     log_ell = jnp.broadcast_to(jnp.log(std), (action_dim, D))
     return RBFPolicyParams(centres, targets, log_ell)
+
+
+def _check(spec, params) -> None:
+    H, D, F = spec.n_basis, spec.state_dim, spec.action_dim
+    check_shape("params.centres", params.centres, (H, D))
+    check_shape("params.targets", params.targets, (H, F))
+    check_shape("params.log_lengthscales", params.log_lengthscales, (F, D))
+
+
+#: the RBF policy's functions (see :class:`~softpeg_jax.policy.kind.PolicyKind`)
+RBF_POLICY = PolicyKind(
+    params=RBFPolicyParams,
+    init=lambda key, spec, init_mean, init_cov: init_rbf(key, spec.n_basis, spec.action_dim, init_mean, init_cov),
+    jit_init=True,
+    check=_check,
+    action=lambda spec, params, x: rbf_action(params, spec.noise_var, x),
+    weights=lambda spec, params: rbf_weights(params, spec.noise_var),
+    moments=lambda spec, params, m, s, weights: rbf_moments(params, spec.noise_var, m, s, weights),
+)
