@@ -13,7 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from softpeg_jax.checkpoint import CheckpointError, RunFolder, from_tree
-from softpeg_jax.sweep.state import policy_template, read_sweep_config
+from softpeg_jax.pilco.trained import policy_template, trained_controller
+from softpeg_jax.sweep.state import read_sweep_config
 
 
 class RestoredPolicy(NamedTuple):
@@ -57,8 +58,6 @@ def restore_policy(run_dir: str, primitive: str, variant: str = "low", session: 
     """
     import operator
 
-    from softpeg_jax.pilco.train import policy_controller
-
     run = RunFolder(run_dir)
     try:
         config = read_sweep_config(run)
@@ -89,12 +88,10 @@ def restore_policy(run_dir: str, primitive: str, variant: str = "low", session: 
     finally:
         run.close()
     tcfg = config.train_config(primitive, variant)
-    pspec, dims = tcfg.policy_spec, tcfg.dims
     params_all = from_tree(policy_template(tcfg, config.n_sessions), tree,
                            f"policies.{primitive}.{variant}")
     params = jax.tree_util.tree_map(lambda a: a[index], params_all)
-    default = jnp.asarray(tcfg.spec.default_action)
-    controller = policy_controller(pspec, dims, default, params)
+    controller = trained_controller(tcfg, params)
     policy = jax.jit(lambda obs: controller(jnp.asarray(obs))[0])
     return RestoredPolicy(policy=policy, params=params, primitive=primitive, variant=variant,
                           session=index, train_config=tcfg)

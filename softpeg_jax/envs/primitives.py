@@ -49,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from softpeg_jax.checks import check_count
-from softpeg_jax.names import LEARNED, ORDER
+from softpeg_jax.names import LEARNED, ORDER  # noqa: F401  (the primitives by name, as P.LEARNED, P.ORDER)
 
 FULL_STATE_IDX = (0, 1, 2, 3, 4, 5)
 FULL_ACTION_IDX = (0, 1)

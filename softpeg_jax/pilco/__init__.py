@@ -2,9 +2,10 @@
 
 Kernel modules (jax, optax and numpy only): :mod:`.rollout`, :mod:`.optimise`,
 :mod:`.learner` (``make_learner``: any system, numpy or pure JAX). The
-peg-in-hole trainer :mod:`softpeg_jax.pilco.train` (MJX) and
-:mod:`.episodes` are not imported here: ``import softpeg_jax.pilco`` never
-loads mujoco, brax, flax or orbax.
+peg-in-hole trainer :mod:`softpeg_jax.pilco.train` (MJX), :mod:`.episodes` and
+:mod:`.trained` (the trainer's policy pytree, its template and its controller)
+are not imported here: ``import softpeg_jax.pilco`` never loads mujoco, brax,
+flax or orbax.
 """
 
 from .learner import (

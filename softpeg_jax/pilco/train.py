@@ -49,7 +49,6 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from softpeg_jax.dims import DimSelection
 from softpeg_jax.envs import make_peg_env
 from softpeg_jax.envs.primitives import success as success_condition
 from softpeg_jax.pilco.episodes import EpisodeGroup, chain_episode, run_episodes
@@ -59,33 +58,19 @@ from softpeg_jax.pilco.data import (
     normalise_data, normalise_task, observed_start, tree_where,
 )
 from softpeg_jax.pilco.train_config import (
-    LEARNED, START_MODES, START_STD_FLOOR, VARIANTS, TrainConfig, make_policy_spec, variant_dims,
+    START_MODES, START_STD_FLOOR, TrainConfig, make_policy_spec, variant_dims,
 )
-from softpeg_jax.policy import PolicySpec, init_policy, policy_action
+from softpeg_jax.pilco.trained import TrainedPolicy, trained_controller
+from softpeg_jax.policy import init_policy
 from softpeg_jax.reward import expected_reward
 
 __all__ = [
-    "LEARNED", "VARIANTS", "START_MODES", "TrainConfig", "variant_dims", "make_policy_spec",
-    "TrainedPolicy", "Session", "TrialMetrics", "TrialPlan", "TrialStages", "PolicyRuns", "Trainer",
-    "make_train", "policy_controller", "init_groups", "learn_groups", "act_groups",
+    "START_MODES", "TrainConfig", "variant_dims", "make_policy_spec",
+    "Session", "TrialMetrics", "TrialPlan", "TrialStages", "PolicyRuns", "Trainer",
+    "make_train", "init_groups", "learn_groups", "act_groups",
 ]
 
 # --------------------------------------------------------------------------- pytrees
-
-
-class TrainedPolicy(NamedTuple):
-    """A learned controller: RBF parameters plus the state normalisation it was trained in.
-
-    The policy sees x̃ = (x - state_shift) / state_scale, with x the variant's
-    selected state (D,); shift = the primitive's initial mean, scale = the std
-    of the states visited in the random trials. PILCO (GP, rollout, reward,
-    policy) runs in these O(1) coordinates so that one optimiser step size
-    suits metres, radians and m/s alike.
-    """
-
-    params: Any  # RBFPolicyParams over x̃
-    state_shift: jax.Array  # (D,)
-    state_scale: jax.Array  # (D,)
 
 
 class Session(NamedTuple):
@@ -208,19 +193,6 @@ def _buffer(session) -> Buffer:
     return Buffer(session.inputs, session.targets, session.mask)
 
 
-def policy_controller(
-    policy_spec: PolicySpec, dims: DimSelection, default_action: jax.Array, policy: TrainedPolicy
-) -> Callable[[jax.Array], tuple[jax.Array, jax.Array]]:
-    """A controller obs (6,) -> (full action (2,), selected action (F,)) for ``policy``."""
-
-    def controller(obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        x = (dims.select_state(obs) - policy.state_shift) / policy.state_scale
-        u = policy_action(policy_spec, policy.params, x)
-        return dims.embed_action(u, default_action), u
-
-    return controller
-
-
 # --------------------------------------------------------------------------- make_train
 
 
@@ -273,8 +245,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
     # -- episodes: the reset, the earlier primitives' learned policies, then T steps
     def stage_controller(pcfg):
         """obs, policy of earlier primitive ``pcfg`` -> full action."""
-        default = jnp.asarray(pcfg.spec.default_action, dtype)
-        return lambda obs, policy: policy_controller(pcfg.policy_spec, pcfg.dims, default, policy)(obs)[0]
+        return lambda obs, policy: trained_controller(pcfg, policy, dtype)(obs)[0]
 
     episode = chain_episode(env, T, F, tuple(stage_controller(pc) for pc in prev_cfgs),
                             tuple(pc.T for pc in prev_cfgs), prev_names[0] if prev_names else config.primitive,
@@ -285,7 +256,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         return dims.embed_action(u, default_action), u
 
     def policy_final(obs, k, policy):
-        return policy_controller(pspec, dims, default_action, policy)(obs)
+        return trained_controller(config, policy, dtype)(obs)
 
     def rollout(k_start, k_ep, env_params, prev, final, ctrl_args=None):
         """One session's episode: reset (direct, or the earlier primitives'

@@ -180,18 +180,13 @@ def _policy_kit(config: LearnConfig):
     import jax
     import jax.numpy as jnp
 
-    from softpeg_jax.pilco.train import TrainedPolicy, policy_controller
-    from softpeg_jax.policy import init_policy
+    from softpeg_jax.pilco.trained import policy_template, trained_controller
 
     tcfg = config.train_config()
-    D = len(tcfg.dims.state_idx)
-    # shapes and tree structure only (eval_shape: no computation, no compilation)
-    template = jax.eval_shape(lambda: TrainedPolicy(
-        init_policy(jax.random.PRNGKey(0), tcfg.policy_spec, jnp.zeros(D), jnp.eye(D)), jnp.zeros(D), jnp.ones(D)))
-    default = jnp.asarray(tcfg.spec.default_action)
+    template = policy_template(tcfg)  # shapes and tree structure only (no computation, no compilation)
 
     def controller(params):
-        ctrl = jax.jit(policy_controller(tcfg.policy_spec, tcfg.dims, default, params))
+        ctrl = jax.jit(trained_controller(tcfg, params))
 
         def act(obs):
             return np.asarray(ctrl(jnp.asarray(obs))[0])
@@ -252,7 +247,7 @@ class RobotLearner:
 
         from softpeg_jax.gp import fit_gp
         from softpeg_jax.pilco.optimise import optimise_policy
-        from softpeg_jax.pilco.train import TrainedPolicy, policy_controller
+        from softpeg_jax.pilco.trained import TrainedPolicy
         from softpeg_jax.policy import init_policy
 
         self.cfg = config
@@ -261,7 +256,6 @@ class RobotLearner:
         self.tcfg = config.train_config()
         self.dims, self.pspec, self.spec = self.tcfg.dims, self.tcfg.policy_spec, self.tcfg.spec
         self._jnp, self._jax = jnp, jax
-        self._policy_controller = policy_controller
         self._Trained = TrainedPolicy
         self._template, self._controller = _policy_kit(config)
         self._init_policy = init_policy

@@ -124,7 +124,8 @@ def fresh_policies(variant: str, seed: int = 0, n_basis: int = 10) -> dict:
     import jax.numpy as jnp
     import numpy as np
 
-    from softpeg_jax.pilco.train import TrainConfig, TrainedPolicy, policy_controller
+    from softpeg_jax.pilco.train import TrainConfig
+    from softpeg_jax.pilco.trained import TrainedPolicy, trained_controller
     from softpeg_jax.policy import init_policy
 
     out = {}
@@ -138,7 +139,7 @@ def fresh_policies(variant: str, seed: int = 0, n_basis: int = 10) -> dict:
         # normalised coordinates x~ = (x - m0) / scale, centres ~ N(0, I), as train.init does
         params = TrainedPolicy(init_policy(jax.random.PRNGKey(seed * 7 + i), pspec, jnp.zeros(D), jnp.eye(D)),
                                m0, scale)
-        ctrl = policy_controller(pspec, dims, jnp.asarray(spec.default_action), params)
+        ctrl = trained_controller(tcfg, params)
         fn = jax.jit(lambda obs, ctrl=ctrl: ctrl(obs)[0])
         out[p] = LoadedPolicy(controller=lambda obs, fn=fn: np.asarray(fn(jnp.asarray(obs))),
                               horizon=tcfg.T, control_hz=float(tcfg.env.control_hz), source=f"fresh:{p}/{variant}")

@@ -23,7 +23,7 @@ from softpeg_jax.names import LEARNED
 from softpeg_jax.envs import default_params
 from softpeg_jax.envs.learned_graph import make_learned_graph
 from softpeg_jax.envs.skill_graph import graph_horizons, summarise_graph
-from softpeg_jax.pilco.train import policy_controller
+from softpeg_jax.pilco.trained import trained_controller
 from softpeg_jax.sweep.config import SweepConfig
 from softpeg_jax.sweep.programs import sweep_env
 
@@ -51,9 +51,7 @@ def _controllers_factory(config: SweepConfig, variant: str):
 
     def factory(policies):
         dtype = jnp.zeros(()).dtype
-        return {p: policy_controller(c.policy_spec, c.dims, jnp.asarray(c.spec.default_action, dtype),
-                                     policies[p])
-                for p, c in cfgs.items()}
+        return {p: trained_controller(c, policies[p], dtype) for p, c in cfgs.items()}
 
     return factory
 

@@ -12,10 +12,10 @@ from __future__ import annotations
 import os
 
 import jax
-import jax.numpy as jnp
 
 from softpeg_jax.checkpoint import CheckpointError, RunFolder, from_tree, json_text
 from softpeg_jax.fileio import atomic_write_files
+from softpeg_jax.pilco.trained import policy_template
 from softpeg_jax.sweep.config import SweepConfig
 
 
@@ -59,19 +59,6 @@ def sweep_state(pi, trial, sessions, metrics, policies, timing, trained_on) -> d
         "policies": policies,
         "timing": timing,
     }
-
-
-def policy_template(tcfg, n_sessions: int):
-    """Abstract (shape/dtype) :class:`~softpeg_jax.pilco.train.TrainedPolicy` of
-    ``n_sessions`` sessions of the :class:`~softpeg_jax.pilco.train.TrainConfig` ``tcfg``."""
-    from softpeg_jax.pilco.train import TrainedPolicy
-    from softpeg_jax.policy import init_policy
-
-    d = len(tcfg.dims.state_idx)
-    tpl = jax.eval_shape(
-        lambda k: TrainedPolicy(init_policy(k, tcfg.policy_spec, jnp.zeros(d), jnp.eye(d)),
-                                jnp.zeros(d), jnp.ones(d)), jax.random.PRNGKey(0))
-    return jax.tree_util.tree_map(lambda t: jax.ShapeDtypeStruct((n_sessions,) + t.shape, t.dtype), tpl)
 
 
 def policies_from_tree(tree: dict, config: SweepConfig) -> dict:
