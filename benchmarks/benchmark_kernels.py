@@ -43,7 +43,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from softpeg_jax.gp import GPFitConfig, make_gp_model, pair_sums  # noqa: E402
-from softpeg_jax.gp.fit import _fit_gp_core  # noqa: E402
+from softpeg_jax.gp.fit import fit_gp_core  # noqa: E402
 from softpeg_jax.pilco.rollout import expected_return_core  # noqa: E402
 from softpeg_jax.policy import PolicySpec, init_policy  # noqa: E402
 
@@ -153,7 +153,7 @@ def bench_fit(X, Y, batch, cfg, reps):
     mask = jnp.ones((batch, N), bool)
 
     def fit(k, x, y, m):
-        model, info = _fit_gp_core(k, x, y, m, cfg)
+        model, info = fit_gp_core(k, x, y, m, cfg)
         return model.beta, info.nlml
 
     if batch == 1:

@@ -90,7 +90,7 @@ def atomic_write_files(files: dict) -> None:
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, default=_jsonable) + "\n").encode())
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, default=jsonable) + "\n").encode())
 
 
 def atomic_save_npz(path: str | os.PathLike, **arrays: Any) -> None:
@@ -99,7 +99,8 @@ def atomic_save_npz(path: str | os.PathLike, **arrays: Any) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def _jsonable(x: Any) -> Any:
+def jsonable(x: Any) -> Any:
+    """``json.dumps``' ``default``: numpy arrays and scalars as JSON values, anything else as its str."""
     if isinstance(x, np.ndarray):
         return x.tolist()
     if isinstance(x, (np.floating, np.integer, np.bool_)):

@@ -29,8 +29,9 @@ slower than LAPACK on the N×N Gram matrices of the GP fit (60 Adam steps on
 CPU). Same results to rounding (tests compare against NumPy), and MJX's
 factorisations are covered too. GPU lowering is untouched. Set
 ``SOFTPEG_KEEP_LAPACK_CHOLESKY=1`` to keep jax's defaults.
-``tests/test_platform.py`` checks that no LAPACK custom call in the
-vectorised training program gets a batched operand.
+``tests/test_xla_cpu.py`` checks that no LAPACK custom call of a
+vmapped factorisation or solve gets a batched operand, and that the results
+match NumPy's.
 
 ``configure_xla_cpu`` additionally turns Eigen's multi-threading off through
 ``XLA_FLAGS`` (the other known wedge of this pool); the CLI and the test

@@ -41,7 +41,7 @@ def claims(results: dict) -> list[str]:
 
 def main(argv=None) -> int:
     from softpeg_jax.cli import DefaultsHelpFormatter
-    from softpeg_jax.sweep.cli import PRESET_NAMES, _seed_list
+    from softpeg_jax.sweep.cli import PRESET_NAMES, seed_list
 
     ap = argparse.ArgumentParser(prog="python -m sweeps.fig4", description=" ".join(__doc__.split("\n\n")[0].split()),
                                  formatter_class=DefaultsHelpFormatter)
@@ -49,7 +49,7 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", choices=PRESET_NAMES, default="paper", help="sweep preset (sessions, trials, rate)")
     ap.add_argument("--protocols", default="direct,sequential",
                     help="comma list of direct, sequential")
-    ap.add_argument("--master-seeds", type=_seed_list, default=(0,), metavar="S1,S2,...",
+    ap.add_argument("--master-seeds", type=seed_list, default=(0,), metavar="S1,S2,...",
                     help="master seeds trained together; the report lists what holds in every seed")
     ap.add_argument("--precompile", action="store_true", help="compile ahead in background threads")
     args = ap.parse_args(argv)

@@ -20,12 +20,12 @@ import sys
 
 def main(argv=None) -> int:
     from softpeg_jax.cli import DefaultsHelpFormatter
-    from softpeg_jax.sweep.cli import _seed_list
+    from softpeg_jax.sweep.cli import seed_list
 
     ap = argparse.ArgumentParser(prog="python -m sweeps.robot_protocol", description=" ".join(__doc__.split("\n\n")[0].split()),
                                  formatter_class=DefaultsHelpFormatter)
     ap.add_argument("--out", required=True, help="run folder (resumed if it holds one)")
-    ap.add_argument("--master-seeds", type=_seed_list, default=(0,), metavar="S1,S2,...",
+    ap.add_argument("--master-seeds", type=seed_list, default=(0,), metavar="S1,S2,...",
                     help="master seeds trained together; the report lists what holds in every seed")
     args = ap.parse_args(argv)
 

@@ -87,7 +87,7 @@ def test_help_shows_the_defaults(capsys):
 
 
 def test_mjx_is_imported_without_the_warp_messages():
-    code = ("from softpeg_jax.robot.imports import primitives; primitives(); "
+    code = ("import softpeg_jax.robot.learn; "
             "import sys; print('mjx' if 'mujoco.mjx' in sys.modules else 'no mjx')")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr

@@ -241,7 +241,7 @@ def _learn_session(out, horizon=3):
     from softpeg_jax.pilco.trained import TrainedPolicy
     from softpeg_jax.policy import init_policy
     from softpeg_jax.robot.learn import LearnConfig, save_policy
-    from softpeg_jax.robot.runlog import atomic_write_json
+    from softpeg_jax.fileio import atomic_write_json
 
     for p in skills.LEARNED:
         cfg = LearnConfig(primitive=p, horizon=horizon, n_basis=3)

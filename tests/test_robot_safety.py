@@ -19,7 +19,8 @@ from softpeg_jax.robot.interface import (
 )
 from softpeg_jax.robot.kinematic import KinematicArm, KinematicBackend
 from softpeg_jax.robot.replay import ReplayBackend
-from softpeg_jax.robot.runlog import RunLog, atomic_save_npz, atomic_write_json, read_log
+from softpeg_jax.fileio import atomic_save_npz, atomic_write_json
+from softpeg_jax.robot.runlog import RunLog, read_log
 from softpeg_jax.robot.safety import SafeRobot, SafetyConfig
 from softpeg_jax.robot.skills import Observer
 

@@ -22,7 +22,7 @@ import optax
 from ..checks import check_count, check_flag, check_real, warn_float32
 from .regression import GPHyperparams, GPModel, make_gp_model, nlml, validate_gp_data
 
-__all__ = ["GPFitConfig", "GPFitInfo", "fit_gp", "masked_mean_std", "run_optimiser"]
+__all__ = ["GPFitConfig", "GPFitInfo", "fit_gp", "fit_gp_core", "masked_mean_std", "run_optimiser"]
 
 
 @dataclass(frozen=True)
@@ -183,7 +183,9 @@ def run_optimiser(loss_fn, params0, n_steps, optimiser, learning_rate):
     return best_p, best_v, values
 
 
-def _fit_gp_core(key, X, Y, mask, config: GPFitConfig):
+def fit_gp_core(key, X, Y, mask, config: GPFitConfig):
+    """:func:`fit_gp` without its argument checks (traceable: for callers that vmap
+    or jit the fit themselves and have checked their inputs)."""
     dtype = jnp.result_type(X, Y)
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.float32
@@ -272,7 +274,7 @@ def _fit_gp_core(key, X, Y, mask, config: GPFitConfig):
     return model, info
 
 
-_fit_gp_jit = jax.jit(_fit_gp_core, static_argnames=("config",))
+_fit_gp_jit = jax.jit(fit_gp_core, static_argnames=("config",))
 
 
 def fit_gp(key, X, Y, mask, config: GPFitConfig = GPFitConfig()) -> Tuple[GPModel, GPFitInfo]:

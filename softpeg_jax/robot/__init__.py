@@ -10,7 +10,6 @@
 - :mod:`.skills`     skill runner: approach -> contact -> fit -> align -> insertion
 - :mod:`.learn`      PILCO on the robot, one trial at a time, resumable
 - :mod:`.runinfo`    what a policy folder holds (rate, horizons, variants) and its policies
-- :mod:`.imports`    heavy imports on demand (mujoco.mjx without its warp messages)
 - :mod:`.cli`        ``softpeg robot run|learn``
 
 Importing this package stays light (no jax); heavy modules import jax themselves.

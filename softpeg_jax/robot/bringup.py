@@ -277,7 +277,7 @@ def calibration(results: dict, *, backend: str, control_hz: float, pose_axes: di
 
 def write_calibration(path, data: dict) -> None:
     """Atomically (temp file + rename): a reader sees the old file or the whole new one."""
-    from .runlog import atomic_write_json
+    from softpeg_jax.fileio import atomic_write_json
 
     atomic_write_json(path, data)
 

@@ -274,10 +274,7 @@ def run(args: argparse.Namespace) -> int:
             return _err(pre)
         import jax
 
-        from softpeg_jax.robot.imports import quiet_mjx
-
         jax.config.update("jax_enable_x64", True)  # the policies and GPs are float64
-        quiet_mjx()
         from softpeg_jax.robot.interface import ConnectionFailed, RobotError
 
         # everything that can be checked without the arm is checked (and compiled) before connecting
@@ -515,7 +512,8 @@ def _run_graph(args, backend, safety, cfg, pols) -> int:
     from pathlib import Path
 
     from softpeg_jax.robot import skills
-    from softpeg_jax.robot.runlog import RunLog, atomic_write_json
+    from softpeg_jax.fileio import atomic_write_json
+    from softpeg_jax.robot.runlog import RunLog
     from softpeg_jax.robot.safety import SafeRobot
 
     out = Path(args.out or Path("robot_runs") / time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()))

@@ -52,11 +52,11 @@ from pathlib import Path
 import numpy as np
 
 import softpeg_jax.envs.primitives as prims
+from softpeg_jax.fileio import atomic_save_npz, atomic_write_json
 from softpeg_jax.names import LEARNED, VARIANTS
 
 from .interface import RobotError
 from .runinfo import DEFAULT_LEARN_HZ, LEARN_FILE
-from .runlog import atomic_save_npz, atomic_write_json
 from .skills import (
     REAL_ROBOT_HORIZONS,
     LoadedPolicy,
@@ -174,9 +174,6 @@ def latest_policy_file(d: Path) -> Path | None:
 
 def _policy_kit(config: LearnConfig):
     """(template params (shapes only), params -> warmed controller obs (6,) -> (2,)) of ``config``'s policy."""
-    from .imports import quiet_mjx
-
-    quiet_mjx()
     import jax
     import jax.numpy as jnp
 
@@ -239,9 +236,6 @@ class RobotLearner:
     """
 
     def __init__(self, out_dir: str | os.PathLike, config: LearnConfig, control_hz: float = DEFAULT_LEARN_HZ):
-        from .imports import quiet_mjx
-
-        quiet_mjx()
         import jax
         import jax.numpy as jnp
 

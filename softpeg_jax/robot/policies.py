@@ -59,9 +59,6 @@ def load_policies(run_dir, settings: RunSettings, variant: str, session: int = 0
 
 def _restore(run_dir, primitive: str, variant: str, session: int):
     """The jitted policy of one training session (obs (6,) -> (2,)); ValueError on any restore error."""
-    from .imports import quiet_mjx
-
-    quiet_mjx()
     from softpeg_jax.deploy import restore_policy  # the deployment restore: its one import site
 
     try:
@@ -117,9 +114,6 @@ def earlier_policies(primitive: str, out_dir: str | os.PathLike, run_dir: str | 
 def fresh_policies(variant: str, seed: int = 0, n_basis: int = 10) -> dict:
     """Untrained RBF policies built exactly as :func:`restore_policy` builds its controller
     (centres sampled from each primitive's initial-state Gaussian). For smoke runs."""
-    from .imports import quiet_mjx
-
-    quiet_mjx()
     import jax
     import jax.numpy as jnp
     import numpy as np

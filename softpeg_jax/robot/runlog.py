@@ -11,7 +11,7 @@ so the file only ever grows by whole lines; the descriptor is fsynced at close.
 (Rewriting the whole log through a temporary file at 5 Hz would also be atomic
 but would lose everything since the last rewrite on a crash; the append keeps
 every line up to the crash.) Trial data and summaries, which must never be
-half-written, go through :func:`atomic_write_bytes` (temp file + ``os.replace``).
+half-written, go through :mod:`softpeg_jax.fileio` (temp file + ``os.replace``).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import threading
 import time
 from pathlib import Path
 
-from softpeg_jax.fileio import _jsonable, atomic_save_npz, atomic_write_bytes, atomic_write_json  # noqa: F401
+from softpeg_jax.fileio import jsonable
 
 
 class RunLog:
@@ -36,7 +36,7 @@ class RunLog:
 
     def write(self, record: dict) -> None:
         record = {"wall": time.time(), **record}
-        line = (json.dumps(record, default=_jsonable, allow_nan=True) + "\n").encode()
+        line = (json.dumps(record, default=jsonable, allow_nan=True) + "\n").encode()
         with self._lock:
             if self._fd is None:
                 raise ValueError(f"run log {self.path} is closed")

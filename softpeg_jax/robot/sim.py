@@ -26,9 +26,6 @@ class SimBackend(VelocityServoMixin):
                  env=None, start: str = "reset"):
         import jax
 
-        from .imports import quiet_mjx
-
-        quiet_mjx()
         from softpeg_jax.envs.model import default_params
 
         self._jax = jax
@@ -104,9 +101,6 @@ _ENVS: dict = {}
 
 def env_for(control_hz: float):
     """The PegEnv at ``control_hz`` (one per rate per process, so compilations are shared)."""
-    from .imports import quiet_mjx
-
-    quiet_mjx()
     from softpeg_jax.envs.model import PegConfig
     from softpeg_jax.envs.peg_env import make_peg_env
 

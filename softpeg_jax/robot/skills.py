@@ -55,13 +55,19 @@ import numpy as np
 
 from softpeg_jax.names import LEARNED, ORDER
 
-from .imports import primitives as _primitives
 from .interface import Pose, ProgressMonitor, RobotError, WorkspaceExit
 
 #: T of the paper's real-robot experiment at 5 Hz (Sec. V-B).
 REAL_ROBOT_HORIZONS = {"fit": 10, "align": 10, "insertion": 15}
 
 Controller = Callable[[np.ndarray], np.ndarray]
+
+
+def _primitives():
+    """:mod:`softpeg_jax.envs.primitives`, imported on first use (it imports jax and MJX)."""
+    from softpeg_jax.envs import primitives
+
+    return primitives
 
 
 @dataclass(frozen=True)

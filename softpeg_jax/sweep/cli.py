@@ -44,7 +44,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--primitives", type=_csv(LEARNED))
     p.add_argument("--variants", type=_csv(VARIANTS))
     p.add_argument("--protocol", choices=("direct", "sequential"))
-    p.add_argument("--master-seeds", type=_seed_list, metavar="S1,S2,...",
+    p.add_argument("--master-seeds", type=seed_list, metavar="S1,S2,...",
                    help="master seeds, each with --seeds sessions per variant, all trained together "
                         "(default 0); the report tests the comparison within each seed too")
     p.add_argument("--checkpoint-every", type=int, help="trials between checkpoints (0: per primitive)")
@@ -74,7 +74,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="do not shard sessions over devices (the pre-mesh code path)")
 
 
-def _seed_list(text: str) -> tuple[int, ...]:
+def seed_list(text: str) -> tuple[int, ...]:
+    """argparse type: comma-separated master seeds, each in [0, 2**31), none repeated."""
     from softpeg_jax.cli import seed_int
 
     items = [t.strip() for t in text.split(",") if t.strip()]

@@ -49,8 +49,6 @@ class PrimitivePrograms:
 
     def __init__(self, sweep: SweepConfig, primitive: str, env=None, *, mesh=None,
                  session_chunk: int | None = None, remat: bool = False):
-        from softpeg_jax import distributed as dist
-
         self.mesh, self.session_chunk, self.remat = mesh, session_chunk, remat
 
         def tcfg(v):
