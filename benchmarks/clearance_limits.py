@@ -42,7 +42,7 @@ def graph_over_clearances(hz: float, clearances_m, runs: int) -> list[dict]:
     from softpeg_jax.envs import default_params
     from softpeg_jax.envs.scripted import make_run_scripted
     from softpeg_jax.envs.skill_graph import graph_horizons
-    from softpeg_jax.sweep.config import peg_config_at
+    from softpeg_jax.sweep_config import peg_config_at
 
     cfg = peg_config_at(hz)
     p = default_params(cfg)

@@ -46,7 +46,7 @@ def families(hz: float, runs: int, fit_speeds, align_gains, seed: int = 0) -> di
     from softpeg_jax.envs import PRIMITIVES, default_params, make_peg_env
     from softpeg_jax.envs import primitives as P
     from softpeg_jax.envs.scripted import placement
-    from softpeg_jax.sweep.config import peg_config_at
+    from softpeg_jax.sweep_config import peg_config_at
 
     env = make_peg_env(peg_config_at(hz))
     p = default_params(env.config)
@@ -75,7 +75,7 @@ def reset_statistics(hz: float, n: int = 256) -> dict:
     import jax
 
     from softpeg_jax.envs import LEARNED, default_params, make_peg_env
-    from softpeg_jax.sweep.config import peg_config_at
+    from softpeg_jax.sweep_config import peg_config_at
 
     env = make_peg_env(peg_config_at(hz))
     p = default_params(env.config)

@@ -14,7 +14,7 @@ import numpy as np
 
 from softpeg_jax.checkpoint import CheckpointError, RunFolder, from_tree
 from softpeg_jax.pilco.trained import policy_template, trained_controller
-from softpeg_jax.sweep.state import read_sweep_config
+from softpeg_jax.sweep_config import read_sweep_config
 
 
 class RestoredPolicy(NamedTuple):

@@ -94,6 +94,17 @@ def test_mjx_is_imported_without_the_warp_messages():
     assert p.stdout.strip() == "mjx" and "warp" not in p.stdout + p.stderr, (p.stdout, p.stderr)
 
 
+def test_restoring_a_policy_needs_no_sweep_code():
+    code = ("import sys; sys.modules['softpeg_jax.sweep'] = None\n"  # any import of the sweep package fails
+            "from softpeg_jax.checkpoint import CheckpointError\n"
+            "from softpeg_jax.deploy import restore_policy\n"
+            "try:\n    restore_policy('/nonexistent/run', 'fit')\n"
+            "except CheckpointError as e:\n    print('refused:', e)\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.startswith("refused: run folder /nonexistent/run does not exist"), p.stdout
+
+
 class RealTimeArm:
     """The kinematic arm on the wall clock (a real-time backend: compilation takes arm time)."""
 

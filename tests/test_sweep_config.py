@@ -13,7 +13,8 @@ from softpeg_jax.checkpoint import CheckpointError, RunFolder
 from softpeg_jax.sweep import PRESETS, SweepConfig, sweep_training
 from softpeg_jax.sweep.programs import session_keys
 from softpeg_jax.sweep.evaluate import evaluation_keys
-from softpeg_jax.sweep.state import check_resumable, read_sweep_config
+from softpeg_jax.sweep.state import check_resumable
+from softpeg_jax.sweep_config import read_sweep_config
 
 # config.json of the quick preset as run folders of earlier versions wrote it (flat)
 FLAT_QUICK = {"primitives": ["fit", "align", "insertion"], "variants": ["low", "full"], "n_seeds": 4,

@@ -13,8 +13,9 @@ save overlaps the device's work, or on the way out of an exception), and
 writes ``config.json``, ``results.json``, ``fig4.png`` and ``table.md`` into
 ``out_dir``. ``resume=True`` continues from the latest checkpoint.
 
-Modules: :mod:`.config` (SweepConfig, presets), :mod:`.programs` (the jitted
-programs of one primitive), :mod:`.background` (ahead-of-time compilation),
+Modules: :mod:`softpeg_jax.sweep_config` (SweepConfig, presets; outside the
+package, so that reading a run folder needs none of it), :mod:`.programs`
+(the jitted programs of one primitive), :mod:`.background` (ahead-of-time compilation),
 :mod:`.driver` (the loop), :mod:`.evaluate` (the learned policies'
 evaluation), :mod:`.graph` (the learned skill graph), :mod:`.state` (the run
 folder's sweep state), :mod:`.results` and :mod:`.report` (results.json,
@@ -24,20 +25,21 @@ table.md, the figures), :mod:`.cli` (``softpeg sweep``), :mod:`.graph_cli`
 
 import importlib
 
-# name -> submodule: imported on first use, so that ``softpeg_jax.sweep.cli`` (the
+# name -> module: imported on first use, so that ``softpeg_jax.sweep.cli`` (the
 # command-line parser) stays light
+_CONFIG = "softpeg_jax.sweep_config"
 _EXPORTS = {
-    "SweepConfig": "config", "PRESETS": "config", "sweep_training": "config", "row_buckets": "config",
-    "PrimitivePrograms": "programs", "primitive_programs": "programs",
-    "evaluate_policies": "evaluate", "evaluate_graph": "graph", "assemble_results": "results",
-    "default_compile_workers": "background", "run_sweep": "driver", "report_interrupted": "driver",
+    "SweepConfig": _CONFIG, "PRESETS": _CONFIG, "sweep_training": _CONFIG, "row_buckets": _CONFIG,
+    "PrimitivePrograms": ".programs", "primitive_programs": ".programs",
+    "evaluate_policies": ".evaluate", "evaluate_graph": ".graph", "assemble_results": ".results",
+    "default_compile_workers": ".background", "run_sweep": ".driver", "report_interrupted": ".driver",
 }
 __all__ = list(_EXPORTS)
 
 
 def __getattr__(name: str):
     if name in _EXPORTS:
-        value = getattr(importlib.import_module(f"softpeg_jax.sweep.{_EXPORTS[name]}"), name)
+        value = getattr(importlib.import_module(_EXPORTS[name], __name__), name)
         globals()[name] = value
         return value
     raise AttributeError(f"module 'softpeg_jax.sweep' has no attribute {name!r}")

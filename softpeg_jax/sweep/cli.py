@@ -9,7 +9,7 @@ import sys
 
 from softpeg_jax.names import LEARNED, VARIANTS
 
-# the presets of softpeg_jax.sweep.config.PRESETS (named here: the parser imports no JAX)
+# the presets of softpeg_jax.sweep_config.PRESETS (named here: the parser imports no JAX)
 PRESET_NAMES = ("quick", "paper", "robot")
 
 
@@ -137,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
     jax.config.update("jax_enable_x64", not args.float32)
     from softpeg_jax import distributed as dist
     from softpeg_jax.checkpoint import CheckpointError, RunFolder
-    from softpeg_jax.sweep.state import read_sweep_config
+    from softpeg_jax.sweep_config import read_sweep_config
     from softpeg_jax.sweep import run_sweep
     from softpeg_jax.sweep import report
 

@@ -17,12 +17,11 @@ from softpeg_jax import distributed as dist
 from softpeg_jax.envs import default_params
 from softpeg_jax.pilco.train import TrialMetrics
 from softpeg_jax.sweep.background import BackgroundCompiler
-from softpeg_jax.sweep.config import SweepConfig
 from softpeg_jax.sweep.evaluate import evaluate_policies, evaluation_chunk
 from softpeg_jax.sweep.programs import previous_policies, programs_for, session_keys, sweep_env
 from softpeg_jax.sweep.results import assemble_results, devices_line
-from softpeg_jax.sweep.state import (check_resumable, policies_from_tree, read_sweep_config, sessions_from_tree, sweep_state,
-                                     write_outputs)
+from softpeg_jax.sweep.state import check_resumable, policies_from_tree, sessions_from_tree, sweep_state, write_outputs
+from softpeg_jax.sweep_config import SweepConfig, read_sweep_config
 
 
 # --------------------------------------------------------------------------- driver

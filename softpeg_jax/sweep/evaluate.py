@@ -11,7 +11,7 @@ import numpy as np
 from softpeg_jax import distributed as dist
 from softpeg_jax.envs import primitives as P
 from softpeg_jax.names import LEARNED
-from softpeg_jax.sweep.config import SweepConfig
+from softpeg_jax.sweep_config import SweepConfig
 from softpeg_jax.sweep.programs import PrimitivePrograms, previous_policies, primitive_programs
 
 

@@ -33,7 +33,8 @@ def run(args: argparse.Namespace) -> int:
     from softpeg_jax.sweep.graph import evaluate_graph, has_graph
     from softpeg_jax.names import LEARNED
     from softpeg_jax.sweep.report import clip_gif, graph_png, graph_section
-    from softpeg_jax.sweep.state import policies_from_tree, read_sweep_config
+    from softpeg_jax.sweep.state import policies_from_tree
+    from softpeg_jax.sweep_config import read_sweep_config
 
     try:
         run_folder = RunFolder(args.run)

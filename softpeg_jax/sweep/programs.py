@@ -15,7 +15,7 @@ from softpeg_jax.pilco.episodes import left_operating_range, run_episodes
 from softpeg_jax.names import LEARNED
 from softpeg_jax.pilco.train import act_groups, make_train
 from softpeg_jax.pipeline import LearnPipeline
-from softpeg_jax.sweep.config import SweepConfig, row_buckets
+from softpeg_jax.sweep_config import SweepConfig, row_buckets
 
 
 # --------------------------------------------------------------------------- programs

@@ -442,7 +442,7 @@ def fig4_png(results: dict) -> bytes:
 
 def clip_gif(config, clip: dict, variant: str) -> bytes:
     """The GIF of one learned graph run (bytes), headless; ``config``: the sweep's
-    :class:`~softpeg_jax.sweep.config.SweepConfig`."""
+    :class:`~softpeg_jax.sweep_config.SweepConfig`."""
     import os
     import tempfile
 

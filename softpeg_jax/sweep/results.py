@@ -6,7 +6,7 @@ from typing import Any
 
 import jax
 
-from softpeg_jax.sweep.config import SweepConfig
+from softpeg_jax.sweep_config import SweepConfig
 
 
 def devices_line(trained_on: dict[str, str]) -> str:

@@ -16,15 +16,7 @@ import jax
 from softpeg_jax.checkpoint import CheckpointError, RunFolder, from_tree, json_text
 from softpeg_jax.fileio import atomic_write_files
 from softpeg_jax.pilco.trained import policy_template
-from softpeg_jax.sweep.config import SweepConfig
-
-
-def read_sweep_config(run: RunFolder) -> SweepConfig:
-    """The run's :class:`SweepConfig` (CheckpointError if config.json is not a valid one)."""
-    try:
-        return SweepConfig.from_json(run.read_config())
-    except (ValueError, TypeError) as e:
-        raise CheckpointError(f"{run.config_path} is not a valid sweep config: {e}") from e
+from softpeg_jax.sweep_config import SweepConfig, read_sweep_config
 
 
 def _flat(d: dict, prefix: str = "") -> dict:

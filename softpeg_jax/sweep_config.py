@@ -1,9 +1,16 @@
-"""The sweep's static description: :class:`SweepConfig`, its presets and row buckets."""
+"""The sweep's static description: :class:`SweepConfig`, its presets and row buckets.
+
+A run folder's ``config.json`` is a :class:`SweepConfig` (:meth:`SweepConfig.to_json`,
+:func:`read_sweep_config`). It lives outside :mod:`softpeg_jax.sweep` so that what
+reads a run folder (:mod:`softpeg_jax.deploy`, the robot adapter) needs none of
+the sweep's code.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 
+from softpeg_jax.checkpoint import CheckpointError
 from softpeg_jax.checks import check_count, check_flag, check_real
 from softpeg_jax.gp import GPFitConfig
 from softpeg_jax.pilco.optimise import PolicyOptConfig
@@ -206,6 +213,15 @@ class SweepConfig:
                 node[leaf] = v
         kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in data.items()}
         return cls(train=_train_from_json(train), **kw)
+
+
+def read_sweep_config(run) -> SweepConfig:
+    """The :class:`SweepConfig` of the :class:`~softpeg_jax.checkpoint.RunFolder` ``run``
+    (CheckpointError if its config.json is not a valid one)."""
+    try:
+        return SweepConfig.from_json(run.read_config())
+    except (ValueError, TypeError) as e:
+        raise CheckpointError(f"{run.config_path} is not a valid sweep config: {e}") from e
 
 
 def peg_config_at(control_hz: float):
