@@ -43,7 +43,7 @@ def main(argv=None) -> int:
         raise SystemExit(f"--horizon must be >= 1, got {args.horizon}")
     from softpeg_jax.envs import PRIMITIVES, default_params, make_peg_env
     from softpeg_jax.envs.primitives import success
-    from softpeg_jax.sweep.config import peg_config_at
+    from softpeg_jax.sweep_config import peg_config_at
 
     try:
         config = peg_config_at(args.hz)

@@ -52,12 +52,12 @@ from pathlib import Path
 import numpy as np
 
 import softpeg_jax.envs.primitives as prims
+from softpeg_jax.fileio import atomic_save_npz, atomic_write_json
+from softpeg_jax.names import LEARNED, VARIANTS
 
 from .interface import RobotError
 from .runinfo import DEFAULT_LEARN_HZ, LEARN_FILE
-from .runlog import atomic_save_npz, atomic_write_json
 from .skills import (
-    LEARNED,
     REAL_ROBOT_HORIZONS,
     LoadedPolicy,
     Observer,
@@ -90,7 +90,7 @@ class LearnConfig:
     def __post_init__(self):
         if self.primitive not in LEARNED:
             raise ValueError(f"unknown primitive {self.primitive!r}; learned primitives are {LEARNED}")
-        if self.variant not in ("low", "full", "low_pos", "full_pos"):
+        if self.variant not in VARIANTS:
             raise ValueError(f"unknown variant {self.variant!r}")
         if self.random_trials < 1 or self.trials < 0:
             raise ValueError("need random_trials >= 1 and trials >= 0")
@@ -174,24 +174,16 @@ def latest_policy_file(d: Path) -> Path | None:
 
 def _policy_kit(config: LearnConfig):
     """(template params (shapes only), params -> warmed controller obs (6,) -> (2,)) of ``config``'s policy."""
-    from .imports import quiet_mjx
-
-    quiet_mjx()
     import jax
     import jax.numpy as jnp
 
-    from softpeg_jax.pilco.train import TrainedPolicy, policy_controller
-    from softpeg_jax.policy import init_policy
+    from softpeg_jax.pilco.trained import policy_template, trained_controller
 
     tcfg = config.train_config()
-    D = len(tcfg.dims.state_idx)
-    # shapes and tree structure only (eval_shape: no computation, no compilation)
-    template = jax.eval_shape(lambda: TrainedPolicy(
-        init_policy(jax.random.PRNGKey(0), tcfg.policy_spec, jnp.zeros(D), jnp.eye(D)), jnp.zeros(D), jnp.ones(D)))
-    default = jnp.asarray(tcfg.spec.default_action)
+    template = policy_template(tcfg)  # shapes and tree structure only (no computation, no compilation)
 
     def controller(params):
-        ctrl = jax.jit(policy_controller(tcfg.policy_spec, tcfg.dims, default, params))
+        ctrl = jax.jit(trained_controller(tcfg, params))
 
         def act(obs):
             return np.asarray(ctrl(jnp.asarray(obs))[0])
@@ -244,15 +236,12 @@ class RobotLearner:
     """
 
     def __init__(self, out_dir: str | os.PathLike, config: LearnConfig, control_hz: float = DEFAULT_LEARN_HZ):
-        from .imports import quiet_mjx
-
-        quiet_mjx()
         import jax
         import jax.numpy as jnp
 
         from softpeg_jax.gp import fit_gp
         from softpeg_jax.pilco.optimise import optimise_policy
-        from softpeg_jax.pilco.train import TrainedPolicy, policy_controller
+        from softpeg_jax.pilco.trained import TrainedPolicy
         from softpeg_jax.policy import init_policy
 
         self.cfg = config
@@ -261,7 +250,6 @@ class RobotLearner:
         self.tcfg = config.train_config()
         self.dims, self.pspec, self.spec = self.tcfg.dims, self.tcfg.policy_spec, self.tcfg.spec
         self._jnp, self._jax = jnp, jax
-        self._policy_controller = policy_controller
         self._Trained = TrainedPolicy
         self._template, self._controller = _policy_kit(config)
         self._init_policy = init_policy

@@ -12,9 +12,11 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from softpeg_jax.names import LEARNED
+
 from .interface import RobotError
 from .learn import latest_policy_file, load_learned_policy
-from .runinfo import LEARN_FILE, LEARNED, RunSettings, read_run_settings
+from .runinfo import LEARN_FILE, RunSettings, read_run_settings
 from .skills import LoadedPolicy, warmed
 
 
@@ -57,9 +59,6 @@ def load_policies(run_dir, settings: RunSettings, variant: str, session: int = 0
 
 def _restore(run_dir, primitive: str, variant: str, session: int):
     """The jitted policy of one training session (obs (6,) -> (2,)); ValueError on any restore error."""
-    from .imports import quiet_mjx
-
-    quiet_mjx()
     from softpeg_jax.deploy import restore_policy  # the deployment restore: its one import site
 
     try:
@@ -115,14 +114,12 @@ def earlier_policies(primitive: str, out_dir: str | os.PathLike, run_dir: str | 
 def fresh_policies(variant: str, seed: int = 0, n_basis: int = 10) -> dict:
     """Untrained RBF policies built exactly as :func:`restore_policy` builds its controller
     (centres sampled from each primitive's initial-state Gaussian). For smoke runs."""
-    from .imports import quiet_mjx
-
-    quiet_mjx()
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    from softpeg_jax.pilco.train import TrainConfig, TrainedPolicy, policy_controller
+    from softpeg_jax.pilco.train import TrainConfig
+    from softpeg_jax.pilco.trained import TrainedPolicy, trained_controller
     from softpeg_jax.policy import init_policy
 
     out = {}
@@ -136,7 +133,7 @@ def fresh_policies(variant: str, seed: int = 0, n_basis: int = 10) -> dict:
         # normalised coordinates x~ = (x - m0) / scale, centres ~ N(0, I), as train.init does
         params = TrainedPolicy(init_policy(jax.random.PRNGKey(seed * 7 + i), pspec, jnp.zeros(D), jnp.eye(D)),
                                m0, scale)
-        ctrl = policy_controller(pspec, dims, jnp.asarray(spec.default_action), params)
+        ctrl = trained_controller(tcfg, params)
         fn = jax.jit(lambda obs, ctrl=ctrl: ctrl(obs)[0])
         out[p] = LoadedPolicy(controller=lambda obs, fn=fn: np.asarray(fn(jnp.asarray(obs))),
                               horizon=tcfg.T, control_hz=float(tcfg.env.control_hz), source=f"fresh:{p}/{variant}")

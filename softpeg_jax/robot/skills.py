@@ -53,15 +53,21 @@ from typing import Callable
 
 import numpy as np
 
-from .imports import primitives as _primitives
+from softpeg_jax.names import LEARNED, ORDER
+
 from .interface import Pose, ProgressMonitor, RobotError, WorkspaceExit
 
-LEARNED = ("fit", "align", "insertion")
-ORDER = ("approach", "contact") + LEARNED
 #: T of the paper's real-robot experiment at 5 Hz (Sec. V-B).
 REAL_ROBOT_HORIZONS = {"fit": 10, "align": 10, "insertion": 15}
 
 Controller = Callable[[np.ndarray], np.ndarray]
+
+
+def _primitives():
+    """:mod:`softpeg_jax.envs.primitives`, imported on first use (it imports jax and MJX)."""
+    from softpeg_jax.envs import primitives
+
+    return primitives
 
 
 @dataclass(frozen=True)

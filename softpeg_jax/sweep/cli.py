@@ -7,8 +7,9 @@ import dataclasses
 import shlex
 import sys
 
+from softpeg_jax.names import LEARNED, VARIANTS
 
-# the presets of softpeg_jax.sweep.config.PRESETS (named here: the parser imports no JAX)
+# the presets of softpeg_jax.sweep_config.PRESETS (named here: the parser imports no JAX)
 PRESET_NAMES = ("quick", "paper", "robot")
 
 
@@ -40,10 +41,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "that the interrupted run in --out has finished (evaluates their policies)")
     p.add_argument("--seeds", type=positive_int, help="sessions per variant (overrides the preset)")
     p.add_argument("--trials", type=positive_int, help="learning trials (overrides the preset)")
-    p.add_argument("--primitives", type=_csv(("fit", "align", "insertion")))
-    p.add_argument("--variants", type=_csv(("low", "full", "low_pos", "full_pos")))
+    p.add_argument("--primitives", type=_csv(LEARNED))
+    p.add_argument("--variants", type=_csv(VARIANTS))
     p.add_argument("--protocol", choices=("direct", "sequential"))
-    p.add_argument("--master-seeds", type=_seed_list, metavar="S1,S2,...",
+    p.add_argument("--master-seeds", type=seed_list, metavar="S1,S2,...",
                    help="master seeds, each with --seeds sessions per variant, all trained together "
                         "(default 0); the report tests the comparison within each seed too")
     p.add_argument("--checkpoint-every", type=int, help="trials between checkpoints (0: per primitive)")
@@ -73,7 +74,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="do not shard sessions over devices (the pre-mesh code path)")
 
 
-def _seed_list(text: str) -> tuple[int, ...]:
+def seed_list(text: str) -> tuple[int, ...]:
+    """argparse type: comma-separated master seeds, each in [0, 2**31), none repeated."""
     from softpeg_jax.cli import seed_int
 
     items = [t.strip() for t in text.split(",") if t.strip()]
@@ -135,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
     jax.config.update("jax_enable_x64", not args.float32)
     from softpeg_jax import distributed as dist
     from softpeg_jax.checkpoint import CheckpointError, RunFolder
-    from softpeg_jax.sweep.state import read_sweep_config
+    from softpeg_jax.sweep_config import read_sweep_config
     from softpeg_jax.sweep import run_sweep
     from softpeg_jax.sweep import report
 
