@@ -25,8 +25,10 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from softpeg_jax.cli import positive_int  # noqa: E402
 from softpeg_jax.gp import GPFitConfig, TrigInputs  # noqa: E402
-from softpeg_jax.pilco import LearnerConfig, PolicyOptConfig, RestartDistribution, Task, make_learner  # noqa: E402
+from softpeg_jax.pilco import (  # noqa: E402
+    LearnerConfig, PolicyOptConfig, RestartDistribution, Task, make_learner, trials_to_solve)
 
 DT, U_MAX = 0.1, 2.5
 
@@ -136,24 +138,9 @@ def main(trials=10, horizon=40, seed=0, seeds=1, verbose=True, **sizes):
 
 def summary(log, seed=0):
     """Per session: the first learning trial solved and whether every later trial is solved too."""
-    solved_ = np.stack([r["solved"] for r in log])  # (trials, seeds)
-    rows = []
-    for i in range(solved_.shape[1]):
-        hits = np.flatnonzero(solved_[:, i])
-        first = int(hits[0]) + 1 if hits.size else None
-        stays = bool(first is not None and np.all(solved_[first - 1:, i]))
-        rows.append(dict(seed=seed + i, first=first, stays=stays, real=[float(r["real"][i]) for r in log]))
-    return rows
-
-
-def positive_int(text):
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
-    return value
+    solved = np.stack([r["solved"] for r in log])  # (trials, seeds)
+    return [dict(seed=seed + i, first=first, stays=stays, real=[float(r["real"][i]) for r in log])
+            for i, (first, stays) in enumerate(trials_to_solve(solved))]
 
 
 if __name__ == "__main__":

@@ -122,3 +122,12 @@ def test_small_pendulum_example_learns():
     assert len(log) == 2 and all(r["real"].shape == (2,) and np.all(np.isfinite(r["predicted"])) for r in log)
     assert [r["first"] is None or 1 <= r["first"] <= 2 for r in ex.summary(log)] == [True, True]
     assert log[-1]["real"][0] > log[0]["real"][0] or log[-1]["real"][0] > 1.0
+
+
+def test_trials_to_solve_first_trial_and_whether_it_stays():
+    from softpeg_jax.pilco import trials_to_solve
+
+    solved = [[False, True, False], [True, True, False], [True, False, False]]  # (trials, sessions)
+    assert trials_to_solve(solved) == [(2, True), (1, False), (None, False)]
+    with pytest.raises(ValueError, match=r"\(trials, sessions\)"):
+        trials_to_solve([True, False])

@@ -29,6 +29,7 @@ from .learner import (
     normalise_data,
     normalise_task,
     run_python_rollout,
+    trials_to_solve,
 )
 from .optimise import PolicyOptConfig, PolicyOptInfo, RestartDistribution, optimise_policy, restart_inits, select_best
 from .rollout import Trajectory, expected_return, propagate, rollout, validate_rollout_inputs
@@ -65,4 +66,5 @@ __all__ = [
     "normalise_task",
     "guarded_fit",
     "guarded_improve",
+    "trials_to_solve",
 ]

@@ -469,3 +469,21 @@ def run_python_rollout(learner: Learner, state: LearnerState, reset: Callable, s
         states.append(x)
         actions.append(np.asarray(u, float).reshape(cfg.action_dim))
     return np.stack(states), np.stack(actions)
+
+
+def trials_to_solve(solved) -> list[tuple[int | None, bool]]:
+    """Per session: the first learning trial (1-based) whose episode solved the
+    task, or None, and whether every later trial solved it too.
+
+    Args: solved (trials, sessions) bool, one row per learning trial.
+    Returns: one (first, stays) pair per session.
+    """
+    solved = np.asarray(solved, bool)
+    if solved.ndim != 2:
+        raise ValueError(f"solved must have shape (trials, sessions), got {solved.shape}")
+    out = []
+    for column in solved.T:
+        hits = np.flatnonzero(column)
+        first = int(hits[0]) + 1 if hits.size else None
+        out.append((first, bool(first is not None and column[first - 1:].all())))
+    return out
