@@ -38,7 +38,7 @@ def main(argv=None) -> int:
 
     from softpeg_jax import checkpoint as ckpt
     from softpeg_jax import sweep as sw
-    from softpeg_jax.pilco.train import TrialMetrics
+    from softpeg_jax.trainer.train import TrialMetrics
     from softpeg_jax.sweep.programs import session_keys
     from softpeg_jax.sweep.state import sweep_state
 

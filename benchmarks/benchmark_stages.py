@@ -127,7 +127,7 @@ def joint_episode_program(progs):
     revision without ``episode_group``."""
     if not all(hasattr(t, "episode_group") for t in progs.trainers.values()):
         return None
-    from softpeg_jax.pilco.episodes import run_episodes
+    from softpeg_jax.trainer.episodes import run_episodes
 
     def episodes(sessions, env_params):
         groups = []

@@ -51,7 +51,7 @@ def gp_fit_flops(n: int, d_in: int, e: int, steps: int, restarts: int) -> float:
 
 def sweep_flops(cfg) -> dict:
     """FLOPs per (primitive, variant) and in total for a SweepConfig."""
-    from softpeg_jax.pilco.train import variant_dims
+    from softpeg_jax.trainer.train import variant_dims
     from softpeg_jax.envs import PRIMITIVES
 
     out = {}

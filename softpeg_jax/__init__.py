@@ -11,7 +11,7 @@ learner ``softpeg_jax.pilco.make_learner``) — need only jax, optax and numpy
 (``pip install -r requirements-kernels.txt`` then ``pip install --no-deps
 softpeg_jax``); importing them (or this package) never imports mujoco, MJX,
 brax, flax, orbax or roslibpy. The peg-in-hole model, trainer, sweeps and
-robot adapter (``envs``, ``pilco.train``, ``sweep``, ``robot``) need the full
+robot adapter (``envs``, ``trainer.train``, ``sweep``, ``robot``) need the full
 install.
 
 Importing the package lowers CPU Cholesky factorisations to XLA's native

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from softpeg_jax.checkpoint import CheckpointError, RunFolder, from_tree
-from softpeg_jax.pilco.trained import policy_template, trained_controller
+from softpeg_jax.trainer.trained import policy_template, trained_controller
 from softpeg_jax.sweep_config import read_sweep_config
 
 

@@ -9,10 +9,10 @@ then one
 
 * ``act``      ``(sessions, plans, env_params, prev) -> {v: (Session, TrialMetrics)}``:
   every variant's episodes on one batched MJX step and the bookkeeping
-  (:func:`~softpeg_jax.pilco.train.act_groups`).
+  (:func:`~softpeg_jax.trainer.train.act_groups`).
 
 Each stage is its own ``jit``. The arithmetic is that of one fused program
-(:func:`~softpeg_jax.pilco.train.learn_groups`), but 2·V + 1 smaller XLA
+(:func:`~softpeg_jax.trainer.train.learn_groups`), but 2·V + 1 smaller XLA
 programs compile side by side in a thread pool (XLA compiles without the
 GIL), so the wall time of compilation is about that of the largest stage
 rather than the sum (docs/benchmarks.md). The GP models and plans

@@ -15,7 +15,7 @@ from softpeg_jax.checks import check_count, check_flag, check_real
 from softpeg_jax.gp import GPFitConfig
 from softpeg_jax.pilco.optimise import PolicyOptConfig
 from softpeg_jax.names import LEARNED, VARIANTS
-from softpeg_jax.pilco.train import START_MODES, TrainConfig
+from softpeg_jax.trainer.train import START_MODES, TrainConfig
 
 
 # the training block of config.json: TrainConfig fields the sweep sets, with these JSON names
@@ -63,7 +63,7 @@ class SweepConfig:
         'sequential' (align starts where the learned fit ends, and so on).
       train: the training settings every session shares (trial counts, RBF
         size, GP and policy-optimisation budgets, control rate, horizons), a
-        :class:`~softpeg_jax.pilco.train.TrainConfig` whose ``primitive``,
+        :class:`~softpeg_jax.trainer.train.TrainConfig` whose ``primitive``,
         ``variant`` and ``start`` each program sets (:meth:`train_config`);
         build it with :func:`sweep_training`.
       checkpoint_every: trials between checkpoints (0: only at the end of a primitive).

@@ -15,7 +15,7 @@ import numpy as np
 
 from softpeg_jax.envs import PRIMITIVES, default_params
 from softpeg_jax.envs import primitives as P
-from softpeg_jax.pilco.trained import TrainedPolicy
+from softpeg_jax.trainer.trained import TrainedPolicy
 from softpeg_jax.policy import init_policy
 from softpeg_jax.sweep import SweepConfig, sweep_training, evaluate_policies, primitive_programs
 from softpeg_jax.sweep.programs import sweep_env
@@ -71,7 +71,7 @@ def test_run_chain_returns_the_end_of_every_primitive():
 def _per_stage_reference(env, params, tc_prev, pol_prev, tc, pol, key):
     """``run_chain`` written the plain way: a settled reset, then one scan per
     primitive (the key use ``Trainer.runs.run_chain`` documents)."""
-    from softpeg_jax.pilco.trained import policy_controller
+    from softpeg_jax.trainer.trained import policy_controller
 
     def stage(state, ctrl, k_stage, T, split, spec):
         def body(carry, _):

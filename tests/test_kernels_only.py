@@ -1,8 +1,10 @@
 """The kernels without the product's heavy dependencies; precision warning; error messages."""
 
+import ast
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -29,10 +31,50 @@ def test_kernels_import_with_the_heavy_modules_blocked():
         from softpeg_jax.pilco import make_learner, LearnerConfig
         from softpeg_jax.gp import TrigInputs, trig_moments
         make_learner(LearnerConfig(state_dim=2, action_dim=1, horizon=3, max_rollouts=2))
+        product = [m for m in sys.modules if m.split(".")[:2] in (
+            ["softpeg_jax", "envs"], ["softpeg_jax", "sweep"], ["softpeg_jax", "robot"], ["softpeg_jax", "trainer"])]
+        assert not product, product
         print("ok")
     """)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().endswith("ok")
+
+
+KERNEL_PACKAGES = ("gp", "policy", "pilco")
+PRODUCT = ("softpeg_jax.envs", "softpeg_jax.sweep", "softpeg_jax.robot", "softpeg_jax.trainer",
+           "softpeg_jax.deploy", "softpeg_jax.checkpoint")
+
+
+def _imported_modules(path):
+    """Absolute names of every module a source file imports, relative imports resolved."""
+    package = path.relative_to(ROOT).with_suffix("").parts[:-1]  # e.g. ("softpeg_jax", "gp")
+    names = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names += [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = package[: len(package) - node.level + 1] if node.level else ()
+            module = ".".join((*base, node.module) if node.module else base)
+            names.append(module)
+            names += [f"{module}.{a.name}" for a in node.names]
+    return names
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_kernel_sources_import_nothing_of_the_product():
+    sources = [ROOT / "softpeg_jax" / "reward.py"]
+    for package in KERNEL_PACKAGES:
+        sources += sorted((ROOT / "softpeg_jax" / package).glob("*.py"))
+    assert len(sources) > 10
+    # the scanner sees relative and absolute imports (the trainer's own do name the product)
+    assert "softpeg_jax.envs" in _imported_modules(ROOT / "softpeg_jax" / "trainer" / "train.py")
+    assert "softpeg_jax.gp.fit.GPFitConfig" in _imported_modules(ROOT / "softpeg_jax" / "pilco" / "data.py")
+    for path in sources:
+        for name in _imported_modules(path):
+            assert not name.startswith(PRODUCT), f"{path.relative_to(ROOT)} imports {name}"
+            assert name.split(".")[0] not in {h.split(".")[0] for h in HEAVY}, f"{path.relative_to(ROOT)} imports {name}"
 
 
 def test_float32_warns_once():

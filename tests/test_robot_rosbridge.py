@@ -238,7 +238,7 @@ def _learn_session(out, horizon=3):
     import jax
     import jax.numpy as jnp
 
-    from softpeg_jax.pilco.trained import TrainedPolicy
+    from softpeg_jax.trainer.trained import TrainedPolicy
     from softpeg_jax.policy import init_policy
     from softpeg_jax.robot.learn import LearnConfig, save_policy
     from softpeg_jax.fileio import atomic_write_json

@@ -10,8 +10,8 @@ import pytest
 
 from softpeg_jax.envs import PRIMITIVES
 from softpeg_jax.pilco.data import Buffer, observed_start, start_gaussian
-from softpeg_jax.pilco.train import TrainConfig, make_train
-from softpeg_jax.pilco.train_config import START_STD_FLOOR
+from softpeg_jax.trainer.train import TrainConfig, make_train
+from softpeg_jax.trainer.config import START_STD_FLOOR
 
 
 @pytest.fixture(scope="module")

@@ -65,7 +65,7 @@ def test_max_attempts_must_be_a_positive_integer():
 # --------------------------------------------------------------------------- learned graphs
 #
 # Two sessions x two runs in one compiled program. The "learned" fit blends the scripted
-# controller with a TrainedPolicy pytree (through pilco.trained.policy_controller) by a
+# controller with a TrainedPolicy pytree (through trainer.trained.policy_controller) by a
 # per-session weight: the first session is the scripted fit (inserts first try), the second the
 # policy alone, whose zero pseudo-targets command nothing, so fit fails every attempt.
 
@@ -76,7 +76,7 @@ from softpeg_jax.envs.skill_graph import graph_horizons, summarise_graph  # noqa
 
 def _factory():
     from softpeg_jax.dims import DimSelection
-    from softpeg_jax.pilco.trained import policy_controller
+    from softpeg_jax.trainer.trained import policy_controller
     from softpeg_jax.policy import PolicySpec
 
     fit = PRIMITIVES["fit"]
@@ -97,7 +97,7 @@ def _factory():
 
 @pytest.fixture(scope="module")
 def learned():
-    from softpeg_jax.pilco.trained import TrainedPolicy
+    from softpeg_jax.trainer.trained import TrainedPolicy
     from softpeg_jax.policy import init_policy
 
     factory, pspec = _factory()

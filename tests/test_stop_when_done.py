@@ -19,7 +19,7 @@ import pytest
 
 from softpeg_jax.envs import PRIMITIVES, default_params, make_peg_env
 from softpeg_jax.envs import primitives as P
-from softpeg_jax.pilco.episodes import EpisodeGroup, chain_episode, run_episodes
+from softpeg_jax.trainer.episodes import EpisodeGroup, chain_episode, run_episodes
 
 FIT = PRIMITIVES["fit"]
 

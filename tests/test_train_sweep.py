@@ -21,7 +21,7 @@ from softpeg_jax import cli
 from softpeg_jax.checkpoint import CheckpointError, RunFolder
 from softpeg_jax.deploy import restore_policy
 from softpeg_jax.envs import default_params
-from softpeg_jax.pilco.train import TrainConfig, init_groups, learn_groups, make_train, variant_dims
+from softpeg_jax.trainer.train import TrainConfig, init_groups, learn_groups, make_train, variant_dims
 from softpeg_jax.pipeline import stage_names
 from softpeg_jax.policy import policy_action
 from softpeg_jax.sweep import SweepConfig, primitive_programs, report_interrupted, run_sweep, sweep_training

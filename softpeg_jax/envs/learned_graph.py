@@ -35,7 +35,7 @@ def make_learned_graph(env: PegEnv,
       env: the environment (its ``config.dt`` sets the designed controllers' speeds).
       controllers_factory: ``policies -> {"fit": c, "align": c, "insertion": c}``
         with traceable controllers ``obs (6,) -> action (2,)`` or ``-> (action, ...)``,
-        built from a policy pytree (e.g. one ``pilco.trained.TrainedPolicy`` per
+        built from a policy pytree (e.g. one ``trainer.trained.TrainedPolicy`` per
         primitive through ``policy_controller``). Called inside the trace: the
         policies are traced arguments, never baked into the program. It may
         also return "approach"/"contact" to replace the designed ones.

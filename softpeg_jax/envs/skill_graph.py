@@ -136,7 +136,7 @@ def _check_horizons(horizons) -> tuple[int, ...]:
 
 def _as_action(out):
     """A controller's output as the full action: an array (2,), or the first item of
-    a tuple (``pilco.trained.policy_controller`` returns (full action, selected))."""
+    a tuple (``trainer.trained.policy_controller`` returns (full action, selected))."""
     return out[0] if isinstance(out, (tuple, list)) else out
 
 
@@ -152,7 +152,7 @@ def run_skill_graph(env: PegEnv, params: PegParams, key: jax.Array,
       controllers: name -> traceable ``obs (6,) -> action (2,)`` [ydot_d, zdot_d]
         m/s, or -> a tuple whose first item is that action, for every node in
         ``primitives.ORDER`` (e.g. :data:`softpeg_jax.envs.scripted.SCRIPTED`,
-        or learned policies from ``pilco.trained.policy_controller``). A
+        or learned policies from ``trainer.trained.policy_controller``). A
         controller may close over traced values (policy parameters).
       max_attempts: static bound on graph attempts (retries = max_attempts - 1).
       obs_noise: controllers see noisy observations (params.obs_noise) if True;

@@ -2,11 +2,9 @@
 
 Kernel modules (jax, optax and numpy only): :mod:`.rollout`, :mod:`.optimise`,
 :mod:`.learner` (``make_learner``: any system, numpy or pure JAX). The
-peg-in-hole trainer :mod:`softpeg_jax.pilco.train` (MJX), :mod:`.episodes` and
-:mod:`.trained` (the trainer's policy pytree, its template and its controller)
-are not imported here: ``import softpeg_jax.pilco`` never loads mujoco, brax,
-flax or orbax.
-"""
+peg-in-hole trainer that runs them against the MJX model is its own package,
+:mod:`softpeg_jax.trainer`: nothing here imports mujoco, brax, flax, orbax or
+the peg model."""
 
 from .learner import (
     Buffer,

@@ -3,7 +3,7 @@ the normalised coordinates, the start Gaussian observed in the data, and the GP 
 and policy optimisation that keep their previous result where they turn non-finite.
 
 Used by the generic learner (:mod:`softpeg_jax.pilco.learner`) and the peg-in-hole
-trainer (:mod:`softpeg_jax.pilco.train`).
+trainer (:mod:`softpeg_jax.trainer.train`).
 """
 
 from __future__ import annotations

@@ -44,7 +44,7 @@ keeps compiled programs on disk across processes.
 
 The building blocks (:mod:`softpeg_jax.pilco.data`: the buffer, the
 normalisation, the guarded fit and improvement, the observed start) are public:
-the peg-in-hole trainer (:mod:`softpeg_jax.pilco.train`) is built from them.
+the peg-in-hole trainer (:mod:`softpeg_jax.trainer.train`) is built from them.
 """
 
 from __future__ import annotations

@@ -22,7 +22,7 @@ controller (the trial's policy, the earlier primitives') is called once before
 the arm moves, so no compilation happens inside the control loop. The initial-state Gaussian is
 the mean of the measured start states of the saved trials with a standard
 deviation of at least the simulator's ``init_std`` (and
-``pilco.train_config.START_STD_FLOOR``), since the real start distribution
+``trainer.config.START_STD_FLOOR``), since the real start distribution
 differs from the simulated one (``pilco.learner.start_gaussian``, as the
 simulated sequential protocol).
 
@@ -116,7 +116,7 @@ class LearnConfig:
     def train_config(self):
         from softpeg_jax.gp import GPFitConfig
         from softpeg_jax.pilco.optimise import PolicyOptConfig
-        from softpeg_jax.pilco.train import TrainConfig
+        from softpeg_jax.trainer.train import TrainConfig
 
         return TrainConfig(
             primitive=self.primitive, variant=self.variant, n_random_trials=self.random_trials,
@@ -177,7 +177,7 @@ def _policy_kit(config: LearnConfig):
     import jax
     import jax.numpy as jnp
 
-    from softpeg_jax.pilco.trained import policy_template, trained_controller
+    from softpeg_jax.trainer.trained import policy_template, trained_controller
 
     tcfg = config.train_config()
     template = policy_template(tcfg)  # shapes and tree structure only (no computation, no compilation)
@@ -241,7 +241,7 @@ class RobotLearner:
 
         from softpeg_jax.gp import fit_gp
         from softpeg_jax.pilco.optimise import optimise_policy
-        from softpeg_jax.pilco.trained import TrainedPolicy
+        from softpeg_jax.trainer.trained import TrainedPolicy
         from softpeg_jax.policy import init_policy
 
         self.cfg = config
@@ -323,7 +323,7 @@ class RobotLearner:
             ok = np.all(np.isfinite(rows_in), 1) & np.all(np.isfinite(rows_out), 1) & held_ok
             X[r:r + n][ok], Y[r:r + n][ok], M[r:r + n] = rows_in[ok], rows_out[ok], ok
         from softpeg_jax.pilco.data import start_gaussian
-        from softpeg_jax.pilco.train_config import START_STD_FLOOR
+        from softpeg_jax.trainer.config import START_STD_FLOOR
 
         floor = np.maximum(np.asarray(self.dims.select_state(np.asarray(self.spec.init_std))),
                            np.asarray(self.dims.select_state(np.asarray(START_STD_FLOOR))))

@@ -118,8 +118,8 @@ def fresh_policies(variant: str, seed: int = 0, n_basis: int = 10) -> dict:
     import jax.numpy as jnp
     import numpy as np
 
-    from softpeg_jax.pilco.train import TrainConfig
-    from softpeg_jax.pilco.trained import TrainedPolicy, trained_controller
+    from softpeg_jax.trainer.train import TrainConfig
+    from softpeg_jax.trainer.trained import TrainedPolicy, trained_controller
     from softpeg_jax.policy import init_policy
 
     out = {}

@@ -15,7 +15,7 @@ import numpy as np
 from softpeg_jax import checkpoint as ckpt
 from softpeg_jax import distributed as dist
 from softpeg_jax.envs import default_params
-from softpeg_jax.pilco.train import TrialMetrics
+from softpeg_jax.trainer.train import TrialMetrics
 from softpeg_jax.sweep.background import BackgroundCompiler
 from softpeg_jax.sweep.evaluate import evaluate_policies, evaluation_chunk
 from softpeg_jax.sweep.programs import previous_policies, programs_for, session_keys, sweep_env

@@ -23,7 +23,7 @@ from softpeg_jax.names import LEARNED
 from softpeg_jax.envs import default_params
 from softpeg_jax.envs.learned_graph import make_learned_graph
 from softpeg_jax.envs.skill_graph import graph_horizons, summarise_graph
-from softpeg_jax.pilco.trained import trained_controller
+from softpeg_jax.trainer.trained import trained_controller
 from softpeg_jax.sweep_config import SweepConfig
 from softpeg_jax.sweep.programs import sweep_env
 

@@ -11,9 +11,9 @@ from jax.sharding import NamedSharding, PartitionSpec
 
 from softpeg_jax import distributed as dist
 from softpeg_jax.envs import PRIMITIVES, make_peg_env
-from softpeg_jax.pilco.episodes import left_operating_range, run_episodes
+from softpeg_jax.trainer.episodes import left_operating_range, run_episodes
 from softpeg_jax.names import LEARNED
-from softpeg_jax.pilco.train import act_groups, make_train
+from softpeg_jax.trainer.train import act_groups, make_train
 from softpeg_jax.pipeline import LearnPipeline
 from softpeg_jax.sweep_config import SweepConfig, row_buckets
 
@@ -30,7 +30,7 @@ class PrimitivePrograms:
     :class:`~softpeg_jax.pipeline.LearnPipeline` of 2·V + 1 programs: per
     variant the GP fit and the policy optimisation (each one ``vmap`` over
     the sessions), then ``act``, every variant's episodes on one batched MJX
-    step (:func:`~softpeg_jax.pilco.episodes.run_episodes`); with
+    step (:func:`~softpeg_jax.trainer.episodes.run_episodes`); with
     ``row_buckets`` > 1 also the GP fit and policy optimisation of each row
     bucket (``learn.buckets``: their row counts; ``learn(..., rows=done * horizon)``
     picks them). ``init`` runs the
@@ -88,7 +88,7 @@ class PrimitivePrograms:
         def evaluate(policies, env_params, keys, prev):
             """{variant: (ends (S, R, stages, 6), left (S, R, stages) bool)}: the observation
             at the end of each primitive of the chain, and whether it ever left its
-            operating range (:func:`~softpeg_jax.pilco.episodes.left_operating_range`).
+            operating range (:func:`~softpeg_jax.trainer.episodes.left_operating_range`).
             Every variant's sessions x runs on one MJX step (Trainer.runs.run_chain's key use)."""
             groups, shapes = [], []
             for v, t in self.trainers.items():
@@ -129,7 +129,7 @@ class PrimitivePrograms:
 
     def init(self, keys, env_params, prev, act=None) -> dict:
         """New sessions and their random trials -> {variant: (Session, TrialMetrics
-        (sessions, n_random_trials, ...))}: :func:`~softpeg_jax.pilco.train.init_groups`
+        (sessions, n_random_trials, ...))}: :func:`~softpeg_jax.trainer.train.init_groups`
         as small programs around ``act`` (default: ``learn.stages["act"]``; the
         sweep passes the background-compiled one), so that the MJX step is compiled
         once for the random and the learning trials. Arguments as ``learn``'s,
@@ -156,7 +156,7 @@ class PrimitivePrograms:
         return {v: jax.eval_shape(jax.vmap(t.stages.new_session), keys[v])[0] for v, t in self.trainers.items()}
 
     def plan_shapes(self, sessions: dict) -> dict:
-        """Abstract batched :class:`~softpeg_jax.pilco.train.TrialPlan` of the
+        """Abstract batched :class:`~softpeg_jax.trainer.train.TrialPlan` of the
         ``policy:v`` stages for these (abstract) sessions, per variant, without
         tracing the optimisation (those of ``Trainer.stages.random_plan``, the same): with
         them the ``act`` stage is lowered first (:meth:`LearnPipeline.lower_stages`)."""

@@ -15,7 +15,7 @@ import jax
 
 from softpeg_jax.checkpoint import CheckpointError, RunFolder, from_tree, json_text
 from softpeg_jax.fileio import atomic_write_files
-from softpeg_jax.pilco.trained import policy_template
+from softpeg_jax.trainer.trained import policy_template
 from softpeg_jax.sweep_config import SweepConfig, read_sweep_config
 
 

@@ -27,7 +27,7 @@ the caller. ``make_train`` returns a :class:`Trainer`; its main functions:
 
 The generic pieces (buffer, normalisation, guarded fit and improvement, the
 observed start) are :mod:`softpeg_jax.pilco.learner`'s; the trial's steps for
-several groups at once are :mod:`softpeg_jax.pilco.groups`'.
+several groups at once are :mod:`softpeg_jax.trainer.groups`'.
 
 ``prev`` carries the learned policy parameters of the earlier primitives (the
 paper's sequential protocol: align starts where the learned fit ends); it is
@@ -51,16 +51,16 @@ import jax.numpy as jnp
 
 from softpeg_jax.envs import make_peg_env
 from softpeg_jax.envs.primitives import success as success_condition
-from softpeg_jax.pilco.episodes import EpisodeGroup, chain_episode, run_episodes
-from softpeg_jax.pilco.groups import act_groups, init_groups, learn_groups, one, unone
+from softpeg_jax.trainer.episodes import EpisodeGroup, chain_episode, run_episodes
+from softpeg_jax.trainer.groups import act_groups, init_groups, learn_groups, one, unone
 from softpeg_jax.pilco.data import (
     Buffer, Normaliser, buffer_add, fit_normaliser, guarded_fit, guarded_improve,
     normalise_data, normalise_task, observed_start, tree_where,
 )
-from softpeg_jax.pilco.train_config import (
+from softpeg_jax.trainer.config import (
     START_MODES, START_STD_FLOOR, TrainConfig, make_policy_spec, variant_dims,
 )
-from softpeg_jax.pilco.trained import TrainedPolicy, trained_controller
+from softpeg_jax.trainer.trained import TrainedPolicy, trained_controller
 from softpeg_jax.policy import init_policy
 from softpeg_jax.reward import expected_reward
 
@@ -108,7 +108,7 @@ class TrialStages(NamedTuple):
     A learning trial is ``plan_trial`` (= ``plan_from_model(session,
     fit_dynamics(session))``: GP fit, then ``improve_policy``) → the episode of
     ``trial_group(plan, prev)`` (batched; see
-    :func:`~softpeg_jax.pilco.episodes.run_episodes`, which runs several
+    :func:`~softpeg_jax.trainer.episodes.run_episodes`, which runs several
     groups on one MJX step) → ``finish_trial``. A session starts with
     ``new_session`` → random trials (``random_split`` → the episode of
     ``random_group`` → ``finish_random``; or ``random_plan`` through the
@@ -264,7 +264,7 @@ def make_train(config: TrainConfig, env=None) -> Trainer:
         -> (full action, selected action (F,))``.
 
         Returns ``(final EnvState, obs (T+1, 6), actions (T, F), ends (len(prev), 6))``
-        (see :func:`~softpeg_jax.pilco.episodes.run_episodes`).
+        (see :func:`~softpeg_jax.trainer.episodes.run_episodes`).
         """
         group = EpisodeGroup(episode, final, one(k_start), one(k_ep), one(checked_prev(prev)), one(ctrl_args))
         return unone(run_episodes(env, env_params, [group])[0])

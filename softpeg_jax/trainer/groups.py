@@ -1,7 +1,7 @@
 """A trial's steps for several groups of sessions at once (e.g. the variants of a sweep).
 
 Every group's episodes run on one batched MJX step
-(:func:`~softpeg_jax.pilco.episodes.run_episodes`); ``Trainer.init`` and
+(:func:`~softpeg_jax.trainer.episodes.run_episodes`); ``Trainer.init`` and
 ``Trainer.learn_trial`` are these on one group of one session.
 """
 
@@ -12,9 +12,9 @@ from typing import Any, Sequence
 import jax
 import jax.numpy as jnp
 
-from softpeg_jax.pilco.episodes import run_episodes
+from softpeg_jax.trainer.episodes import run_episodes
 
-Trainer = Any  # a softpeg_jax.pilco.train.Trainer (not imported: train imports this module)
+Trainer = Any  # a softpeg_jax.trainer.train.Trainer (not imported: train imports this module)
 
 
 def one(tree):
@@ -49,7 +49,7 @@ def init_groups(trainers: Sequence[Trainer], keys, env_params, prevs):
     """New sessions of several groups (e.g. variants) and their random trials.
 
     Every group's episodes of a random trial run on one batched MJX step
-    (:func:`~softpeg_jax.pilco.episodes.run_episodes`). ``Trainer.init`` is this
+    (:func:`~softpeg_jax.trainer.episodes.run_episodes`). ``Trainer.init`` is this
     on one group of one session.
 
     Args:

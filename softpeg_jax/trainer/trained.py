@@ -4,7 +4,7 @@ One place for what the trainer, the sweep, the deployment restore and the
 robot adapter share about a learned policy: the :class:`TrainedPolicy`
 pytree, its shape template (:func:`policy_template`, what a checkpoint or a
 saved file is restored into) and the controller a
-:class:`~softpeg_jax.pilco.train_config.TrainConfig` and its parameters make
+:class:`~softpeg_jax.trainer.config.TrainConfig` and its parameters make
 (:func:`trained_controller`). Needs jax and :mod:`softpeg_jax.policy` only; a
 config is read through its ``policy_spec``, ``dims`` and ``spec``.
 """
