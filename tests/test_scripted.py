@@ -12,7 +12,8 @@ import pytest
 import jax
 
 from softpeg_jax.envs import LEARNED, PRIMITIVES, default_params, make_peg_env, precondition
-from softpeg_jax.envs.scripted import jittered_params, run_scripted, run_sequential, scripted_cli
+from softpeg_jax.envs.scripted import jittered_params, run_scripted, run_sequential
+from softpeg_jax.scripted_cli import run as scripted_cli
 
 N = 3
 

@@ -8,7 +8,6 @@ All controllers are traceable ``obs (6,) -> action (2,) [ydot_d, zdot_d]`` (m/s)
 from __future__ import annotations
 
 import functools
-import time
 
 import jax
 import jax.numpy as jnp
@@ -17,7 +16,7 @@ import numpy as np
 import softpeg_jax.envs.primitives as P
 from softpeg_jax.envs.model import PegConfig, default_params, params_batch_shape, validate_params
 from softpeg_jax.envs.peg_env import make_peg_env
-from softpeg_jax.envs.skill_graph import graph_horizons, run_skill_graph, summarise_graph
+from softpeg_jax.envs.skill_graph import graph_horizons, run_skill_graph
 from softpeg_jax.checks import check_count
 
 SPEED = 0.03  # m/s, scripted cruise speed at 20 Hz (1.5 mm per control step)
@@ -154,31 +153,6 @@ def run_scripted(key, n_episodes: int, jitter_m: float = 0.003, config: PegConfi
     hor = None if horizons is None else tuple(int(h) for h in horizons)
     res = make_run_scripted(config, max_attempts, hor)(params, jax.random.split(k_e, n_episodes))
     return (res.inserted, res) if return_result else res.inserted
-
-
-def scripted_cli(args) -> int:
-    """``softpeg scripted --episodes N --seed S --jitter-mm J``; last line success_rate=<x>."""
-    n = int(args.episodes)
-    jit_m = float(args.jitter_mm) * 1e-3
-    print(f"scripted skill graph: episodes={n} seed={args.seed} hole jitter=+-{args.jitter_mm} mm "
-          f"device={jax.devices()[0].device_kind} dtype={jnp.zeros(()).dtype}", flush=True)
-    t0 = time.time()
-    ok, res = run_scripted(jax.random.PRNGKey(int(args.seed)), n, jit_m, return_result=True)
-    ok = np.asarray(ok)
-    dt = time.time() - t0
-    att = np.asarray(res.attempts)
-    ever = np.asarray(res.stage_success)
-    for i, name in enumerate(P.ORDER):
-        print(f"  {name:9s} reached in {ever[:, i].mean():6.1%} of episodes")
-    print(f"  first-attempt success {np.mean(ok & (att == 1)):.3f}, mean attempts {att.mean():.2f}")
-    summ = summarise_graph(res, make_peg_env().config.dt)
-    lo, hi = summ["ci95"]
-    t_ins = summ["time_to_insertion_s"]
-    print(f"  inserted {summ['inserted']}/{summ['runs']} (95 % Wilson {lo:.3f}-{hi:.3f}); time to insertion "
-          f"{'-' if t_ins is None else f'{t_ins:.2f} s'} (mean of the inserted runs)")
-    print(f"  final z (mm): mean {1e3 * np.asarray(res.final_obs)[:, 1].mean():.2f}; wall {dt:.1f} s")
-    print(f"success_rate={ok.mean():.4f}", flush=True)
-    return 0
 
 
 def run_sequential(env, params, key, controllers=None):

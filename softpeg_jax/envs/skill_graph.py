@@ -36,7 +36,7 @@ report shows (host side).
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -140,6 +140,68 @@ def _as_action(out):
     return out[0] if isinstance(out, (tuple, list)) else out
 
 
+class _GraphCarry(NamedTuple):
+    """The skill graph's scan carry (one run)."""
+
+    state: Any  # PegState
+    node: jax.Array  # () int32 current node, ORDER index
+    t_in: jax.Array  # () int32 control steps spent in it
+    attempts: jax.Array  # () int32 graph attempts so far (1 = first)
+    done: jax.Array  # () bool: inserted, or out of attempts
+    inserted: jax.Array  # () bool
+    ever: jax.Array  # (n_nodes,) bool: node finished at least once
+    entered: jax.Array  # (n_nodes,) int32 entries per node
+    finished: jax.Array  # (n_nodes,) int32 finishes per node
+    ins_step: jax.Array  # () int32 step insertion finished at, -1 if not
+    held: jax.Array  # () bool: the current node met its job and holds still
+
+
+def _node_flags(specs, obs):
+    """(n_nodes,) error / finish-ok / precondition flags of every node on obs."""
+    err = jnp.stack([P.error(s, obs) for s in specs])
+    fin = jnp.stack([P.success(s, obs) if s.name == "insertion" else P.transition(s, obs)
+                     for s in specs])
+    pre = jnp.stack([P.precondition(s, obs) for s in specs])
+    return err, fin, pre
+
+
+def _advance(c: _GraphCarry, flags, step_i, horizons, max_attempts: int) -> _GraphCarry:
+    """The graph's bookkeeping after one control step of node ``c.node``.
+
+    A node finishes at its horizon when its transition (insertion: success)
+    holds and the next node's precondition does; it fails on its error
+    condition (nodes after approach) or at its horizon otherwise, and the
+    graph restarts from approach while attempts are left.
+    """
+    err, fin, pre = flags
+    INS = err.shape[0] - 1
+    node, done = c.node, c.done
+    t_in = c.t_in + 1
+    at_end = t_in >= horizons[node]
+    nxt = jnp.minimum(node + 1, INS)
+    ok_end = fin[node] & jnp.where(node < INS, pre[nxt], True)
+    aborted = (node > 0) & err[node]
+    fail = ~done & (aborted | (at_end & ~ok_end))
+    finish_node = ~done & at_end & ok_end
+    ins_now = finish_node & (node == INS)
+    out_of_tries = fail & (c.attempts >= max_attempts)
+    new_node = jnp.where(fail, 0, jnp.where(finish_node, nxt, node))
+    done_new = done | ins_now | out_of_tries
+    moved = ~done_new & (fail | finish_node)
+    return c._replace(
+        node=new_node,
+        t_in=jnp.where(fail | finish_node, 0, t_in),
+        attempts=c.attempts + (fail & ~out_of_tries).astype(jnp.int32),
+        done=done_new,
+        inserted=c.inserted | ins_now,
+        ever=c.ever.at[node].set(c.ever[node] | finish_node),
+        entered=c.entered.at[new_node].add(moved.astype(jnp.int32)),
+        finished=c.finished.at[node].add(finish_node.astype(jnp.int32)),
+        ins_step=jnp.where(ins_now, step_i + 1, c.ins_step),
+        held=c.held & ~(fail | finish_node),  # a node entered anew runs until its job is done
+    )
+
+
 def run_skill_graph(env: PegEnv, params: PegParams, key: jax.Array,
                     controllers: Mapping[str, Callable[[jax.Array], Any]],
                     max_attempts: int = 3, obs_noise: bool = True,
@@ -174,65 +236,32 @@ def run_skill_graph(env: PegEnv, params: PegParams, key: jax.Array,
     modes = jnp.asarray([s.mode for s in specs], jnp.int32)
     total = max_attempts * int(sum(hor))
     k_reset, k_noise = jax.random.split(key)
-    state0 = env.reset(k_reset, params)
     ctrl_fns = [(lambda f: (lambda o: jnp.asarray(_as_action(f(o)), o.dtype)))(controllers[n]) for n in P.ORDER]
-    INS = n_nodes - 1
 
-    def node_flags(obs):
-        """(n_nodes,) error / finish-ok / precondition flags of every node on obs."""
-        err = jnp.stack([P.error(s, obs) for s in specs])
-        fin = jnp.stack([P.success(s, obs) if s.name == "insertion" else P.transition(s, obs)
-                         for s in specs])
-        pre = jnp.stack([P.precondition(s, obs) for s in specs])
-        return err, fin, pre
-
-    def body(carry, xs):
-        st, node, t_in, attempts, done, inserted, ever, entered, finished, ins_step, held = carry
+    def body(c: _GraphCarry, xs):
         k, step_i = xs
-        obs_clean = env.observe(st, params)
-        obs = env.observe(st, params, k) if obs_noise else obs_clean
-        node_done = jnp.stack([P.done(s, obs_clean) for s in specs])[node]
-        held, action = P.hold_when_done(held, node_done, jax.lax.switch(node, ctrl_fns, obs))
-        st_run = env.step(env.set_mode(st, modes[node]), action, params)
-        st = _tree_where(done, st, st_run)
+        obs_clean = env.observe(c.state, params)
+        obs = env.observe(c.state, params, k) if obs_noise else obs_clean
+        node_done = jnp.stack([P.done(s, obs_clean) for s in specs])[c.node]
+        held, action = P.hold_when_done(c.held, node_done, jax.lax.switch(c.node, ctrl_fns, obs))
+        st_run = env.step(env.set_mode(c.state, modes[c.node]), action, params)
+        st = _tree_where(c.done, c.state, st_run)
         obs_new = env.observe(st, params)
-        err, fin, pre = node_flags(obs_new)
-        t_in = t_in + 1
-        at_end = t_in >= horizons_arr[node]
-        nxt = jnp.minimum(node + 1, INS)
-        ok_end = fin[node] & jnp.where(node < INS, pre[nxt], True)
-        aborted = (node > 0) & err[node]
-        fail = ~done & (aborted | (at_end & ~ok_end))
-        finish_node = ~done & at_end & ok_end
-        ever = ever.at[node].set(ever[node] | finish_node)
-        finished = finished.at[node].add(finish_node.astype(jnp.int32))
-        ins_now = finish_node & (node == INS)
-        inserted = inserted | ins_now
-        ins_step = jnp.where(ins_now, step_i + 1, ins_step)
-        out_of_tries = fail & (attempts >= max_attempts)
-        new_node = jnp.where(fail, 0, jnp.where(finish_node, nxt, node))
-        new_t = jnp.where(fail | finish_node, 0, t_in)
-        attempts = attempts + (fail & ~out_of_tries).astype(jnp.int32)
-        done_new = done | ins_now | out_of_tries
-        moved = ~done_new & (fail | finish_node)
-        entered = entered.at[new_node].add(moved.astype(jnp.int32))
-        trace_node = jnp.where(done, -1, node)
-        held = held & ~(fail | finish_node)  # a node entered anew runs until its job is done
-        carry = (st, new_node, new_t, attempts, done_new, inserted, ever, entered, finished, ins_step, held)
-        return carry, (obs_new, trace_node, jnp.where(done, 0.0, action), st.data.qpos)
+        trace_node = jnp.where(c.done, -1, c.node)
+        out = (obs_new, trace_node, jnp.where(c.done, 0.0, action), st.data.qpos)
+        c = _advance(c._replace(state=st, held=held), _node_flags(specs, obs_new), step_i, horizons_arr, max_attempts)
+        return c, out
 
     zi = jnp.zeros((), jnp.int32)
-    carry0 = (state0, zi, zi, jnp.ones((), jnp.int32),
-              jnp.zeros((), bool), jnp.zeros((), bool), jnp.zeros(n_nodes, bool),
-              jnp.zeros(n_nodes, jnp.int32).at[0].set(1), jnp.zeros(n_nodes, jnp.int32),
-              jnp.full((), -1, jnp.int32), jnp.zeros((), bool))
+    carry0 = _GraphCarry(env.reset(k_reset, params), zi, zi, jnp.ones((), jnp.int32),
+                         jnp.zeros((), bool), jnp.zeros((), bool), jnp.zeros(n_nodes, bool),
+                         jnp.zeros(n_nodes, jnp.int32).at[0].set(1), jnp.zeros(n_nodes, jnp.int32),
+                         jnp.full((), -1, jnp.int32), jnp.zeros((), bool))
     keys = jax.random.split(k_noise, total)
-    carry, (obs_tr, node_tr, act_tr, q_tr) = jax.lax.scan(
-        body, carry0, (keys, jnp.arange(total, dtype=jnp.int32)))
-    st, _, _, attempts, _, inserted, ever, entered, finished, ins_step, _ = carry
-    return GraphResult(inserted=inserted, stage_success=ever, stage_attempts=entered,
-                       stage_finishes=finished, attempts=attempts, insert_step=ins_step,
-                       final_obs=env.observe(st, params), final_state=st,
+    c, (obs_tr, node_tr, act_tr, q_tr) = jax.lax.scan(body, carry0, (keys, jnp.arange(total, dtype=jnp.int32)))
+    return GraphResult(inserted=c.inserted, stage_success=c.ever, stage_attempts=c.entered,
+                       stage_finishes=c.finished, attempts=c.attempts, insert_step=c.ins_step,
+                       final_obs=env.observe(c.state, params), final_state=c.state,
                        obs_trace=obs_tr, node_trace=node_tr, action_trace=act_tr,
                        qpos_trace=q_tr)
 

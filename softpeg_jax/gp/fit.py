@@ -196,61 +196,45 @@ def run_optimiser(loss_fn, params0, n_steps, optimiser, learning_rate):
     return best_p, best_v, values
 
 
-def fit_gp_core(key, X, Y, mask, config: GPFitConfig):
-    """:func:`fit_gp` without its argument checks (traceable: for callers that vmap
-    or jit the fit themselves and have checked their inputs)."""
-    dtype = jnp.result_type(X, Y)
-    if not jnp.issubdtype(dtype, jnp.floating):
-        dtype = jnp.float32
-    X = jnp.asarray(X, dtype)
-    Y = jnp.asarray(Y, dtype)
-    mask = jnp.asarray(mask, bool)
-    N, D = X.shape
-    E = Y.shape[1]
+class _Scaled(NamedTuple):
+    """The data as the fit sees it: masked, then z-scored where configured."""
+
+    Xs: jnp.ndarray  # (N, D) inputs, masked rows 0
+    Ys: jnp.ndarray  # (N, E) targets, masked rows 0
+    Xn: jnp.ndarray  # (N, D) scaled inputs
+    Yn: jnp.ndarray  # (N, E) scaled targets
+    x_mean: jnp.ndarray  # (D,) masked statistics of the data
+    x_std: jnp.ndarray
+    y_mean: jnp.ndarray  # (E,)
+    y_std: jnp.ndarray
+    x_shift: jnp.ndarray  # (D,) what was subtracted and divided by (0 / 1 if not normalised)
+    x_scale: jnp.ndarray
+    y_shift: jnp.ndarray  # (E,)
+    y_scale: jnp.ndarray
+
+
+def _scale_data(X, Y, mask, config: GPFitConfig) -> _Scaled:
     Xs = jnp.where(mask[:, None], X, 0.0)
     Ys = jnp.where(mask[:, None], Y, 0.0)
     x_mean, x_std = masked_mean_std(Xs, mask)
     y_mean, y_std = masked_mean_std(Ys, mask)
     if not config.normalise_inputs:
-        x_mean_used, x_scale = jnp.zeros_like(x_mean), jnp.ones_like(x_std)
+        x_shift, x_scale = jnp.zeros_like(x_mean), jnp.ones_like(x_std)
     else:
-        x_mean_used, x_scale = x_mean, x_std
+        x_shift, x_scale = x_mean, x_std
     if not config.normalise_targets:
-        y_mean_used, y_scale = jnp.zeros_like(y_mean), jnp.ones_like(y_std)
+        y_shift, y_scale = jnp.zeros_like(y_mean), jnp.ones_like(y_std)
     else:
-        y_mean_used, y_scale = y_mean, y_std
-    Xn = jnp.where(mask[:, None], (Xs - x_mean_used) / x_scale, 0.0)
-    Yn = jnp.where(mask[:, None], (Ys - y_mean_used) / y_scale, 0.0)
-    # std of the (normalised) data the fit sees: reference scale for init + curb
-    log_ref_x = jnp.log(x_std / x_scale)  # (D,): 0 when normalised
-    log_ref_y = jnp.log(y_std / y_scale)  # (E,)
-    floor = jnp.asarray(config.noise_floor, dtype)
-    p = config.penalty_power
-    sp = config.sparse
-    if sp is None:
-        objective = lambda y, ell, sf2, sn2: nlml(Xn, y, mask, ell, sf2, sn2)  # noqa: E731
-    else:
-        key, k_z = jax.random.split(key)
-        Z, z_mask = select_inducing(k_z, Xs, mask, sp.n_inducing)
-        Zn = jnp.where(z_mask[:, None], (Z - x_mean_used) / x_scale, 0.0)
-        objective = lambda y, ell, sf2, sn2: sparse_nlml(  # noqa: E731
-            Xn, y, mask, Zn, z_mask, ell, sf2, sn2, sp.method, sp.jitter)
+        y_shift, y_scale = y_mean, y_std
+    Xn = jnp.where(mask[:, None], (Xs - x_shift) / x_scale, 0.0)
+    Yn = jnp.where(mask[:, None], (Ys - y_shift) / y_scale, 0.0)
+    return _Scaled(Xs, Ys, Xn, Yn, x_mean, x_std, y_mean, y_std, x_shift, x_scale, y_shift, y_scale)
 
-    def loss_parts(h: GPHyperparams, y):
-        ell = jnp.exp(h.log_lengthscales)
-        sf2 = jnp.exp(2 * h.log_signal_std)
-        sn2 = jnp.exp(2 * h.log_noise_std) + floor
-        val = objective(y, ell, sf2, sn2)
-        pen = jnp.sum(((h.log_lengthscales - log_ref_x) / np.log(config.ls_ratio)) ** p)
-        pen = pen + ((h.log_signal_std - 0.5 * jnp.log(sn2)) / np.log(config.snr_max)) ** p
-        return val, pen
 
-    def fit_one(h0, y):
-        loss = lambda h: sum(loss_parts(h, y))  # noqa: E731
-        best, best_v, _ = run_optimiser(loss, h0, config.n_steps, config.optimiser, config.learning_rate)
-        return best, best_v
-
-    # initial hyperparameters: (R, E, ...)
+def _initial_hyperparams(key, log_ref_x, log_ref_y, config: GPFitConfig, dtype):
+    """(default (E, ...), restarts (R, E, ...)): restart 0 is the default itself,
+    the others it plus ``init_spread`` · N(0, 1) in log space."""
+    E, D = log_ref_y.shape[0], log_ref_x.shape[0]
     R = config.n_restarts
     default = GPHyperparams(
         jnp.broadcast_to(log_ref_x, (E, D)),
@@ -265,37 +249,78 @@ def fit_gp_core(key, X, Y, mask, config: GPFitConfig):
         spread * jax.random.normal(k3, (R, E), dtype),
     )
     pert = jax.tree_util.tree_map(lambda a: a.at[0].set(0.0), pert)
-    h0 = jax.tree_util.tree_map(lambda d, e: d[None] + e, default, pert)
+    return default, jax.tree_util.tree_map(lambda d, e: d[None] + e, default, pert)
 
-    best_h, best_v = jax.vmap(jax.vmap(fit_one, in_axes=(0, 1)), in_axes=(0, None))(h0, Yn)
-    best_v = jnp.where(jnp.isfinite(best_v), best_v, jnp.inf)  # (R, E)
+
+def _best_restart(best_h, best_v, default, mask):
+    """Per output the restart of lowest loss (R, E) → (E, ...); the default
+    where every restart is non-finite or there is no data (the prior GP)."""
+    E = best_v.shape[1]
     r_best = jnp.argmin(best_v, axis=0)  # (E,)
     h = jax.tree_util.tree_map(lambda a: jnp.take_along_axis(
         a, r_best.reshape((1, E) + (1,) * (a.ndim - 2)), axis=0)[0], best_h)
-    # all restarts non-finite (pathological): fall back to the default init
-    # (and no data at all: the defined prior GP with the default hyperparameters)
     all_bad = ~jnp.isfinite(jnp.min(best_v, axis=0)) | ~jnp.any(mask)
     h = jax.tree_util.tree_map(
         lambda a, d: jnp.where(all_bad.reshape((E,) + (1,) * (a.ndim - 1)), d, a), h, default
     )
+    return h, r_best
+
+
+def fit_gp_core(key, X, Y, mask, config: GPFitConfig):
+    """:func:`fit_gp` without its argument checks (traceable: for callers that vmap
+    or jit the fit themselves and have checked their inputs)."""
+    dtype = jnp.result_type(X, Y)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.float32
+    mask = jnp.asarray(mask, bool)
+    d = _scale_data(jnp.asarray(X, dtype), jnp.asarray(Y, dtype), mask, config)
+    # std of the (normalised) data the fit sees: reference scale for init + curb
+    log_ref_x = jnp.log(d.x_std / d.x_scale)  # (D,): 0 when normalised
+    log_ref_y = jnp.log(d.y_std / d.y_scale)  # (E,)
+    floor = jnp.asarray(config.noise_floor, dtype)
+    p = config.penalty_power
+    sp = config.sparse
+    if sp is None:
+        objective = lambda y, ell, sf2, sn2: nlml(d.Xn, y, mask, ell, sf2, sn2)  # noqa: E731
+    else:
+        key, k_z = jax.random.split(key)
+        Z, z_mask = select_inducing(k_z, d.Xs, mask, sp.n_inducing)
+        Zn = jnp.where(z_mask[:, None], (Z - d.x_shift) / d.x_scale, 0.0)
+        objective = lambda y, ell, sf2, sn2: sparse_nlml(  # noqa: E731
+            d.Xn, y, mask, Zn, z_mask, ell, sf2, sn2, sp.method, sp.jitter)
+
+    def loss(h: GPHyperparams, y):
+        sn2 = jnp.exp(2 * h.log_noise_std) + floor
+        val = objective(y, jnp.exp(h.log_lengthscales), jnp.exp(2 * h.log_signal_std), sn2)
+        pen = jnp.sum(((h.log_lengthscales - log_ref_x) / np.log(config.ls_ratio)) ** p)
+        pen = pen + ((h.log_signal_std - 0.5 * jnp.log(sn2)) / np.log(config.snr_max)) ** p
+        return val + pen
+
+    def fit_one(h0, y):
+        best, best_v, _ = run_optimiser(lambda h: loss(h, y), h0, config.n_steps, config.optimiser,
+                                        config.learning_rate)
+        return best, best_v
+
+    default, h0 = _initial_hyperparams(key, log_ref_x, log_ref_y, config, dtype)
+    best_h, best_v = jax.vmap(jax.vmap(fit_one, in_axes=(0, 1)), in_axes=(0, None))(h0, d.Yn)
+    best_v = jnp.where(jnp.isfinite(best_v), best_v, jnp.inf)  # (R, E)
+    h, r_best = _best_restart(best_h, best_v, default, mask)
 
     ell_n = jnp.exp(h.log_lengthscales)
     sf2_n = jnp.exp(2 * h.log_signal_std)
     sn2_n = jnp.exp(2 * h.log_noise_std) + floor
     final_nlml = jax.vmap(lambda e, s_, n_, y: objective(y, e, s_, n_), in_axes=(0, 0, 0, 1))(
-        ell_n, sf2_n, sn2_n, Yn
+        ell_n, sf2_n, sn2_n, d.Yn
     )
-    final_loss = jnp.min(best_v, axis=0)
-    ell = ell_n * x_scale[None, :]
-    sf2 = sf2_n * y_scale**2
-    sn2 = sn2_n * y_scale**2
+    ell = ell_n * d.x_scale[None, :]
+    sf2 = sf2_n * d.y_scale**2
+    sn2 = sn2_n * d.y_scale**2
     if sp is None:
-        model = make_gp_model(Xs, Ys, mask, ell, sf2, sn2, y_mean_used)
+        model = make_gp_model(d.Xs, d.Ys, mask, ell, sf2, sn2, d.y_shift)
     else:
-        model = sparse_gp_model(Xs, Ys, mask, Z, z_mask, ell, sf2, sn2, y_mean_used, sp.method, sp.jitter)
-    info = GPFitInfo(
-        final_nlml, final_loss, best_v, r_best, h, ell, sf2, sn2, x_mean, x_std, y_mean, y_std
-    )
+        model = sparse_gp_model(d.Xs, d.Ys, mask, Z, z_mask, ell, sf2, sn2, d.y_shift, sp.method, sp.jitter)
+    info = GPFitInfo(final_nlml, jnp.min(best_v, axis=0), best_v, r_best, h, ell, sf2, sn2,
+                     d.x_mean, d.x_std, d.y_mean, d.y_std)
     return model, info
 
 

@@ -42,6 +42,92 @@ def _inverse_psd_plus_identity(B):
     return spd_inverse(symmetrise(B) + _B_JITTER * eye)
 
 
+def _input_inverses(lengthscales, s, iu, ju):
+    """Every D x D inverse of one moment-matching call, in one batched spd_inverse.
+
+    Per output a, ``B_a = Λ_a^-½ Σ Λ_a^-½ + I`` (first moments); per pair
+    (a, b) (diagonal pairs first, then a < b), ``B_ab = D_ab^½ Σ D_ab^½ + I``
+    with ``D_ab = Λ_a⁻¹ + Λ_b⁻¹``. One call instead of three: spd_inverse is a
+    chain of n small kernels (its sweeps), and on a GPU at these sizes the
+    number of kernels, not their size, is what costs (docs/benchmarks.md).
+
+    Args: lengthscales (E, D); s (D, D); iu, ju the output pairs a < b.
+    Returns: Λ⁻¹ (E, D), D_ab^½ (P, D) with P = E(E+1)/2, B⁻¹ (E + P, D, D),
+    ½ log|B| (E + P,).
+    """
+    eye = jnp.eye(s.shape[-1], dtype=s.dtype)
+    il = 1.0 / lengthscales  # (E, D) Λ^-½
+    iell2 = lengthscales ** -2  # (E, D) Λ⁻¹
+    dh = jnp.concatenate([jnp.sqrt(2.0 * iell2), jnp.sqrt(iell2[iu] + iell2[ju])])  # (P, D) D_ab^½
+    scales = jnp.concatenate([il, dh])  # (E + P, D)
+    B_inv, half_logdet = _inverse_psd_plus_identity(scales[:, :, None] * s[None] * scales[:, None, :] + eye)
+    return iell2, dh, B_inv, half_logdet
+
+
+def _first_moments(nu, fmask, lengthscales, signal_var, beta, B_inv, half_logdet):
+    """Means (E,) and ``Σ⁻¹cov[x̃, f]`` rows (E, D) from ν (N, D) and the B_a⁻¹ (E, D, D)."""
+
+    def first(il_a, sf2, b, Bi, hl):
+        inn = nu * il_a  # Λ^-½ ν
+        t = inn @ Bi  # B⁻¹ Λ^-½ ν (B symmetric)
+        q = sf2 * jnp.exp(-0.5 * jnp.sum(inn * t, axis=1) - hl) * fmask
+        bq = b * q
+        return jnp.sum(bq), (t * il_a).T @ bq  # (Σ+Λ)⁻¹ν = Λ^-½ B⁻¹ Λ^-½ ν
+
+    return jax.vmap(first)(1.0 / lengthscales, signal_var, beta, B_inv, half_logdet)
+
+
+def _pair_factors(nu, mask, ia, ib, dh_ab, Bi, hl, lk_a, lk_b):
+    """(c, d, U, V) with Q_ij = exp(c_i + d_j + U_i·V_j)
+    = k_a(x_i, μ) k_b(x_j, μ) |R|^-½ exp(½ z_ijᵀ R⁻¹Σ z_ij) (masked rows: 0)."""
+    u = nu * (ia / dh_ab)
+    v = nu * (ib / dh_ab)
+    Pu = u - u @ Bi  # (I − B⁻¹) u
+    Pv = v - v @ Bi
+    c = lk_a + 0.5 * jnp.sum(u * Pu, axis=1) - hl
+    d = lk_b + 0.5 * jnp.sum(v * Pv, axis=1)
+    off = masked_offset(c.dtype)
+    return jnp.where(mask, c, off), jnp.where(mask, d, off), u, Pv
+
+
+def _second_moments(nu, mask, lengthscales, signal_var, beta, iK, iell2, dh, B_inv, half_logdet, iu, ju):
+    """``E[f_a f_b]`` (E, E) over the upper triangle of output pairs.
+
+    Diagonal pairs a = b carry the posterior-variance term
+    ``s_a² − tr(iK_a Q_aa)`` (``iK`` given); the off-diagonal ones need only
+    ``β_aᵀ Q_ab β_b``, so iK (E, N, N) is read E times, not E(E+1)/2 (and never
+    gathered per pair). Q itself is never stored for the backward pass (see
+    pair_sums). A buffer filled from the front has its masked rows last: the
+    fused kernel then visits only the tiles of rows below n_live (the dense
+    path ignores it).
+    """
+    E = beta.shape[0]
+    dtype = nu.dtype
+    log_k = jnp.log(signal_var)[:, None] - 0.5 * jnp.sum(
+        (nu[None, :, :] / lengthscales[:, None, :]) ** 2, axis=-1
+    )  # (E, N): log k_a(x̃_i, μ)
+    with_var = iK is not None
+    n_live = live_rows(mask)
+
+    def same_pair(ia, dh_ab, Bi, hl, lk, b, iKa):
+        return pair_sums(*_pair_factors(nu, mask, ia, ia, dh_ab, Bi, hl, lk, lk), b, b,
+                         iKa if with_var else None, n_live=n_live)
+
+    def cross_pair(ia, ib, dh_ab, Bi, hl, lk_a, lk_b, b_a, b_b):
+        return pair_sums(*_pair_factors(nu, mask, ia, ib, dh_ab, Bi, hl, lk_a, lk_b), b_a, b_b, n_live=n_live)[0]
+
+    iK_arg = iK.astype(dtype) if with_var else jnp.zeros((), dtype)
+    diag_vals, trs = jax.vmap(same_pair, in_axes=(0, 0, 0, 0, 0, 0, 0 if with_var else None))(
+        iell2, dh[:E], B_inv[E:2 * E], half_logdet[E:2 * E], log_k, beta, iK_arg)
+    diag_term = diag_vals + (signal_var - trs if with_var else 0.0)
+    M2 = jnp.diag(diag_term)
+    if E > 1:
+        off = jax.vmap(cross_pair)(iell2[iu], iell2[ju], dh[E:], B_inv[2 * E:], half_logdet[2 * E:],
+                                   log_k[iu], log_k[ju], beta[iu], beta[ju])
+        M2 = M2.at[iu, ju].set(off).at[ju, iu].set(off)
+    return M2
+
+
 @jax.jit
 def moment_match(
     X: jnp.ndarray,
@@ -73,78 +159,13 @@ def moment_match(
     beta = beta.astype(dtype)
     lengthscales = lengthscales.astype(dtype)
     signal_var = signal_var.astype(dtype)
-    D = X.shape[1]
     E = beta.shape[0]
-    eye = jnp.eye(D, dtype=dtype)
-    fmask = mask.astype(dtype)
     nu = jnp.where(mask[:, None], X, m[None, :]) - m[None, :]  # (N, D)
-
     iu, ju = np.triu_indices(E, k=1)  # off-diagonal output pairs a < b
 
-    # ---- every D x D inverse of this call in one batched spd_inverse -------
-    # Per output a, B_a = Λ_a^-½ Σ Λ_a^-½ + I (first moments); per pair (a, b)
-    # (diagonal pairs first, then a < b), B_ab = D_ab^½ Σ D_ab^½ + I with
-    # D_ab = Λ_a⁻¹ + Λ_b⁻¹. One call instead of three: spd_inverse is a chain
-    # of n small kernels (its sweeps), and on a GPU at these sizes the number
-    # of kernels, not their size, is what costs (README "Benchmarks").
-    il = 1.0 / lengthscales  # (E, D) Λ^-½
-    iell2 = lengthscales ** -2  # (E, D) Λ⁻¹
-    dh = jnp.concatenate([jnp.sqrt(2.0 * iell2), jnp.sqrt(iell2[iu] + iell2[ju])])  # (P, D) D_ab^½
-    scales = jnp.concatenate([il, dh])  # (E + P, D), P = E(E+1)/2
-    B_inv, half_logdet = _inverse_psd_plus_identity(scales[:, :, None] * s[None] * scales[:, None, :] + eye)
-
-    # ---- first moments and input-output covariance -----------------------
-    def first(il_a, sf2, b, Bi, hl):
-        inn = nu * il_a  # Λ^-½ ν
-        t = inn @ Bi  # B⁻¹ Λ^-½ ν (B symmetric)
-        q = sf2 * jnp.exp(-0.5 * jnp.sum(inn * t, axis=1) - hl) * fmask
-        bq = b * q
-        return jnp.sum(bq), (t * il_a).T @ bq  # (Σ+Λ)⁻¹ν = Λ^-½ B⁻¹ Λ^-½ ν
-
-    mean, io = jax.vmap(first)(il, signal_var, beta, B_inv[:E], half_logdet[:E])  # (E,), (E, D)
-
-    # ---- second moments over the upper triangle of output pairs -----------
-    log_k = jnp.log(signal_var)[:, None] - 0.5 * jnp.sum(
-        (nu[None, :, :] / lengthscales[:, None, :]) ** 2, axis=-1
-    )  # (E, N): log k_a(x̃_i, μ)
-    with_var = iK is not None
-
-    def pair_factors(ia, ib, dh_ab, Bi, hl, lk_a, lk_b):
-        """(c, d, U, V) with Q_ij = exp(c_i + d_j + U_i·V_j)
-        = k_a(x_i, μ) k_b(x_j, μ) |R|^-½ exp(½ z_ijᵀ R⁻¹Σ z_ij) (masked rows: 0)."""
-        u = nu * (ia / dh_ab)
-        v = nu * (ib / dh_ab)
-        Pu = u - u @ Bi  # (I − B⁻¹) u
-        Pv = v - v @ Bi
-        c = lk_a + 0.5 * jnp.sum(u * Pu, axis=1) - hl
-        d = lk_b + 0.5 * jnp.sum(v * Pv, axis=1)
-        off = masked_offset(c.dtype)
-        return jnp.where(mask, c, off), jnp.where(mask, d, off), u, Pv
-
-    # Diagonal pairs a = b carry the posterior-variance term tr(iK_a Q_aa); the
-    # off-diagonal ones need only β_aᵀ Q_ab β_b, so iK (E, N, N) is read E times,
-    # not E(E+1)/2 (and never gathered per pair). Q itself is never stored for
-    # the backward pass (see pair_sums).
-    # A buffer filled from the front has its masked rows last: the fused kernel
-    # then visits only the tiles of rows below n_live (the dense path ignores it).
-    n_live = live_rows(mask)
-
-    def same_pair(ia, dh_ab, Bi, hl, lk, b, iKa):
-        return pair_sums(*pair_factors(ia, ia, dh_ab, Bi, hl, lk, lk), b, b, iKa if with_var else None,
-                         n_live=n_live)
-
-    def cross_pair(ia, ib, dh_ab, Bi, hl, lk_a, lk_b, b_a, b_b):
-        return pair_sums(*pair_factors(ia, ib, dh_ab, Bi, hl, lk_a, lk_b), b_a, b_b, n_live=n_live)[0]
-
-    iK_arg = iK.astype(dtype) if with_var else jnp.zeros((), dtype)
-    diag_vals, trs = jax.vmap(same_pair, in_axes=(0, 0, 0, 0, 0, 0, 0 if with_var else None))(
-        iell2, dh[:E], B_inv[E:2 * E], half_logdet[E:2 * E], log_k, beta, iK_arg)
-    diag_term = diag_vals + (signal_var - trs if with_var else 0.0)
-    M2 = jnp.diag(diag_term)
-    if E > 1:
-        off = jax.vmap(cross_pair)(iell2[iu], iell2[ju], dh[E:], B_inv[2 * E:], half_logdet[2 * E:],
-                                   log_k[iu], log_k[ju], beta[iu], beta[ju])
-        M2 = M2.at[iu, ju].set(off).at[ju, iu].set(off)
+    iell2, dh, B_inv, half_logdet = _input_inverses(lengthscales, s, iu, ju)
+    mean, io = _first_moments(nu, mask.astype(dtype), lengthscales, signal_var, beta, B_inv[:E], half_logdet[:E])
+    M2 = _second_moments(nu, mask, lengthscales, signal_var, beta, iK, iell2, dh, B_inv, half_logdet, iu, ju)
     cov = symmetrise(M2 - jnp.outer(mean, mean))
     return mean, cov, io.T
 

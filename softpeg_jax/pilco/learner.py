@@ -50,6 +50,7 @@ the peg-in-hole trainer (:mod:`softpeg_jax.trainer.train`) is built from them.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Callable, NamedTuple, Optional, Tuple
 
 import jax
@@ -253,107 +254,128 @@ def check_task(config: LearnerConfig, task: Task) -> None:
     check_reward_args(task.target, task.weights, R)
 
 
+# The learner's functions: module-level, each taking the static config first;
+# make_learner binds it. The arrays follow JAX's default float when called.
+
+
+def _dtype():
+    return jnp.zeros(()).dtype
+
+
+def _angles(config: LearnerConfig):
+    return () if config.inputs is None else config.inputs.angle_idx
+
+
+def _task_arrays(config: LearnerConfig, norm: Normaliser, task: Task):
+    """The task's (m0, s0, target, weights) in the normalised coordinates."""
+    as_float = lambda a: jnp.asarray(a, _dtype())  # noqa: E731
+    return normalise_task(norm, as_float(task.m0), as_float(task.s0), as_float(task.target),
+                          as_float(task.weights), 2 * len(_angles(config)))
+
+
+def _start_shift(config: LearnerConfig, m0):
+    """(D,) the normaliser's shift before any data: m0 (angles 0), or 0 when not normalising."""
+    angles = _angles(config)
+    shift = jnp.asarray(m0, _dtype()) if config.normalise else jnp.zeros((config.state_dim,), _dtype())
+    return shift.at[jnp.asarray(angles)].set(0.0) if angles else shift
+
+
+def _initial_policy(config: LearnerConfig, key, norm: Normaliser, task: Task):
+    nm0, ns0, _, _ = _task_arrays(config, norm, task)
+    inits = restart_inits(key, config.policy_spec, nm0, ns0, 1, task.restarts, config.inputs)
+    return jax.tree_util.tree_map(lambda a: a[0], inits)
+
+
+def _gp_data(config: LearnerConfig, buffer: Buffer, norm: Normaliser):
+    """(X (N, gp_input_dim), Y (N, D)): the buffer's rows as the GP sees them."""
+    X, Y = normalise_data(buffer, norm)
+    if config.inputs is not None:
+        X = jnp.concatenate([config.inputs.gp_input(X[:, :config.state_dim]), X[:, config.state_dim:]], axis=-1)
+        X = jnp.where(buffer.mask[:, None], X, 0.0)
+    return X, Y
+
+
+def _init(config: LearnerConfig, key, task: Task) -> LearnerState:
+    if not isinstance(key, jax.core.Tracer):
+        check_task(config, task)
+    D, dtype = config.state_dim, _dtype()
+    key, k_pol = jax.random.split(key)
+    buffer = empty_buffer(config.capacity, D, config.action_dim, dtype)
+    norm = Normaliser(_start_shift(config, task.m0), jnp.ones((D,), dtype))
+    gp_dim = config.gp_input_dim
+    one = jnp.ones((D,), dtype)
+    rows = config.gp.model_rows or config.capacity  # a sparse GP's model has its M inducing rows
+    prior = make_gp_model(jnp.zeros((rows, gp_dim), dtype), jnp.zeros((rows, D), dtype),
+                          jnp.zeros((rows,), bool), jnp.ones((D, gp_dim), dtype), one, 1e-2 * one)
+    zero = jnp.zeros((), jnp.int32)
+    return LearnerState(key, buffer, norm, _initial_policy(config, k_pol, norm, task), prior, zero, zero)
+
+
+def _add_rollout(config: LearnerConfig, state: LearnerState, states, actions, valid=None) -> LearnerState:
+    T, D, F = config.horizon, config.state_dim, config.action_dim
+    check_shape("states (T+1, D): x_0..x_T", states, (T + 1, D))
+    check_shape("actions (T, F): u_0..u_{T-1}", actions, (T, F))
+    start = (state.n_rollouts % config.max_rollouts) * T
+    buffer, _ = buffer_add(state.buffer, jnp.asarray(states, _dtype()), jnp.asarray(actions, _dtype()), start, valid)
+    return state._replace(buffer=buffer, n_rollouts=state.n_rollouts + 1)
+
+
+def _improve(config: LearnerConfig, state: LearnerState, task: Task):
+    key, k_fit, k_opt, k_pol = jax.random.split(state.key, 4)
+    first = state.n_improved == 0
+    m0 = jnp.asarray(task.m0, _dtype())
+    norm = state.norm
+    if config.normalise:
+        norm = tree_where(first, fit_normaliser(state.buffer, _start_shift(config, m0), _angles(config)), norm)
+    previous = tree_where(first, _initial_policy(config, k_pol, norm, task), state.params)
+    X, Y = _gp_data(config, state.buffer, norm)
+    gp, gp_ok = guarded_fit(k_fit, X, Y, state.buffer.mask, config.gp, state.gp)
+    nm0, ns0, ntarget, nweights = _task_arrays(config, norm, task)
+    params, predicted, ok = guarded_improve(k_opt, gp, config.policy_spec, nm0, ns0, ntarget, nweights, config.opt,
+                                            previous, task.restarts, config.inputs)
+    info = ImproveInfo(predicted, gp_ok, ok, gp.lengthscales, gp.signal_var, gp.noise_var)
+    return state._replace(key=key, norm=norm, params=params, gp=gp, n_improved=state.n_improved + 1), info
+
+
+def _act(config: LearnerConfig, state: LearnerState, x):
+    xn = (jnp.asarray(x, _dtype()) - state.norm.shift) / state.norm.scale
+    xn = xn if config.inputs is None else config.inputs.policy_input(xn)
+    return policy_action_core(config.policy_spec, state.params, xn)
+
+
+def _random_action(config: LearnerConfig, key):
+    u = jnp.asarray(np.asarray(config.u_max), _dtype())
+    return jax.random.uniform(key, (config.action_dim,), _dtype(), -u, u)
+
+
+def _predict(config: LearnerConfig, state: LearnerState, task: Task) -> Trajectory:
+    norm = state.norm
+    nm0, ns0, ntarget, nweights = _task_arrays(config, norm, task)
+    traj = rollout_core(state.gp, config.policy_spec, state.params, nm0, ns0, config.horizon, ntarget, nweights,
+                        False, config.inputs)
+    return traj._replace(means=traj.means * norm.scale + norm.shift,
+                         covs=traj.covs * jnp.outer(norm.scale, norm.scale))
+
+
+def _episode_return(config: LearnerConfig, states, task: Task):
+    z = jnp.asarray(states, _dtype())
+    z = z if config.inputs is None else config.inputs.features(z)
+    zero = jnp.zeros((z.shape[-1], z.shape[-1]), z.dtype)
+    r = jax.vmap(lambda zt: expected_reward_core(zt, zero, task.target, task.weights)[0])(z[1:])
+    return jnp.sum(r)
+
+
 def make_learner(config: LearnerConfig) -> Learner:
     """Build the pure functions of a PILCO learner described by ``config``.
 
-    Returns a :class:`Learner`. The arrays follow JAX's default float: enable
+    Returns a :class:`Learner` whose functions are this module's, bound to
+    ``config``. The arrays follow JAX's default float: enable
     ``jax_enable_x64`` before calling (a warning says so once otherwise).
     """
     warn_float32("make_learner", jnp.zeros(()))
-    D, F, T = config.state_dim, config.action_dim, config.horizon
-    spec = config.policy_spec
-    inputs = config.inputs
-    angles = () if inputs is None else inputs.angle_idx
-    n_extra = 2 * len(angles)
-    u_max = np.asarray(config.u_max)
-
-    def dtype():
-        return jnp.zeros(()).dtype
-
-    def start_shift(m0):
-        shift = jnp.asarray(m0, dtype()) if config.normalise else jnp.zeros((D,), dtype())
-        return shift.at[jnp.asarray(angles)].set(0.0) if angles else shift
-
-    def policy_x(norm, x):
-        xn = (x - norm.shift) / norm.scale
-        return xn if inputs is None else inputs.policy_input(xn)
-
-    def initial_policy(key, norm, task):
-        nm0, ns0, _, _ = normalise_task(norm, jnp.asarray(task.m0, dtype()), jnp.asarray(task.s0, dtype()),
-                                        jnp.asarray(task.target, dtype()), jnp.asarray(task.weights, dtype()),
-                                        n_extra)
-        inits = restart_inits(key, spec, nm0, ns0, 1, task.restarts, inputs)
-        return jax.tree_util.tree_map(lambda a: a[0], inits)
-
-    def gp_data(buffer, norm):
-        X, Y = normalise_data(buffer, norm)
-        if inputs is not None:
-            X = jnp.concatenate([inputs.gp_input(X[:, :D]), X[:, D:]], axis=-1)
-            X = jnp.where(buffer.mask[:, None], X, 0.0)
-        return X, Y
-
-    def init(key, task: Task) -> LearnerState:
-        if not isinstance(key, jax.core.Tracer):
-            check_task(config, task)
-        key, k_pol = jax.random.split(key)
-        buffer = empty_buffer(config.capacity, D, F, dtype())
-        norm = Normaliser(start_shift(task.m0), jnp.ones((D,), dtype()))
-        gp_dim = config.gp_input_dim
-        one = jnp.ones((D,), dtype())
-        rows = config.gp.model_rows or config.capacity  # a sparse GP's model has its M inducing rows
-        prior = make_gp_model(jnp.zeros((rows, gp_dim), dtype()), jnp.zeros((rows, D), dtype()),
-                              jnp.zeros((rows,), bool), jnp.ones((D, gp_dim), dtype()), one, 1e-2 * one)
-        zero = jnp.zeros((), jnp.int32)
-        return LearnerState(key, buffer, norm, initial_policy(k_pol, norm, task), prior, zero, zero)
-
-    def add_rollout(state: LearnerState, states, actions, valid=None) -> LearnerState:
-        check_shape("states (T+1, D): x_0..x_T", states, (T + 1, D))
-        check_shape("actions (T, F): u_0..u_{T-1}", actions, (T, F))
-        start = (state.n_rollouts % config.max_rollouts) * T
-        buffer, _ = buffer_add(state.buffer, jnp.asarray(states, dtype()), jnp.asarray(actions, dtype()), start, valid)
-        return state._replace(buffer=buffer, n_rollouts=state.n_rollouts + 1)
-
-    def improve(state: LearnerState, task: Task):
-        key, k_fit, k_opt, k_pol = jax.random.split(state.key, 4)
-        first = state.n_improved == 0
-        m0, s0 = jnp.asarray(task.m0, dtype()), jnp.asarray(task.s0, dtype())
-        norm = state.norm
-        if config.normalise:
-            norm = tree_where(first, fit_normaliser(state.buffer, start_shift(m0), angles), norm)
-        previous = tree_where(first, initial_policy(k_pol, norm, task), state.params)
-        X, Y = gp_data(state.buffer, norm)
-        gp, gp_ok = guarded_fit(k_fit, X, Y, state.buffer.mask, config.gp, state.gp)
-        nm0, ns0, ntarget, nweights = normalise_task(norm, m0, s0, jnp.asarray(task.target, dtype()),
-                                                     jnp.asarray(task.weights, dtype()), n_extra)
-        params, predicted, ok = guarded_improve(k_opt, gp, spec, nm0, ns0, ntarget, nweights, config.opt,
-                                                previous, task.restarts, inputs)
-        info = ImproveInfo(predicted, gp_ok, ok, gp.lengthscales, gp.signal_var, gp.noise_var)
-        return state._replace(key=key, norm=norm, params=params, gp=gp, n_improved=state.n_improved + 1), info
-
-    def act(state: LearnerState, x):
-        return policy_action_core(spec, state.params, policy_x(state.norm, jnp.asarray(x, dtype())))
-
-    def random_action(key):
-        u = jnp.asarray(u_max, dtype())
-        return jax.random.uniform(key, (F,), dtype(), -u, u)
-
-    def predict(state: LearnerState, task: Task) -> Trajectory:
-        norm = state.norm
-        nm0, ns0, ntarget, nweights = normalise_task(norm, jnp.asarray(task.m0, dtype()), jnp.asarray(task.s0, dtype()),
-                                                     jnp.asarray(task.target, dtype()),
-                                                     jnp.asarray(task.weights, dtype()), n_extra)
-        traj = rollout_core(state.gp, spec, state.params, nm0, ns0, T, ntarget, nweights, False, inputs)
-        return traj._replace(means=traj.means * norm.scale + norm.shift,
-                             covs=traj.covs * jnp.outer(norm.scale, norm.scale))
-
-    def episode_return(states, task: Task):
-        z = jnp.asarray(states, dtype())
-        z = z if inputs is None else inputs.features(z)
-        zero = jnp.zeros((z.shape[-1], z.shape[-1]), z.dtype)
-        r = jax.vmap(lambda zt: expected_reward_core(zt, zero, task.target, task.weights)[0])(z[1:])
-        return jnp.sum(r)
-
-    return Learner(init, add_rollout, improve, act, random_action, predict, episode_return, config)
+    bind = lambda f: functools.partial(f, config)  # noqa: E731
+    return Learner(bind(_init), bind(_add_rollout), bind(_improve), bind(_act), bind(_random_action),
+                   bind(_predict), bind(_episode_return), config)
 
 
 # --------------------------------------------------------------------------- rollout sources
