@@ -57,16 +57,9 @@ from softpeg_jax.names import LEARNED, VARIANTS
 
 from .interface import RobotError
 from .runinfo import DEFAULT_LEARN_HZ, LEARN_FILE
-from .skills import (
-    REAL_ROBOT_HORIZONS,
-    LoadedPolicy,
-    Observer,
-    SkillConfig,
-    lift,
-    reach_start,
-    run_primitive,
-    warm_up,
-)
+from .moves import lift
+from .rollout import REAL_ROBOT_HORIZONS, LoadedPolicy, Observer, SkillConfig, run_primitive, warm_up
+from .skills import reach_start
 
 _TRIAL_RE = re.compile(r"^trial_(\d{3})\.npz$")
 _POLICY_RE = re.compile(r"^policy_(\d{3})\.npz$")
@@ -203,7 +196,7 @@ def load_learned_policy(out_dir: str | os.PathLike, primitive: str, variant: str
       variant: if given, the session must have learned this variant.
 
     Returns:
-      :class:`~.skills.LoadedPolicy` (horizon = the session's T, its control_hz).
+      :class:`~.rollout.LoadedPolicy` (horizon = the session's T, its control_hz).
 
     Raises:
       RobotError: no session, no learning trial yet, another variant, or damaged files.

@@ -17,7 +17,7 @@ from softpeg_jax.names import LEARNED
 from .interface import RobotError
 from .learn import latest_policy_file, load_learned_policy
 from .runinfo import LEARN_FILE, RunSettings, read_run_settings
-from .skills import LoadedPolicy, warmed
+from .rollout import LoadedPolicy, warmed
 
 
 def load_policies(run_dir, settings: RunSettings, variant: str, session: int = 0, primitives=LEARNED) -> dict:
@@ -30,7 +30,7 @@ def load_policies(run_dir, settings: RunSettings, variant: str, session: int = 0
       primitives: which learned primitives.
 
     Returns:
-      {primitive: :class:`~.skills.LoadedPolicy`} with the folder's horizons and rate.
+      {primitive: :class:`~.rollout.LoadedPolicy`} with the folder's horizons and rate.
 
     Raises:
       ValueError: a primitive or variant the folder lacks, or a damaged checkpoint.

@@ -164,7 +164,7 @@ def left_operating_range(plan: EpisodePlan, specs: Sequence, before, after):
     observation before any of its control steps (its start included), or the
     one after its last, is outside the spec's operating box (or not finite):
     the observations its controller saw, as the robot's skill runner checks
-    them (:func:`softpeg_jax.robot.skills.run_primitive`; the simulated
+    them (:func:`softpeg_jax.robot.rollout.run_primitive`; the simulated
     :func:`~softpeg_jax.envs.skill_graph.run_skill_graph` checks the state
     after every step).
 
