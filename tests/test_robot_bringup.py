@@ -79,12 +79,12 @@ def test_robot_check_measures_the_surface_and_writes_a_calibration_that_run_take
     # robot run / learn take it; an explicit flag that differs is refused in one line
     data = bringup.read_calibration(out, "rosbridge")
     assert data["hole"] == cal["hole"]
-    from softpeg_jax.robot import cli as robot_cli
+    from softpeg_jax.robot import cli_args
 
     args = cli.build_parser().parse_args(["robot", "learn", "--primitive", "fit", "--backend", "rosbridge",
                                           "--out", str(tmp_path / "s"), "--calibration", str(out)])
-    assert robot_cli._apply_calibration(args) is None
-    rc_cfg = robot_cli.rosbridge_config(args)
+    assert cli_args.apply_calibration(args) is None
+    rc_cfg = cli_args.rosbridge_config(args)
     assert rc_cfg.hole_position == tuple(cal["hole"]) and (rc_cfg.cmd_y_axis, rc_cfg.pose_y_axis) == ("-y", "-y")
     rc = cli.main(["robot", "run", *ros_flags(1, hole="0.5,0.1,0.3"), "--run", str(tmp_path),
                    "--calibration", str(out)])
@@ -149,14 +149,14 @@ def test_ctrl_c_during_the_check_stops_the_arm_and_writes_nothing(tmp_path, caps
 
 
 def test_a_failed_graph_prints_the_reason(tmp_path, capsys, monkeypatch):
-    from softpeg_jax.robot import cli as robot_cli
+    from softpeg_jax.robot import cli_run
 
     failed = skills.RobotGraphResult(False, {"fit": 1}, [skills.PrimitiveResult(
         "fit", "fail", np.zeros((1, 6)), np.zeros((0, 2)), "pre-condition not met at the start")], "fit")
     monkeypatch.setattr(skills, "run_robot_skill_graph", lambda *a, **k: failed)
     args = types.SimpleNamespace(out=str(tmp_path / "out"), rate=5.0)
     pols = {p: skills.LoadedPolicy(lambda obs: np.zeros(2), 3, 5.0, "test") for p in skills.LEARNED}
-    rc = robot_cli._run_graph(args, KinematicBackend(), RATE5, skills.SkillConfig(rate=5.0), pols)
+    rc = cli_run.run_graph(args, KinematicBackend(), RATE5, skills.SkillConfig(rate=5.0), pols)
     assert rc == 1
     assert "failed at fit (pre-condition not met at the start)" in capsys.readouterr().out
 
@@ -181,7 +181,7 @@ def test_a_failed_check_leaves_an_existing_calibration_untouched(tmp_path, capsy
 def test_a_hung_bridge_is_reported_as_sent_not_confirmed(tmp_path, capsys, monkeypatch):
     """Frozen bridge (socket open, nothing read): the stop goes to the socket, but no pose
     confirms it: 'sent, not confirmed' with the time, exit 5, summary.json says so."""
-    from softpeg_jax.robot import cli as robot_cli
+    from softpeg_jax.robot import cli_run
 
     with bridge(pose_hz=5.0) as (fx, b):
         def graph(robot, *a, **k):
@@ -192,7 +192,7 @@ def test_a_hung_bridge_is_reported_as_sent_not_confirmed(tmp_path, capsys, monke
         monkeypatch.setattr(skills, "run_robot_skill_graph", graph)
         args = types.SimpleNamespace(out=str(tmp_path / "out"), rate=5.0)
         pols = {p: skills.LoadedPolicy(lambda obs: np.zeros(2), 3, 5.0, "test") for p in skills.LEARNED}
-        rc = robot_cli._run_graph(args, b, RATE5, skills.SkillConfig(rate=5.0), pols)
+        rc = cli_run.run_graph(args, b, RATE5, skills.SkillConfig(rate=5.0), pols)
         unread_zero = [m for m in fx.unread if m.get("op") == "publish" and m["topic"] == BASE.cmd_topic
                        and np.allclose(fx.task_velocity(m["msg"]), 0.0)]
         last_read = fx.twists()[-1][2]
@@ -214,7 +214,7 @@ def test_a_stop_the_arm_obeys_is_confirmed_by_its_poses(tmp_path):
 
 
 def test_a_bridge_gone_for_good_is_not_delivered_exit_6_said_once(tmp_path, capsys, monkeypatch):
-    from softpeg_jax.robot import cli as robot_cli
+    from softpeg_jax.robot import cli_run
 
     fx = RosbridgeFixture(BASE, KinematicArm(y=-0.01, z=0.01)).start()
     b = RosbridgeBackend(dataclasses.replace(BASE, port=fx.port))
@@ -229,7 +229,7 @@ def test_a_bridge_gone_for_good_is_not_delivered_exit_6_said_once(tmp_path, caps
     args = types.SimpleNamespace(out=str(tmp_path / "out"), rate=10.0)
     pols = {p: skills.LoadedPolicy(lambda obs: np.zeros(2), 3, 10.0, "test") for p in skills.LEARNED}
     try:
-        rc = robot_cli._run_graph(args, b, SafetyConfig(period=0.1), skills.SkillConfig(rate=10.0), pols)
+        rc = cli_run.run_graph(args, b, SafetyConfig(period=0.1), skills.SkillConfig(rate=10.0), pols)
     finally:
         b.close()
     err = capsys.readouterr().err

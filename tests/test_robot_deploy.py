@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from softpeg_jax import cli
-from softpeg_jax.robot import cli as robot_cli
+from softpeg_jax.robot import cli_args
 
 
 def _sweep_folder(d, **config):
@@ -52,8 +52,8 @@ def test_run_settings_of_old_and_new_training_runs_and_of_learning_sessions(tmp_
 
 def _resolved(argv):
     args = cli.build_parser().parse_args(argv)
-    assert robot_cli._check_run_args(args) is None
-    return args, robot_cli._resolve(args)
+    assert cli_args.check_run_args(args) is None
+    return args, cli_args.resolve(args)
 
 
 def test_robot_run_takes_rate_horizons_and_variant_from_the_folder(tmp_path):

@@ -341,7 +341,7 @@ def test_a_drop_for_good_reports_that_the_zero_twist_was_not_delivered(tmp_path,
     'arm stopped'), once the reconnection grace is over, not several graces later."""
     import types
 
-    from softpeg_jax.robot import cli as robot_cli
+    from softpeg_jax.robot import cli_run
 
     fx = RosbridgeFixture(BASE, KinematicArm(y=0.0, z=0.02)).start()
     b = RosbridgeBackend(dataclasses.replace(BASE, port=fx.port, reconnect_grace=1.0))
@@ -358,7 +358,7 @@ def test_a_drop_for_good_reports_that_the_zero_twist_was_not_delivered(tmp_path,
     args = types.SimpleNamespace(out=str(tmp_path / "out"), rate=10.0)
     pols = {p: skills.LoadedPolicy(lambda obs: np.zeros(2), 3, 10.0, "test") for p in skills.LEARNED}
     try:
-        rc = robot_cli._run_graph(args, b, SAFE, skills.SkillConfig(rate=10.0), pols)
+        rc = cli_run.run_graph(args, b, SAFE, skills.SkillConfig(rate=10.0), pols)
         elapsed = time.monotonic() - dropped["t"]
     finally:
         b.close()

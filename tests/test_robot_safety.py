@@ -439,7 +439,7 @@ def test_an_error_outside_the_adapter_still_writes_the_summary(tmp_path, monkeyp
     exit code 4 (not 1, 'a primitive failed'); Ctrl-C writes it too, exit code 130."""
     import types
 
-    from softpeg_jax.robot import cli, skills
+    from softpeg_jax.robot import cli_run, skills
 
     def boom(robot, *a, **k):
         robot.send_velocity(0.01, 0.0)
@@ -449,7 +449,7 @@ def test_an_error_outside_the_adapter_still_writes_the_summary(tmp_path, monkeyp
     args = types.SimpleNamespace(out=str(tmp_path / "out"), rate=5.0, position_only=True)
     b = KinematicBackend()
     pols = {p: skills.LoadedPolicy(lambda obs: np.zeros(2), 3, 5.0, "test") for p in skills.LEARNED}
-    assert cli._run_graph(args, b, CFG, skills.SkillConfig(), pols) == code
+    assert cli_run.run_graph(args, b, CFG, skills.SkillConfig(), pols) == code
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["success"] is False and summary["stopped"] == type(exc).__name__
     assert b.sent[-1][1:] == (0.0, 0.0)

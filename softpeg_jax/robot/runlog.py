@@ -1,4 +1,4 @@
-"""Run logs (JSON lines) and atomic file writes.
+"""Run logs (JSON lines).
 
 Every robot run writes ``<dir>/robot_log.jsonl``: one JSON object per line,
 ``{"t": backend time, "wall": unix time, "kind": "tick"|"event", ...}``; a tick
