@@ -114,6 +114,7 @@ def apply_calibration(args) -> str | None:
 
 
 def check_check_args(args) -> str | None:
+    """``robot check``'s own flags: a backend that responds, a file to write (not a folder)."""
     if args.backend == "replay":
         return "--backend replay cannot be checked (a replay does not respond to commands): sim or rosbridge"
     import os
@@ -124,6 +125,8 @@ def check_check_args(args) -> str | None:
 
 
 def check_run_args(args) -> str | None:
+    """``robot run``'s own flags: a policy folder or ``--untrained`` (never on a real arm), the
+    replay log and ``--out``."""
     import os
 
     if args.run_dir is None and not args.untrained:
@@ -145,6 +148,7 @@ def check_run_args(args) -> str | None:
 
 
 def check_learn_args(args) -> str | None:
+    """``robot learn``'s own flags: a backend that responds, the folders of ``--run`` and ``--out``."""
     import os
 
     if args.backend == "replay":

@@ -1,4 +1,5 @@
-"""``softpeg robot run``: the skill graph with a policy folder's (or untrained) policies; robot_log.jsonl and summary.json."""
+"""``softpeg robot run``: the skill graph with a policy folder's (or untrained) policies;
+``robot_log.jsonl`` and ``summary.json``."""
 
 from __future__ import annotations
 
