@@ -297,7 +297,7 @@ def read_calibration(path, backend: str) -> dict:
     try:
         data = json.loads(p.read_text())
     except FileNotFoundError:
-        raise ValueError(f"no calibration file {path} (write one with softpeg robot check --out-calibration)") \
+        raise ValueError(f"no calibration file {path} (write one with softpeg robot check --out FILE)") \
             from None
     except (OSError, ValueError) as e:
         raise ValueError(f"{path} is not a readable calibration file: {e}") from None
