@@ -230,108 +230,133 @@ def _fmt(mean_std: tuple[float, float], primitive: str) -> str:
     return f"{m * scale:.2f} ± {s * scale:.2f} {u}"
 
 
-def markdown_table(results: dict) -> str:
-    """The sweep's table (markdown): errors, convergence, success, significance."""
-    summ = summarise(results)
+def _heading(results: dict) -> list[str]:
+    """The table's title line (sessions, seeds, trials, rate, protocol, device) and, for
+    an interrupted run's report, the primitives it finished."""
     cfg = results.get("config", {})
     train = cfg.get("train", cfg)  # nested since the training block; flat in older run folders
     seeds = cfg.get("seeds", [cfg.get("seed", "?")])
     n_sessions = cfg["n_seeds"] * len(seeds) if isinstance(cfg.get("n_seeds"), int) else "?"
     seed_text = f"master seed {seeds[0]}" if len(seeds) == 1 else (
         f"master seeds {', '.join(map(str, seeds))} ({cfg.get('n_seeds')} sessions each)")
-    lines = [
-        f"# Fig. 4 table — {n_sessions} sessions per variant ({seed_text}), "
-        f"{train.get('n_random_trials', '?')} random + {train.get('n_learning_trials', '?')} learning trials, "
-        f"{train.get('control_hz', 20.0):g} Hz, protocol {cfg.get('protocol', '?')}, "
-        f"device {results.get('device', '?')}",
-        "",
-    ]
+    lines = [f"# Fig. 4 table — {n_sessions} sessions per variant ({seed_text}), "
+             f"{train.get('n_random_trials', '?')} random + {train.get('n_learning_trials', '?')} learning "
+             f"trials, {train.get('control_hz', 20.0):g} Hz, protocol {cfg.get('protocol', '?')}, "
+             f"device {results.get('device', '?')}", ""]
     if results.get("partial"):
         part = results["partial"]
         lines += [f"Interrupted run: finished {', '.join(part['finished'])} of the planned "
                   f"{', '.join(part['planned'])}.", ""]
+    return lines
+
+
+def _rows(summ: dict):
+    """(primitive, variant, row) of every primitive and variant of a :func:`summarise`
+    summary (not its ``_``-keyed entries, such as the test)."""
+    return [(p, v, row) for p, per in summ.items() for v, row in per.items() if not v.startswith("_")]
+
+
+def _row_cells(primitive: str, row: dict, trials: list[int]) -> list[str]:
+    """One variant's cells after its primitive and variant: errors at ``trials``,
+    convergence, success and the evaluation's rates ("—" where it has none)."""
+    cells = [_fmt(row["error_at"][t], primitive) if t in row["error_at"] else "—" for t in trials]
+    conv = row["trials_to_converge_median"]
+    rate = lambda key: f"{row[key]:.0%}" if key in row else "—"  # noqa: E731
+    return cells + ["—" if not np.isfinite(conv) else f"{conv:g}", f"{row['final_success_rate']:.0%}",
+                    rate("eval_success_rate"), rate("eval_chain_success_rate"), rate("eval_graph_success_rate")]
+
+
+def _error_table(summ: dict) -> list[str]:
+    """The table proper: a row per primitive and variant, and the note on its columns."""
     # every row's table trials (the variants of a sweep share n_learning_trials; a hand-made
     # document may not): each row's last trial has its column
-    trials = sorted({t for per in summ.values() for k, row in per.items() if not k.startswith("_")
-                     for t in row["error_at"]})
+    trials = sorted({t for _, _, row in _rows(summ) for t in row["error_at"]})
     head = ["primitive", "variant"] + [f"error @ trial {t}" for t in trials] + [
         "trials to converge (median of the converged)", "success @ last trial (= converged)", "eval success",
         "eval chain success", "eval skill graph"]
-    lines.append("| " + " | ".join(head) + " |")
-    lines.append("|" + "---|" * len(head))
-    for primitive, per_var in summ.items():
-        for v, row in per_var.items():
-            if v.startswith("_"):
-                continue
-            cells = [primitive, v] + [_fmt(row["error_at"][t], primitive) if t in row["error_at"] else "—"
-                                      for t in trials]
-            conv = row["trials_to_converge_median"]
-            cells += [
-                "—" if not np.isfinite(conv) else f"{conv:g}",
-                f"{row['final_success_rate']:.0%}",
-                f"{row['eval_success_rate']:.0%}" if "eval_success_rate" in row else "—",
-                f"{row['eval_chain_success_rate']:.0%}" if "eval_chain_success_rate" in row else "—",
-                f"{row['eval_graph_success_rate']:.0%}" if "eval_graph_success_rate" in row else "—",
-            ]
-            lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", "Errors: mean ± sample standard deviation (ddof = 1) over the sessions, at the end "
-              "of the learning trial; *trials to converge*: the first trial from which every later "
-              "one succeeds (a session has converged iff its last trial succeeded)."]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join([p, v] + _row_cells(p, row, trials)) + " |" for p, v, row in _rows(summ)]
+    return lines + ["", "Errors: mean ± sample standard deviation (ddof = 1) over the sessions, at the end "
+                    "of the learning trial; *trials to converge*: the first trial from which every later "
+                    "one succeeds (a session has converged iff its last trial succeeded)."]
+
+
+def _significance_lines(primitive: str, t: dict) -> list[str]:
+    """One primitive's Mann–Whitney p-values, mean errors and effect sizes (its ``_test``)."""
+    scale, u = _display(primitive)
+    low, full = t["pair"]
+    n, tested = t["n_sessions"], t["n_sessions_tested"]
+    left_out = "" if tested["low"] == [n["low"]] * 2 and tested["full"] == [n["full"]] * 2 else (
+        f"; sessions tested low {tested['low'][0]}/{tested['low'][1]} of {n['low']}, full "
+        f"{tested['full'][0]}/{tested['full'][1]} of {n['full']} (final/mean; non-finite errors left out)")
+    lines = [f"- {primitive}: final-trial error p = {t['final_error_p']:.3g}; "
+             f"per-session mean error p = {t['mean_error_p']:.3g} "
+             f"(mean of the per-session mean errors: {low} {t['low_mean_error'] * scale:.4g} vs {full} "
+             f"{t['full_mean_error'] * scale:.4g} {u}{left_out})"]
+    eff = t.get("effect", {})
+    parts = []
+    for key, label, sc, unit in (("final_error", "final-trial error", scale, f" {u}"),
+                                 ("mean_error", "per-session mean error", scale, f" {u}"),
+                                 ("converged_fraction", "converged fraction", 100.0, " points")):
+        e = eff.get(key)
+        if e is not None:
+            parts.append(f"{label} {e['estimate'] * sc:+.3g}{unit} [{e['ci'][0] * sc:+.3g}, "
+                         f"{e['ci'][1] * sc:+.3g}]")
+    return lines + (["  - effect: " + "; ".join(parts)] if parts else [])
+
+
+def _significance(summ: dict) -> list[str]:
+    """The significance section: its header and each tested primitive's lines (none
+    without a pair of variants to compare)."""
     tests = [(p, per["_test"]) for p, per in summ.items() if "_test" in per]
-    if tests:
-        low, full = tests[0][1]["pair"]
-        lines += ["", f"Significance (two-sided Mann–Whitney U, {low} vs {full}) and effect sizes "
-                  f"({low} − {full}, bootstrap 95 % intervals over the sessions):", ""]
-    for primitive, t in tests:
-        scale, u = _display(primitive)
-        low, full = t["pair"]
-        n, tested = t["n_sessions"], t["n_sessions_tested"]
-        left_out = "" if tested["low"] == [n["low"]] * 2 and tested["full"] == [n["full"]] * 2 else (
-            f"; sessions tested low {tested['low'][0]}/{tested['low'][1]} of {n['low']}, full "
-            f"{tested['full'][0]}/{tested['full'][1]} of {n['full']} (final/mean; non-finite errors left out)")
-        lines.append(
-            f"- {primitive}: final-trial error p = {t['final_error_p']:.3g}; "
-            f"per-session mean error p = {t['mean_error_p']:.3g} "
-            f"(mean of the per-session mean errors: {low} {t['low_mean_error'] * scale:.4g} vs {full} "
-            f"{t['full_mean_error'] * scale:.4g} {u}{left_out})"
-        )
-        eff = t.get("effect", {})
-        parts = []
-        for key, label, sc, unit in (("final_error", "final-trial error", scale, f" {u}"),
-                                     ("mean_error", "per-session mean error", scale, f" {u}"),
-                                     ("converged_fraction", "converged fraction", 100.0, " points")):
-            e = eff.get(key)
-            if e is not None:
-                parts.append(f"{label} {e['estimate'] * sc:+.3g}{unit} [{e['ci'][0] * sc:+.3g}, "
-                             f"{e['ci'][1] * sc:+.3g}]")
-        if parts:
-            lines.append("  - effect: " + "; ".join(parts))
+    if not tests:
+        return []
+    low, full = tests[0][1]["pair"]
+    lines = ["", f"Significance (two-sided Mann–Whitney U, {low} vs {full}) and effect sizes "
+             f"({low} − {full}, bootstrap 95 % intervals over the sessions):", ""]
+    return lines + [line for p, t in tests for line in _significance_lines(p, t)]
+
+
+def _across_seeds(results: dict) -> list[str]:
+    """The comparisons that hold in every master seed and in some (none with one seed)."""
     across = seed_conclusions(results)
-    if across is not None:
-        seeds = ", ".join(map(str, across["master_seeds"]))
-        lines += ["", f"Across master seeds {seeds} (each seed's sessions tested on their own; "
-                  "Mann–Whitney one-sided at 0.05, bootstrap 95 % intervals):", ""]
-        lines += [f"- holds in every seed: {c}" for c in across["holds_in_all"]
-                  if "CI contains 0" not in c] or ["- no comparison holds in every seed"]
-        lines += [f"- holds in some seeds only: {c}" for c in across["holds_in_some"]
-                  if "CI contains 0" not in c]
+    if across is None:
+        return []
+    seeds = ", ".join(map(str, across["master_seeds"]))
+    lines = ["", f"Across master seeds {seeds} (each seed's sessions tested on their own; "
+             "Mann–Whitney one-sided at 0.05, bootstrap 95 % intervals):", ""]
+    lines += [f"- holds in every seed: {c}" for c in across["holds_in_all"]
+              if "CI contains 0" not in c] or ["- no comparison holds in every seed"]
+    return lines + [f"- holds in some seeds only: {c}" for c in across["holds_in_some"]
+                    if "CI contains 0" not in c]
+
+
+def _evaluation_note(results: dict) -> list[str]:
+    """What the *eval* columns mean: of a chain of primitives, or of one from its own start."""
     chains = {tuple(ev.get("chain", ())) for per in results.get("evaluation", {}).values()
               for ev in per.values()}
     if any(len(c) > 1 for c in chains):
-        lines += ["", "Evaluation: each primitive starts where the learned earlier ones end (the "
-                  "skill graph's order, every primitive for its horizon). *eval success*: this "
-                  "primitive's success condition at its end; *eval chain success*: every "
-                  "primitive of the chain met its success condition in the same run; *eval skill "
-                  "graph*: every hand-over of the chain held as in the skill graph (transition "
-                  "condition of a primitive and pre-condition of the next) and this primitive "
-                  "succeeded — one attempt, no retries. A primitive that met its error condition "
-                  "(left its operating range) at any step has not succeeded."]
-    elif chains:
-        lines += ["", "*eval success*: the primitive's success condition at the end of a run from "
-                  "its own start distribution, its error condition (outside its operating range) "
-                  "never met on the way."]
-    nan_total = sum(row["nan_sessions"] for per in summ.values() for k, row in per.items()
-                    if not k.startswith("_"))
+        return ["", "Evaluation: each primitive starts where the learned earlier ones end (the "
+                "skill graph's order, every primitive for its horizon). *eval success*: this "
+                "primitive's success condition at its end; *eval chain success*: every "
+                "primitive of the chain met its success condition in the same run; *eval skill "
+                "graph*: every hand-over of the chain held as in the skill graph (transition "
+                "condition of a primitive and pre-condition of the next) and this primitive "
+                "succeeded — one attempt, no retries. A primitive that met its error condition "
+                "(left its operating range) at any step has not succeeded."]
+    if chains:
+        return ["", "*eval success*: the primitive's success condition at the end of a run from "
+                "its own start distribution, its error condition (outside its operating range) "
+                "never met on the way."]
+    return []
+
+
+def markdown_table(results: dict) -> str:
+    """The sweep's table (markdown): errors, convergence, success, significance."""
+    summ = summarise(results)
+    lines = _heading(results) + _error_table(summ) + _significance(summ) + _across_seeds(results)
+    lines += _evaluation_note(results)
+    nan_total = sum(row["nan_sessions"] for _, _, row in _rows(summ))
     lines += ["", f"Sessions with a caught numerical failure: {nan_total}.", ""]
     if is_robot_protocol(results):
         lines += ["## Success after learning, beside the paper's real robot (Sec. V-B-2)", "",
