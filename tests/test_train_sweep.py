@@ -222,7 +222,18 @@ def test_sweep_writes_the_run_folder(uninterrupted):
 def test_resume_after_interrupt_equals_uninterrupted(uninterrupted, tmp_path):
     out_full, results = uninterrupted
     out = str(tmp_path / "interrupted")
-    assert run_sweep(TINY, out, progress=lambda s: None, stop_after_trials=1) == {}
+    calls, lines = [], []
+
+    def stop_after_first(primitive, trial, metrics):
+        calls.append((primitive, trial, sorted(metrics), metrics["low"]["error"].shape))
+        return trial == 1
+
+    assert run_sweep(TINY, out, progress=lines.append, on_trial=stop_after_first) == {}
+    assert calls == [("fit", 1, ["full", "low"], (TINY.n_sessions,))]
+    assert lines[-1] == "[fit] stopped after trial 1/2 (checkpoint at trial 2)"
+    run = RunFolder(out)
+    assert run.latest_step() == 2  # the stopping trial's checkpoint
+    run.close()
     assert not os.path.exists(os.path.join(out, "results.json"))
     with pytest.raises(ValueError, match="not finished any primitive"):
         report_interrupted(out, progress=lambda s: None)

@@ -1,4 +1,13 @@
-"""The sweep driver: ``run_sweep(config, out_dir)`` and ``report_interrupted(out_dir)``."""
+"""The sweep driver: ``run_sweep(config, out_dir)`` and ``report_interrupted(out_dir)``.
+
+:func:`run_sweep` runs in four steps: :func:`start_sweep` (a new run folder,
+or the latest checkpoint of one to resume), :func:`train_primitive` for each
+primitive in turn (its random trials, then its learning trials and their
+checkpoints), :func:`evaluate_sweep` (the learned policies and the learned
+skill graph) and :func:`write_report` (results.json, table.md, the figures).
+What the sweep has measured and learned so far travels between them as one
+:class:`~softpeg_jax.sweep.state.SweepRecord`.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +16,7 @@ import json
 import numbers
 import os
 import time
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import numpy as np
@@ -18,22 +27,61 @@ from softpeg_jax.envs import default_params
 from softpeg_jax.trainer.train import TrialMetrics
 from softpeg_jax.sweep.background import BackgroundCompiler
 from softpeg_jax.sweep.evaluate import evaluate_policies, evaluation_chunk
-from softpeg_jax.sweep.programs import previous_policies, programs_for, session_keys, sweep_env
-from softpeg_jax.sweep.results import assemble_results, devices_line
-from softpeg_jax.sweep.state import check_resumable, policies_from_tree, sessions_from_tree, sweep_state, write_outputs
+from softpeg_jax.sweep.programs import PrimitivePrograms, previous_policies, programs_for, session_keys, sweep_env
+from softpeg_jax.sweep.results import SweepResults, assemble_results, devices_line
+from softpeg_jax.sweep.state import (SweepRecord, check_resumable, policies_from_tree, sessions_from_tree,
+                                     trial_metrics_buffers, write_outputs)
 from softpeg_jax.sweep_config import SweepConfig, read_sweep_config
 
-
-# --------------------------------------------------------------------------- driver
+# ``on_trial(primitive, trial, metrics)`` after each learning trial (1-based), with that
+# trial's metrics ({variant: {name: (sessions, ...) array}}); a true result stops the sweep
+TrialCallback = Callable[[str, int, dict], Any]
 
 
 def metrics_to_host(m: TrialMetrics) -> dict[str, np.ndarray]:
+    """A trial's metrics (on the host) as numpy arrays by name."""
     return {k: np.asarray(v) for k, v in m._asdict().items()}
-
 
 
 def _log(msg: str) -> None:
     print(msg, flush=True)
+
+
+class SweepSetting(NamedTuple):
+    """What stays fixed while a sweep runs: its config, run folder, device layout and environment."""
+
+    config: SweepConfig
+    run: ckpt.RunFolder
+    parallel: Any  # a softpeg_jax.distributed.Parallel, or None
+    mesh: Any  # its mesh, or None
+    layout: dist.SessionLayout
+    env: Any
+    env_params: Any
+    env_params_in: Any  # env_params replicated over the layout
+    progress: Callable[[str], None]  # silent but on the main process
+    precompile: bool | int
+    main: bool  # whether this process writes the run folder's files
+
+
+class StartPoint(NamedTuple):
+    """Where a sweep begins: after ``trial`` trials of primitive index ``primitive``, with
+    their checkpointed ``sessions`` (empty: the primitive begins with its random trials)."""
+
+    primitive: int
+    trial: int
+    sessions: dict
+
+
+class PrimitiveStage(NamedTuple):
+    """One primitive's part of the sweep: its index and name, its programs, the learn
+    pipeline that runs its trials (background-compiled, or the programs' own ``jit``)
+    and the earlier primitives' policies as laid out on the devices."""
+
+    index: int
+    primitive: str
+    programs: PrimitivePrograms
+    learn: Any
+    prev_in: Any
 
 
 def run_sweep(
@@ -41,7 +89,7 @@ def run_sweep(
     out_dir: str,
     resume: bool = False,
     progress: Callable[[str], None] = _log,
-    stop_after_trials: int | None = None,
+    on_trial: TrialCallback | None = None,
     parallel=None,
     precompile: bool | int = False,
 ) -> dict:
@@ -52,11 +100,15 @@ def run_sweep(
       out_dir: run folder (created; must be empty or absent unless ``resume``).
       resume: continue from the latest checkpoint in ``out_dir``.
       progress: called with one line per trial.
-      stop_after_trials: stop (as if interrupted) after this many trials in this
-        call, checkpoint included; for tests of resume.
+      on_trial: called after each learning trial as ``on_trial(primitive, trial,
+        metrics)`` (``trial``: 1 for the first learning trial; ``metrics``: its
+        ``{variant: {name: (sessions, ...) array}}``). A true result stops the
+        sweep there with that trial's checkpoint and returns ``{}`` (``resume``
+        continues from it); an exception propagates like an interrupt. In a
+        multi-process run it must give the same answer on every process.
       parallel: a :class:`softpeg_jax.distributed.Parallel` (sessions sharded
         over a device mesh spanning every process, chunking, remat); ``None``:
-        one device, as before. In a multi-process run every process calls
+        one device. In a multi-process run every process calls
         ``run_sweep`` with the same arguments; process 0 writes the run
         folder's files, all of them take part in the orbax checkpoints.
       precompile: compile the programs (every primitive's learn pipeline,
@@ -74,7 +126,8 @@ def run_sweep(
         waited for that program).
 
     Returns:
-      ``{"results": {primitive: {variant: {...}}}, "evaluation": ..., "timing": ...}``;
+      ``{"results": {primitive: {variant: {...}}}, "evaluation": ..., "timing": ...}``
+      (:meth:`SweepResults.to_json`; ``{}`` when ``on_trial`` stopped the sweep);
       ``timing`` (seconds of wall time): ``{primitive}/init_s`` (the random
       trials), ``{primitive}/learn_s`` (the learning trials, checkpoints
       included), ``{primitive}/checkpoint_s`` (the host's time in its saves,
@@ -82,17 +135,54 @@ def run_sweep(
       skill graph's runs, when the sweep learns all three primitives), and with
       ``precompile`` the ``background/...`` entries above.
     """
-    out_dir = os.path.abspath(out_dir)
+    precompile = checked_precompile(config, precompile)
+    setting, state = start_sweep(config, os.path.abspath(out_dir), resume, parallel, progress, precompile)
+    record = SweepRecord.from_checkpoint(state, config)
+    start = start_point(state)
+    compiled = None
+    stage = None  # stays None when a resumed run had finished every primitive (evaluation left)
+    try:
+        for pi in range(start.primitive, len(config.primitives)):
+            prev_in, programs = prepare_primitive(setting, record, pi)
+            if precompile and compiled is None:
+                compiled = background_compiler(setting, record, start.primitive)
+            stage = primitive_stage(config, pi, programs, prev_in, compiled)
+            if train_primitive(setting, record, stage, start if pi == start.primitive else None, on_trial):
+                setting.run.close()
+                if compiled is not None:
+                    compiled.close()
+                return {}
+        if precompile and compiled is None:  # resumed after the last primitive: the evaluation programs
+            compiled = background_compiler(setting, record, start.primitive)
+        evaluation, graph, clips = evaluate_sweep(setting, record, compiled)
+    except BaseException:  # interrupted or failed: drop the queued compilations, do not wait
+        if compiled is not None:
+            compiled.close(wait=False)
+        raise
+    results = SweepResults(config, record, evaluation, graph, peak_device_memory(),
+                           parallel_layout(setting, stage))
+    return write_report(setting, results, clips)
+
+
+def checked_precompile(config: SweepConfig, precompile) -> bool | int:
+    """``run_sweep``'s ``precompile`` (a bool, or an int of compile workers), checked, and
+    the config's precision checked against JAX's; ValueError before any work."""
     if not isinstance(precompile, (bool, numbers.Integral)) or precompile < 0:
         raise ValueError(f"precompile must be a bool or a positive int (compile workers; 0: off), "
                          f"got {precompile!r}")
-    if not isinstance(precompile, bool):
-        precompile = int(precompile)
     if config.float64 != bool(jax.config.jax_enable_x64):
         raise ValueError(
             f"SweepConfig.float64={config.float64} but jax_enable_x64={jax.config.jax_enable_x64}; "
             "set jax.config.update('jax_enable_x64', True) before running a float64 sweep")
+    return precompile if isinstance(precompile, bool) else int(precompile)
 
+
+def start_sweep(config: SweepConfig, out_dir: str, resume: bool, parallel, progress,
+                precompile: bool | int) -> tuple[SweepSetting, dict | None]:
+    """The sweep's setting and, for ``resume``, its latest checkpoint (None: none yet).
+
+    Creates the run folder (``resume``: checks that its config is ``config`` and
+    that it is writable); every process waits for process 0 to have done so."""
     mesh = None if parallel is None else parallel.resolved_mesh()
     layout = dist.SessionLayout(config.n_sessions, mesh)
     main = dist.is_main_process()
@@ -106,12 +196,11 @@ def run_sweep(
     elif main:
         run.create(config.to_json())
     dist.barrier("softpeg-run-folder")
-
     env = sweep_env(config)
     dist.localise_env_model(env)
     env_params = default_params()
-    env_params_in = layout.replicate(env_params)
-    n_trials = config.n_random_trials + config.n_learning_trials
+    setting = SweepSetting(config, run, parallel, mesh, layout, env, env_params, layout.replicate(env_params),
+                           progress, precompile, main)
     try:
         state = run.restore_latest() if resume else None
     except ckpt.CheckpointError:
@@ -119,142 +208,198 @@ def run_sweep(
         raise
     if resume and state is None:
         progress(f"no checkpoint in {out_dir} yet; starting from the beginning")
-    policies: dict[str, dict[str, Any]] = (
-        {} if state is None else policies_from_tree(state["policies"], config))
-    metrics: dict[str, dict[str, dict[str, np.ndarray]]] = {} if state is None else state["metrics"]
-    timing: dict[str, float] = {} if state is None else dict(state.get("timing", {}))
-    trained_on: dict[str, str] = {} if state is None else dict(state.get("trained_on", {}))
-    here = jax.devices()[0].device_kind
-    trials_this_call = 0
+    return setting, state
 
-    start_pi = 0 if state is None else int(state["progress"]["primitive"])
-    compiled = None
-    progs = None  # stays None when a resumed run had finished every primitive (evaluation left)
 
-    def start_background():
-        return BackgroundCompiler(config, parallel, mesh, layout, env_params_in, policies, start_pi,
-                                   progress=progress, workers=None if precompile is True else precompile)
+def start_point(state: dict | None) -> StartPoint:
+    """Where a sweep with the restored checkpoint ``state`` begins (None: at the start)."""
+    if state is None:
+        return StartPoint(0, 0, {})
+    return StartPoint(int(state["progress"]["primitive"]), int(state["progress"]["trial"]), state["sessions"])
 
+
+def prepare_primitive(setting: SweepSetting, record: SweepRecord, pi: int) -> tuple[Any, PrimitivePrograms]:
+    """Primitive index ``pi``'s earlier policies (on the devices) and programs; this
+    device noted among those that it trains on."""
+    config = setting.config
+    primitive = config.primitives[pi]
+    record.note_device(primitive, jax.devices()[0].device_kind)
+    prev_in = setting.layout.put(previous_policies(config, primitive, record.policies))
+    return prev_in, programs_for(config, primitive, setting.parallel, setting.mesh, setting.layout,
+                                 setting.env_params_in, prev_in)
+
+
+def primitive_stage(config: SweepConfig, pi: int, programs: PrimitivePrograms, prev_in,
+                    compiled: BackgroundCompiler | None) -> PrimitiveStage:
+    """Primitive index ``pi``'s stage, with the background-compiled learn pipeline where
+    there is one (waited for here: the random trials run its act stage too)."""
+    primitive = config.primitives[pi]
+    learn = programs.learn if compiled is None else compiled.program(primitive, "learn", programs.learn)
+    return PrimitiveStage(pi, primitive, programs, learn, prev_in)
+
+
+def background_compiler(setting: SweepSetting, record: SweepRecord, start_pi: int) -> BackgroundCompiler:
+    """The background compilation of the programs from primitive index ``start_pi`` on."""
+    return BackgroundCompiler(setting.config, setting.parallel, setting.mesh, setting.layout,
+                              setting.env_params_in, record.policies, start_pi, progress=setting.progress,
+                              workers=None if setting.precompile is True else setting.precompile)
+
+
+def train_primitive(setting: SweepSetting, record: SweepRecord, stage: PrimitiveStage,
+                    start: StartPoint | None, on_trial: TrialCallback | None) -> bool:
+    """Train one primitive: its random trials (or its sessions at ``start``), its learning
+    trials; then its policies into ``record`` and a checkpoint at the next primitive.
+    True when ``on_trial`` stopped the sweep (the primitive unfinished)."""
+    config, primitive = setting.config, stage.primitive
+    if start is not None and start.sessions:
+        sessions = setting.layout.put(sessions_from_tree(start.sessions, stage.programs, config))
+        done = start.trial
+        setting.progress(f"[{primitive}] resumed at trial {done}/{config.n_random_trials + config.n_learning_trials}")
+    else:
+        sessions, done = random_trials(setting, record, stage), config.n_random_trials
+    t_learn = time.perf_counter()
+    sessions, stopped = learning_trials(setting, record, stage, sessions, done, on_trial)
+    if stopped:
+        return True
+    record.timing[f"{primitive}/learn_s"] = record.timing.get(f"{primitive}/learn_s", 0.0) + (
+        time.perf_counter() - t_learn)
+    record.policies[primitive] = setting.layout.get({v: s.policy for v, s in sessions.items()})
+    setting.run.save(record.checkpoint(stage.index + 1, 0, {}))
+    return False
+
+
+def random_trials(setting: SweepSetting, record: SweepRecord, stage: PrimitiveStage) -> dict:
+    """Run the primitive's random trials; their metrics (and room for the learning
+    trials') into ``record``; returns the sessions."""
+    config, layout, primitive = setting.config, setting.layout, stage.primitive
+    t0 = time.perf_counter()
+    keys = layout.put(session_keys(config, stage.index))
+    out = stage.programs.init(keys, setting.env_params_in, stage.prev_in, act=stage.learn.stages["act"])
+    sessions = {v: o[0] for v, o in out.items()}
+    host = layout.get({v: o[1] for v, o in out.items()})
+    n_trials = config.n_random_trials + config.n_learning_trials
+    record.metrics[primitive] = {v: trial_metrics_buffers(metrics_to_host(m), n_trials) for v, m in host.items()}
+    jax.block_until_ready(sessions)
+    record.timing[f"{primitive}/init_s"] = time.perf_counter() - t0
+    setting.progress(f"[{primitive}] random trials done ({config.n_random_trials}) in "
+                     f"{record.timing[f'{primitive}/init_s']:.1f}s")
+    return sessions
+
+
+def learning_trials(setting: SweepSetting, record: SweepRecord, stage: PrimitiveStage, sessions: dict,
+                    done: int, on_trial: TrialCallback | None) -> tuple[dict, bool]:
+    """Run the primitive's learning trials from trial ``done`` on; returns the sessions and
+    whether ``on_trial`` stopped them.
+
+    A trial's checkpoint is written after the next trial is dispatched, so the
+    host's save (orbax, the digests) overlaps the device's work instead of
+    idling it; an exception or interrupt anywhere in the loop still writes it.
+    """
+    config, layout, primitive = setting.config, setting.layout, stage.primitive
+    pending: dict | None = None  # the latest trial's checkpoint, not yet saved
+    stopped = False
     try:
-        for pi, primitive in enumerate(config.primitives):
-            if pi < start_pi:
-                continue  # finished before the interruption
-            if here not in trained_on.get(primitive, "").split(" + "):
-                trained_on[primitive] = " + ".join(filter(None, (trained_on.get(primitive), here)))
-            prev = previous_policies(config, primitive, policies)
-            prev_in = layout.put(prev)
-            progs = programs_for(config, primitive, parallel, mesh, layout, env_params_in, prev_in)
-            if precompile and compiled is None:
-                compiled = start_background()
-            # the random trials run the learn pipeline's act stage too: wait for it here
-            learn = progs.learn if compiled is None else compiled.program(primitive, "learn", progs.learn)
-            if state is not None and state["progress"]["primitive"] == pi and state["sessions"]:
-                sessions = layout.put(
-                    sessions_from_tree(state["sessions"], progs, config))
-                done = int(state["progress"]["trial"])
-                progress(f"[{primitive}] resumed at trial {done}/{n_trials}")
-            else:
-                t0 = time.perf_counter()
-                keys = layout.put(session_keys(config, pi))
-                out = progs.init(keys, env_params_in, prev_in, act=learn.stages["act"])
-                sessions = {v: o[0] for v, o in out.items()}
-                host = layout.get({v: o[1] for v, o in out.items()})
-                metrics[primitive] = {
-                    v: alloc_metrics(metrics_to_host(m), n_trials) for v, m in host.items()
-                }
-                jax.block_until_ready(sessions)
-                timing[f"{primitive}/init_s"] = time.perf_counter() - t0
-                done = config.n_random_trials
-                progress(f"[{primitive}] random trials done ({done}) in {timing[f'{primitive}/init_s']:.1f}s")
-            t_learn = time.perf_counter()
-            # A trial's checkpoint is written after the next trial is dispatched, so the
-            # host's save (orbax, the digests) overlaps the device's work instead of
-            # idling it; an exception or interrupt anywhere in the loop still writes it.
-            pending: dict | None = None
+        while done < config.n_random_trials + config.n_learning_trials and not stopped:
+            t0 = time.perf_counter()
+            out = stage.learn(sessions, setting.env_params_in, stage.prev_in, rows=done * stage.programs.horizon)
+            held, pending = pending, None  # cleared first: a failed save is not retried
+            save_checkpoint(setting.run, record.timing, primitive, held)  # while this trial runs
+            sessions = {v: o[0] for v, o in out.items()}
+            trial = record_trial(record, primitive, layout.get({v: o[1] for v, o in out.items()}), done)
+            done += 1
+            dt = time.perf_counter() - t0
+            if config.checkpoint_every and (done - config.n_random_trials) % config.checkpoint_every == 0:
+                pending = record.checkpoint(stage.index, done, layout.get(sessions), snapshot=True)
+            setting.progress(trial_line(config, record, primitive, done, dt))
+            stopped = bool(on_trial is not None and on_trial(primitive, done - config.n_random_trials, trial))
+            if stopped and pending is None:
+                pending = record.checkpoint(stage.index, done, layout.get(sessions))
+    finally:
+        save_checkpoint(setting.run, record.timing, primitive, pending)  # the last trial's, or before an exception
+    if stopped:
+        setting.progress(f"[{primitive}] stopped after trial {done - config.n_random_trials}/"
+                         f"{config.n_learning_trials} (checkpoint at trial {done})")
+    return sessions, stopped
 
-            def flush() -> None:
-                """Save the pending checkpoint, if any (cleared first: a failed save is not retried)."""
-                nonlocal pending
-                if pending is None:
-                    return
-                state_now, pending = pending, None
-                t = time.perf_counter()
-                run.save(state_now)
-                timing[f"{primitive}/checkpoint_s"] = (
-                    timing.get(f"{primitive}/checkpoint_s", 0.0) + time.perf_counter() - t)
 
-            try:
-                while done < n_trials:
-                    if stop_after_trials is not None and trials_this_call >= stop_after_trials:
-                        if pending is None:
-                            pending = sweep_state(pi, done, layout.get(sessions), metrics, policies, timing, trained_on)
-                        flush()
-                        progress(f"stopped after {trials_this_call} trials (checkpoint at trial {done})")
-                        run.close()
-                        if compiled is not None:
-                            compiled.close()
-                        return {}
-                    t0 = time.perf_counter()
-                    out = learn(sessions, env_params_in, prev_in, rows=done * progs.horizon)
-                    flush()  # the previous trial's checkpoint, while this one runs
-                    sessions = {v: o[0] for v, o in out.items()}
-                    host = layout.get({v: o[1] for v, o in out.items()})
-                    for v, hm in host.items():
-                        m = metrics_to_host(hm)
-                        for k, a in m.items():
-                            metrics[primitive][v][k][:, done] = a
-                    done += 1
-                    trials_this_call += 1
-                    dt = time.perf_counter() - t0
-                    if config.checkpoint_every and (done - config.n_random_trials) % config.checkpoint_every == 0:
-                        pending = sweep_state(pi, done, layout.get(sessions), copy_metrics(metrics), policies,
-                                         dict(timing), trained_on)
-                    summary = "  ".join(
-                        f"{v}: err {np.nanmean(metrics[primitive][v]['error'][:, done - 1]):.4f}"
-                        f" succ {np.mean(metrics[primitive][v]['success'][:, done - 1]):.2f}"
-                        for v in config.variants
-                    )
-                    progress(f"[{primitive}] trial {done - config.n_random_trials}/{config.n_learning_trials}"
-                             f" ({dt:.1f}s)  {summary}")
-            finally:
-                flush()  # the last trial's, or the one before an exception
-            timing[f"{primitive}/learn_s"] = timing.get(f"{primitive}/learn_s", 0.0) + (
-                time.perf_counter() - t_learn)
-            policies[primitive] = layout.get({v: s.policy for v, s in sessions.items()})
-            run.save(sweep_state(pi + 1, 0, {}, metrics, policies, timing, trained_on))
-            state = None
+def save_checkpoint(run: ckpt.RunFolder, timing: dict, primitive: str, state: dict | None) -> None:
+    """Save the checkpoint ``state`` (None: nothing to save), adding the host's seconds
+    in the save to ``timing[f"{primitive}/checkpoint_s"]``."""
+    if state is None:
+        return
+    t = time.perf_counter()
+    run.save(state)
+    timing[f"{primitive}/checkpoint_s"] = timing.get(f"{primitive}/checkpoint_s", 0.0) + time.perf_counter() - t
 
-        if precompile and compiled is None:  # resumed after the last primitive: the evaluation programs
-            compiled = start_background()
-        t0 = time.perf_counter()
-        evaluation = evaluate_policies(config, env, env_params, policies, progress, parallel=parallel,
-                                       compiled=compiled)
-        timing["evaluation_s"] = time.perf_counter() - t0  # the waits for its programs included
-        graph, clips = _learned_graph(config, policies, timing, progress)
-        if compiled is not None:
-            compiled.close()
-            timing.update({f"background/{k}": v for k, v in compiled.seconds.items()})
-    except BaseException:  # interrupted or failed: drop the queued compilations, do not wait
-        if compiled is not None:
-            compiled.close(wait=False)
-        raise
-    results = assemble_results(config, metrics, evaluation, timing, trained_on, graph)
+
+def record_trial(record: SweepRecord, primitive: str, host: dict, done: int) -> dict:
+    """Write a trial's metrics (``host``: variant -> TrialMetrics) into column ``done``
+    of the record's arrays; returns them as ``{variant: {name: array}}``."""
+    trial = {v: metrics_to_host(hm) for v, hm in host.items()}
+    for v, m in trial.items():
+        for k, a in m.items():
+            record.metrics[primitive][v][k][:, done] = a
+    return trial
+
+
+def trial_line(config: SweepConfig, record: SweepRecord, primitive: str, done: int, seconds: float) -> str:
+    """The progress line of the learning trial that made it ``done`` trials: per variant
+    the mean error and success rate over the sessions."""
+    metrics = record.metrics[primitive]
+    summary = "  ".join(
+        f"{v}: err {np.nanmean(metrics[v]['error'][:, done - 1]):.4f}"
+        f" succ {np.mean(metrics[v]['success'][:, done - 1]):.2f}"
+        for v in config.variants
+    )
+    return (f"[{primitive}] trial {done - config.n_random_trials}/{config.n_learning_trials}"
+            f" ({seconds:.1f}s)  {summary}")
+
+
+def evaluate_sweep(setting: SweepSetting, record: SweepRecord,
+                   compiled: BackgroundCompiler | None) -> tuple[dict, dict | None, dict | None]:
+    """Evaluate the learned policies and the learned skill graph; returns the evaluation,
+    the graph's summary and clips (None without the graph). Their seconds, and the
+    background compilations', go into ``record.timing``."""
+    t0 = time.perf_counter()
+    evaluation = evaluate_policies(setting.config, setting.env, setting.env_params, record.policies,
+                                   setting.progress, parallel=setting.parallel, compiled=compiled)
+    record.timing["evaluation_s"] = time.perf_counter() - t0  # the waits for its programs included
+    graph, clips = _learned_graph(setting.config, record.policies, record.timing, setting.progress)
+    if compiled is not None:
+        compiled.close()
+        record.timing.update({f"background/{k}": v for k, v in compiled.seconds.items()})
+    return evaluation, graph, clips
+
+
+def peak_device_memory() -> int | None:
+    """This process's peak memory in use on its first device (None where not reported, as on CPU)."""
     stats = getattr(jax.local_devices()[0], "memory_stats", lambda: None)() or {}
-    if "peak_bytes_in_use" in stats:  # this process's peak on its first device (None on CPU)
-        results["peak_device_memory_bytes"] = int(stats["peak_bytes_in_use"])
-    if mesh is not None:
-        results["parallel"] = {
-            "n_devices": int(mesh.size), "n_processes": int(jax.process_count()),
-            "padded_sessions": int(layout.n_pad),
-            # the learning programs' chunk, or (a resume with only the evaluation left) the evaluation's
-            "session_chunk": evaluation_chunk(parallel) if progs is None else progs.session_chunk,
-            "remat": bool(parallel.remat),
-        }
-    if main:
-        write_outputs(run, results, clips)
+    return int(stats["peak_bytes_in_use"]) if "peak_bytes_in_use" in stats else None
+
+
+def parallel_layout(setting: SweepSetting, stage: PrimitiveStage | None) -> dict | None:
+    """results.json's ``parallel``: the mesh's devices and processes, the padding, the
+    session chunk and remat (None without a mesh)."""
+    if setting.mesh is None:
+        return None
+    return {
+        "n_devices": int(setting.mesh.size), "n_processes": int(jax.process_count()),
+        "padded_sessions": int(setting.layout.n_pad),
+        # the learning programs' chunk, or (a resume with only the evaluation left) the evaluation's
+        "session_chunk": (evaluation_chunk(setting.parallel) if stage is None
+                          else stage.programs.session_chunk),
+        "remat": bool(setting.parallel.remat),
+    }
+
+
+def write_report(setting: SweepSetting, results: SweepResults, clips: dict | None) -> dict:
+    """Write the run folder's outputs (process 0) and close it; returns results.json's document."""
+    doc = results.to_json()
+    if setting.main:
+        write_outputs(setting.run, doc, clips)
     dist.barrier("softpeg-outputs")
-    run.close()
-    return results
+    setting.run.close()
+    return doc
 
 
 def report_interrupted(out_dir: str, progress: Callable[[str], None] = _log,
@@ -343,24 +488,3 @@ def _learned_graph(config: SweepConfig, policies: dict, timing: dict, progress) 
     out = evaluate_graph(config, policies, config.graph_runs, config.graph_retries, progress)
     timing["graph_s"] = time.perf_counter() - t0
     return out
-
-
-
-def alloc_metrics(random_part: dict[str, np.ndarray], n_trials: int) -> dict[str, np.ndarray]:
-    """Full (sessions, n_trials, ...) arrays with the random trials filled in."""
-    out = {}
-    for k, a in random_part.items():
-        full_shape = (a.shape[0], n_trials) + a.shape[2:]
-        fill = False if a.dtype == bool else np.nan
-        buf = np.full(full_shape, fill, dtype=a.dtype)
-        buf[:, : a.shape[1]] = a
-        out[k] = buf
-    return out
-
-
-
-def copy_metrics(metrics: dict) -> dict:
-    """A copy of the host metrics (primitive -> variant -> name -> array) that later trials'
-    in-place writes do not reach."""
-    return {p: {v: {k: np.array(a) for k, a in m.items()} for v, m in pv.items()}
-            for p, pv in metrics.items()}

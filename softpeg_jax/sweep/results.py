@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import jax
 
+from softpeg_jax.sweep.state import SweepRecord
 from softpeg_jax.sweep_config import SweepConfig
 
 
@@ -53,3 +55,33 @@ def assemble_results(config: SweepConfig, metrics, evaluation, timing, trained_o
     if graph is not None:
         doc["graph"] = graph
     return doc
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepResults:
+    """A finished sweep: its record, the evaluation, the learned skill graph, the run's layout.
+
+    ``evaluation``: :func:`~softpeg_jax.sweep.evaluate.evaluate_policies`'s
+    document; ``graph``: the learned skill graph's summary (None when the sweep
+    does not run it); ``peak_device_memory_bytes``: this process's peak on its
+    first device (None where the backend reports none); ``parallel``: the
+    mesh's layout (None without one). :meth:`to_json` gives ``results.json``.
+    """
+
+    config: SweepConfig
+    record: SweepRecord
+    evaluation: dict
+    graph: dict | None = None
+    peak_device_memory_bytes: int | None = None
+    parallel: dict | None = None
+
+    def to_json(self) -> dict:
+        """The ``results.json`` document (:func:`assemble_results`, then the peak memory
+        and the parallel layout where known)."""
+        doc = assemble_results(self.config, self.record.metrics, self.evaluation, self.record.timing,
+                               self.record.trained_on, self.graph)
+        if self.peak_device_memory_bytes is not None:
+            doc["peak_device_memory_bytes"] = self.peak_device_memory_bytes
+        if self.parallel is not None:
+            doc["parallel"] = self.parallel
+        return doc

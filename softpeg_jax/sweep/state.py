@@ -4,12 +4,17 @@ A checkpoint of a sweep (:meth:`~softpeg_jax.checkpoint.RunFolder.save`) holds
 ``{"progress": {"primitive", "trial"}, "sessions": {variant: Session},
 "metrics": {primitive: {variant: {name: array}}}, "policies": {primitive:
 {variant: TrainedPolicy}}, "timing", "trained_on"}`` (:func:`sweep_state`);
-a restore gives name-keyed numpy trees, rebuilt here into typed pytrees.
+a restore gives name-keyed numpy trees, rebuilt here into typed pytrees
+(:class:`SweepRecord`: what the sweep has measured and learned so far).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
+from typing import Any
+
+import numpy as np
 
 import jax
 
@@ -51,6 +56,65 @@ def sweep_state(pi, trial, sessions, metrics, policies, timing, trained_on) -> d
         "policies": policies,
         "timing": timing,
     }
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepRecord:
+    """What a sweep has measured and learned so far; the loop fills its dicts in.
+
+    ``metrics``: primitive -> variant -> name -> (sessions, random + learning
+    trials, ...) host array (:func:`trial_metrics_buffers`; a trial's column is
+    written in place when it ends). ``policies``: finished primitive -> variant
+    -> batched policy. ``timing``: seconds of wall time by name (see
+    ``run_sweep``). ``trained_on``: primitive -> the device kinds its training
+    ran on, " + "-joined.
+    """
+
+    metrics: dict[str, dict[str, dict[str, np.ndarray]]]
+    policies: dict[str, dict[str, Any]]
+    timing: dict[str, float]
+    trained_on: dict[str, str]
+
+    @classmethod
+    def from_checkpoint(cls, state: dict | None, config: SweepConfig) -> SweepRecord:
+        """The record of a restored checkpoint ``state``; empty for None (a new sweep)."""
+        if state is None:
+            return cls(metrics={}, policies={}, timing={}, trained_on={})
+        return cls(metrics=state["metrics"], policies=policies_from_tree(state["policies"], config),
+                   timing=dict(state.get("timing", {})), trained_on=dict(state.get("trained_on", {})))
+
+    def checkpoint(self, pi: int, trial: int, sessions: dict, snapshot: bool = False) -> dict:
+        """The checkpointed state (:func:`sweep_state`) after ``trial`` trials of primitive
+        index ``pi``; ``snapshot``: of copies of the metrics and timing, which later
+        trials do not reach."""
+        metrics, timing = (copy_metrics(self.metrics), dict(self.timing)) if snapshot else (
+            self.metrics, self.timing)
+        return sweep_state(pi, trial, sessions, metrics, self.policies, timing, self.trained_on)
+
+    def note_device(self, primitive: str, kind: str) -> None:
+        """Add device ``kind`` to the kinds that ``primitive``'s training ran on."""
+        if kind not in self.trained_on.get(primitive, "").split(" + "):
+            self.trained_on[primitive] = " + ".join(filter(None, (self.trained_on.get(primitive), kind)))
+
+
+def trial_metrics_buffers(random_part: dict[str, np.ndarray], n_trials: int) -> dict[str, np.ndarray]:
+    """Full (sessions, n_trials, ...) arrays with the random trials filled in (bool:
+    False, else nan, where no trial has been yet)."""
+    out = {}
+    for k, a in random_part.items():
+        full_shape = (a.shape[0], n_trials) + a.shape[2:]
+        fill = False if a.dtype == bool else np.nan
+        buf = np.full(full_shape, fill, dtype=a.dtype)
+        buf[:, : a.shape[1]] = a
+        out[k] = buf
+    return out
+
+
+def copy_metrics(metrics: dict) -> dict:
+    """A copy of the host metrics (primitive -> variant -> name -> array) that later trials'
+    in-place writes do not reach."""
+    return {p: {v: {k: np.array(a) for k, a in m.items()} for v, m in pv.items()}
+            for p, pv in metrics.items()}
 
 
 def policies_from_tree(tree: dict, config: SweepConfig) -> dict:
