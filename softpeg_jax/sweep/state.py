@@ -14,9 +14,8 @@ import dataclasses
 import os
 from typing import Any
 
-import numpy as np
-
 import jax
+import numpy as np
 
 from softpeg_jax.checkpoint import CheckpointError, RunFolder, from_tree, json_text
 from softpeg_jax.fileio import atomic_write_files
