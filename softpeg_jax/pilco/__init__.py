@@ -9,26 +9,22 @@ the peg model."""
 from .learner import (
     Buffer,
     ImproveInfo,
-    JaxTrials,
     Learner,
     LearnerConfig,
     LearnerState,
     Normaliser,
     Task,
-    TrialLog,
     buffer_add,
     check_task,
     empty_buffer,
     fit_normaliser,
     guarded_fit,
     guarded_improve,
-    make_jax_trial,
     make_learner,
     normalise_data,
     normalise_task,
-    run_python_rollout,
-    trials_to_solve,
 )
+from .trials import JaxTrials, TrialLog, make_jax_trial, run_python_rollout, trials_to_solve
 from .optimise import PolicyOptConfig, PolicyOptInfo, RestartDistribution, optimise_policy, restart_inits, select_best
 from .rollout import Trajectory, expected_return, propagate, rollout, validate_rollout_inputs
 

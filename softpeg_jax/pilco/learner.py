@@ -16,10 +16,10 @@ Everything is pure and has static shapes: the data buffer holds
 ``config.max_rollouts * config.horizon`` transitions with a validity mask, so
 ``init``, ``add_rollout`` and ``improve`` are jittable and vmappable (over
 sessions: seeds or tasks). When the system is a pure JAX
-``step(x, u, key) -> x_next``, :func:`make_jax_trial` builds a whole trial
+``step(x, u, key) -> x_next``, :func:`softpeg_jax.pilco.trials.make_jax_trial` builds a whole trial
 (improve, act for T steps, add the data) as one pure function, and
 ``jax.vmap`` of it runs several sessions at once. A system in Python (numpy,
-gym-style) is driven by :func:`run_python_rollout`.
+gym-style) is driven by :func:`softpeg_jax.pilco.trials.run_python_rollout`.
 
 Rows with a non-finite state or action are masked out when added. A
 non-finite GP fit keeps the previous model and a non-finite policy
@@ -77,9 +77,6 @@ __all__ = [
     "ImproveInfo",
     "Learner",
     "make_learner",
-    "JaxTrials",
-    "make_jax_trial",
-    "run_python_rollout",
     "Buffer",
     "Normaliser",
     "empty_buffer",
@@ -376,136 +373,3 @@ def make_learner(config: LearnerConfig) -> Learner:
     bind = lambda f: functools.partial(f, config)  # noqa: E731
     return Learner(bind(_init), bind(_add_rollout), bind(_improve), bind(_act), bind(_random_action),
                    bind(_predict), bind(_episode_return), config)
-
-
-# --------------------------------------------------------------------------- rollout sources
-
-
-class JaxTrials(NamedTuple):
-    """Whole trials against a pure JAX system (:func:`make_jax_trial`); each is pure,
-    jittable and vmappable over sessions (state, task, key with a leading axis).
-
-    * ``episode(state, key, random) -> (states (T+1, D), actions (T, F))``:
-      one episode with the policy (``random`` False, a static bool) or uniform
-      random actions.
-    * ``random_trial(state, key) -> (LearnerState, states, actions)``: a
-      random episode, added to the buffer.
-    * ``learn_trial(state, task, key) -> (LearnerState, ImproveInfo, states, actions)``:
-      improve, then an episode of the new policy, added.
-    * ``train(key, task, n_random, n_learning) -> (LearnerState, TrialLog)``
-      (``n_*`` static ints): a whole session, the learning trials a ``lax.scan``.
-    """
-
-    episode: Callable
-    random_trial: Callable
-    learn_trial: Callable
-    train: Callable
-
-
-class TrialLog(NamedTuple):
-    """Per learning trial (stacked): predicted_return, real_return (Σ_{t=1..T} r(z_t)
-    of the episode), gp_ok, policy_ok, final_state (D,)."""
-
-    predicted_return: jax.Array
-    real_return: jax.Array
-    gp_ok: jax.Array
-    policy_ok: jax.Array
-    final_state: jax.Array
-
-
-def make_jax_trial(learner: Learner, reset: Callable, step: Callable) -> JaxTrials:
-    """Trials of ``learner`` on a pure JAX system.
-
-    Args:
-      learner: from :func:`make_learner`.
-      reset: ``reset(key) -> x0 (D,)``, a start state (drawn from the task's
-        start distribution, ideally).
-      step: ``step(x (D,), u (F,), key) -> x_next (D,)``, one control step
-        (pure JAX; noise from ``key``).
-    Returns: :class:`JaxTrials`.
-    """
-    T = learner.config.horizon
-
-    def episode(state, key, random=False):
-        k0, key = jax.random.split(key)
-        x0 = reset(k0)
-
-        def body(x, k):
-            ka, ks = jax.random.split(k)
-            u = learner.random_action(ka) if random else learner.act(state, x)  # random: static
-            x_next = step(x, u, ks)
-            return x_next, (x_next, u)
-
-        _, (xs, us) = jax.lax.scan(body, x0, jax.random.split(key, T))
-        return jnp.concatenate([x0[None], xs]), us
-
-    def random_trial(state, key):
-        states, actions = episode(state, key, True)
-        return learner.add_rollout(state, states, actions), states, actions
-
-    def learn_trial(state, task, key):
-        state, info = learner.improve(state, task)
-        states, actions = episode(state, key, False)
-        return learner.add_rollout(state, states, actions), info, states, actions
-
-    def train(key, task, n_random: int, n_learning: int):
-        key, k_init = jax.random.split(key)
-        state = learner.init(k_init, task)
-        for k in jax.random.split(jax.random.fold_in(key, 0), n_random):
-            state, _, _ = random_trial(state, k)
-
-        def body(state, k):
-            state, info, states, _ = learn_trial(state, task, k)
-            log = TrialLog(info.predicted_return, learner.episode_return(states, task), info.gp_ok,
-                           info.policy_ok, states[-1])
-            return state, log
-
-        return jax.lax.scan(body, state, jax.random.split(jax.random.fold_in(key, 1), n_learning))
-
-    return JaxTrials(episode, random_trial, learn_trial, train)
-
-
-def run_python_rollout(learner: Learner, state: LearnerState, reset: Callable, step: Callable,
-                       random: bool = False, rng: Optional[np.random.Generator] = None, act=None):
-    """One episode of a Python (numpy, gym-style) system; host loop, not jittable.
-
-    Args:
-      reset: ``reset() -> x0`` (D,). step: ``step(u (F,)) -> x_next`` (D,) or a
-        tuple whose first entry is x_next (gym's ``(obs, reward, ...)``).
-      random: uniform random actions in [−u_max, u_max] (from ``rng``).
-      act: the jitted ``learner.act`` to reuse (default: jitted here, once per call).
-    Returns: (states (T+1, D), actions (T, F)) numpy arrays for ``learner.add_rollout``.
-    """
-    cfg = learner.config
-    rng = np.random.default_rng() if rng is None else rng
-    act = jax.jit(learner.act) if act is None else act
-    x = np.asarray(reset(), float).reshape(cfg.state_dim)
-    states, actions = [x], []
-    for _ in range(cfg.horizon):
-        if random:
-            u = rng.uniform(-np.asarray(cfg.u_max), np.asarray(cfg.u_max))
-        else:
-            u = np.asarray(act(state, x))
-        out = step(u)
-        x = np.asarray(out[0] if isinstance(out, tuple) else out, float).reshape(cfg.state_dim)
-        states.append(x)
-        actions.append(np.asarray(u, float).reshape(cfg.action_dim))
-    return np.stack(states), np.stack(actions)
-
-
-def trials_to_solve(solved) -> list[tuple[int | None, bool]]:
-    """Per session: the first learning trial (1-based) whose episode solved the
-    task, or None, and whether every later trial solved it too.
-
-    Args: solved (trials, sessions) bool, one row per learning trial.
-    Returns: one (first, stays) pair per session.
-    """
-    solved = np.asarray(solved, bool)
-    if solved.ndim != 2:
-        raise ValueError(f"solved must have shape (trials, sessions), got {solved.shape}")
-    out = []
-    for column in solved.T:
-        hits = np.flatnonzero(column)
-        first = int(hits[0]) + 1 if hits.size else None
-        out.append((first, bool(first is not None and column[first - 1:].all())))
-    return out
