@@ -5,8 +5,13 @@ Modules:
 * :mod:`.config`: :class:`~.config.TrainConfig` (one primitive, one
   dimensional variant), the variants' state/action selections and policy
   specs;
+* :mod:`.session`: :class:`~.session.SessionSpec` (what a session is built
+  from, once per config and env), the :class:`~.session.Session` carry, the
+  trial's metrics and plan, and a session's start;
+* :mod:`.stages`: a trial's stages (plan, act, record) as pure functions of
+  the spec;
 * :mod:`.train`: ``make_train(config)``, a session's trials (random, then
-  learning) as pure functions over a :class:`~.train.Session`;
+  learning) composed from them, as the :class:`~.train.Trainer`'s functions;
 * :mod:`.episodes`: MJX episodes for several groups of sessions at once, and
   the sequential protocol's chained episodes;
 * :mod:`.groups`: one trial's steps for several trainers in one program;
@@ -29,6 +34,8 @@ _EXPORTS = {
     "variant_dims": "config",
     "make_policy_spec": "config",
     "make_train": "train",
+    "SessionSpec": "session",
+    "session_spec": "session",
     "Session": "train",
     "Trainer": "train",
     "TrialMetrics": "train",

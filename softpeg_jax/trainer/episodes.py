@@ -17,6 +17,7 @@ same protocol: :attr:`EpisodePlan.schedule`).
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
@@ -186,11 +187,69 @@ def left_operating_range(plan: EpisodePlan, specs: Sequence, before, after):
     return jnp.stack(flags, axis=-1)
 
 
+def _key_chain(key, n: int, parts: int):
+    """(n, ...) keys: n times ``key, *sub = split(key, parts)``; returns (sub..., last key)."""
+    def body(k, _):
+        ks = jax.random.split(k, parts)
+        return ks[0], tuple(ks[1:])
+    last, subs = jax.lax.scan(body, key, None, length=n)
+    return subs, last
+
+
+def _episode_keys(n_settle: int, stage_T: tuple, T: int, k_start, k_ep):
+    """(reset key, per-step observation / action / end-of-step observation keys, each
+    (n_settle + sum(stage_T) + T, ...)) of one episode, derived as a per-stage loop would."""
+    if stage_T:
+        k_reset, key = jax.random.split(k_start)
+    else:
+        k_reset, key = k_start, None
+    filler = lambda n: jnp.broadcast_to(k_reset, (n,) + k_reset.shape)  # noqa: E731 (unused keys)
+    k_obs, k_act, k_end = [filler(n_settle)], [filler(n_settle)], [filler(n_settle)]
+    for t in stage_T:
+        key, k_stage = jax.random.split(key)
+        (obs_keys,), _ = _key_chain(k_stage, t, 2)
+        k_obs.append(obs_keys)
+        k_act.append(filler(t))
+        k_end.append(jnp.concatenate([filler(t - 1), jax.random.fold_in(k_stage, 1)[None]]))
+    (obs_keys, act_keys), last = _key_chain(k_ep, T, 3)
+    k_obs.append(obs_keys)
+    k_act.append(act_keys)
+    k_end.append(jnp.concatenate([filler(T - 1), jax.random.fold_in(last, 1)[None]]))
+    return k_reset, tuple(jnp.concatenate(k) for k in (k_obs, k_act, k_end))
+
+
+def _episode_start(env, reset_to: str, n_settle: int, stage_T: tuple, T: int, k_start, k_ep, env_params):
+    """:attr:`EpisodePlan.start` of :func:`chain_episode`: the start state (placed, to be
+    settled by the first ``n_settle`` steps; or, with none, settled by ``env.reset_to``) and the keys."""
+    k_reset, keys = _episode_keys(n_settle, stage_T, T, k_start, k_ep)
+    if n_settle:
+        return env.place_to(k_reset, env_params, reset_to), keys
+    return env.reset_to(k_reset, env_params, reset_to), keys
+
+
+def _episode_act(stage_ctrls: tuple, zero_sel, dtype, stage, obs, k, prev, ctrl_args, final):
+    """:attr:`EpisodePlan.act` of :func:`chain_episode`: the controller of the step's stage
+    (settling: zero; an earlier primitive s: ``stage_ctrls[s](obs, prev[s])``, selected
+    action ``zero_sel`` (F,); this primitive: ``final(obs, k, ctrl_args)``)."""
+    branches = [lambda: (jnp.zeros((2,), dtype), zero_sel)]  # settling: arm still
+    for s, ctrl in enumerate(stage_ctrls):
+        branches.append(lambda s=s, ctrl=ctrl: (ctrl(obs, prev[s]), zero_sel))
+    branches.append(lambda: final(obs, k, ctrl_args))
+    return jax.lax.switch(stage, branches)
+
+
 def chain_episode(env, T: int, F: int, stage_ctrls: Sequence[Callable], stage_T: Sequence[int], reset_to: str,
                   dtype, specs: Sequence) -> EpisodePlan:
     """The :class:`EpisodePlan` of a training episode: settle at the reset, run the
     earlier primitives' learned policies (the sequential protocol), then T steps of
     the primitive in training.
+
+    A trial's whole episode is one ``lax.scan`` with one ``env.step`` in its
+    body (the MJX step is the program's most expensive thing to compile; a
+    scan per stage would compile it once per stage). Each step's controller is
+    picked by ``lax.switch`` on the step's stage index (a static schedule,
+    scanned); every PRNG key is derived exactly as a per-stage loop would
+    (:func:`_episode_keys`).
 
     Args:
       env: the PegEnv. T: the primitive's horizon. F: its action dims.
@@ -199,19 +258,10 @@ def chain_episode(env, T: int, F: int, stage_ctrls: Sequence[Callable], stage_T:
         resets to (the first of the chain). dtype: the computation's float dtype.
       specs: the specs of the earlier primitives, then this one's (len(stage_T) + 1).
     """
-    specs = tuple(specs)
+    specs, stage_T = tuple(specs), tuple(stage_T)
     if len(specs) != len(stage_T) + 1:
         raise ValueError(f"chain_episode: {len(specs)} specs for {len(stage_T) + 1} primitive stages")
-    # A trial's whole episode — settling at the reset, the earlier learned
-    # primitives (start='sequential') and this primitive's T steps — is one
-    # ``lax.scan`` with one ``env.step`` in its body: the MJX step is the
-    # program's most expensive thing to compile, and a scan per stage would
-    # compile it once per stage. Each step's controller is picked by
-    # ``lax.switch`` on the step's stage index (a static schedule, scanned); every PRNG key is derived exactly
-    # as a per-stage loop would (``_episode_keys``).
-
-    settle_steps = env.settle_steps  # None: settle with env.reset_to (a second physics site)
-    n_settle = settle_steps or 0
+    n_settle = env.settle_steps or 0  # None: settle with env.reset_to (a second physics site)
     n_steps = n_settle + sum(stage_T) + T
     # per step: 0 settling, 1 + s earlier primitive s, 1 + len(prev) this primitive
     stage_of_step = np.concatenate([np.zeros(n_settle, np.int32)]
@@ -222,48 +272,6 @@ def chain_episode(env, T: int, F: int, stage_ctrls: Sequence[Callable], stage_T:
         settle_end[n_settle - 1] = True
     # the step after which each earlier primitive ends (its observation is kept)
     stage_ends = np.cumsum((n_settle,) + stage_T)[1:] - 1
-
-    def _key_chain(key, n, parts):
-        """(n, ...) keys: n times ``key, *sub = split(key, parts)``; returns (sub..., last key)."""
-        def body(k, _):
-            ks = jax.random.split(k, parts)
-            return ks[0], tuple(ks[1:])
-        last, subs = jax.lax.scan(body, key, None, length=n)
-        return subs, last
-
-    def _episode_keys(k_start, k_ep):
-        """(reset key, per-step observation / action / end-of-step observation keys)."""
-        if stage_T:
-            k_reset, key = jax.random.split(k_start)
-        else:
-            k_reset, key = k_start, None
-        filler = lambda n: jnp.broadcast_to(k_reset, (n,) + k_reset.shape)  # noqa: E731 (unused keys)
-        k_obs, k_act, k_end = [filler(n_settle)], [filler(n_settle)], [filler(n_settle)]
-        for t in stage_T:
-            key, k_stage = jax.random.split(key)
-            (obs_keys,), _ = _key_chain(k_stage, t, 2)
-            k_obs.append(obs_keys)
-            k_act.append(filler(t))
-            k_end.append(jnp.concatenate([filler(t - 1), jax.random.fold_in(k_stage, 1)[None]]))
-        (obs_keys, act_keys), last = _key_chain(k_ep, T, 3)
-        k_obs.append(obs_keys)
-        k_act.append(act_keys)
-        k_end.append(jnp.concatenate([filler(T - 1), jax.random.fold_in(last, 1)[None]]))
-        return k_reset, tuple(jnp.concatenate(k) for k in (k_obs, k_act, k_end))
-
-    def episode_start(k_start, k_ep, env_params):
-        k_reset, keys = _episode_keys(k_start, k_ep)
-        if settle_steps:
-            return env.place_to(k_reset, env_params, reset_to), keys
-        return env.reset_to(k_reset, env_params, reset_to), keys
-
-    zero_sel = jnp.zeros((F,), dtype)
-
-    def episode_act(stage, obs, k, prev, ctrl_args, final):
-        branches = [lambda: (jnp.zeros((2,), dtype), zero_sel)]  # settling: arm still
-        for s, ctrl in enumerate(stage_ctrls):
-            branches.append(lambda s=s, ctrl=ctrl: (ctrl(obs, prev[s]), zero_sel))
-        branches.append(lambda: final(obs, k, ctrl_args))
-        return jax.lax.switch(stage, branches)
-
-    return EpisodePlan(stage_of_step, settle_end, stage_ends, T, episode_start, episode_act, specs)
+    start = functools.partial(_episode_start, env, reset_to, n_settle, stage_T, T)
+    act = functools.partial(_episode_act, tuple(stage_ctrls), jnp.zeros((F,), dtype), dtype)
+    return EpisodePlan(stage_of_step, settle_end, stage_ends, T, start, act, specs)
