@@ -92,7 +92,9 @@ class SessionSpec:
 
     Static (Python) values and constant arrays; the arrays are in the session's
     float ``dtype`` and, unless named ``*_obs``, in the variant's selected
-    coordinates (D state dims, F action dims).
+    coordinates (D state dims, F action dims). Not a pytree: the functions
+    bind it (``functools.partial``) and read it while tracing; two specs are
+    equal only if they are the same object (it holds arrays and the env).
 
     Attributes:
       config: the :class:`TrainConfig`. env: the ``PegEnv`` the episodes run in.
