@@ -8,7 +8,7 @@ For each primitive, times (compilation excluded, reported separately):
   ``default_compile_workers()`` threads: its compile time is their wall time);
 * per variant, its stages alone, vmapped over the sessions: ``gp_fit``
   (``fit_gp``), ``policy_opt`` (``optimise_policy``), ``episode`` (the MJX
-  rollout of the policy, ``Trainer.run_policy``);
+  rollout of the policy, ``Trainer.runs.run_policy``);
 * ``episodes``: every variant's episodes together on one batched MJX step,
   as the learn program runs them, and their share of the learn trial;
 
