@@ -52,8 +52,8 @@ def _input_inverses(lengthscales, s, iu, ju):
     number of kernels, not their size, is what costs (docs/benchmarks.md).
 
     Args: lengthscales (E, D); s (D, D); iu, ju the output pairs a < b.
-    Returns: Λ⁻¹ (E, D), D_ab^½ (P, D) with P = E(E+1)/2, B⁻¹ (E + P, D, D),
-    ½ log|B| (E + P,).
+    Returns: Λ^-½ (E, D), Λ⁻¹ (E, D), D_ab^½ (P, D) with P = E(E+1)/2,
+    B⁻¹ (E + P, D, D), ½ log|B| (E + P,).
     """
     eye = jnp.eye(s.shape[-1], dtype=s.dtype)
     il = 1.0 / lengthscales  # (E, D) Λ^-½
@@ -61,11 +61,11 @@ def _input_inverses(lengthscales, s, iu, ju):
     dh = jnp.concatenate([jnp.sqrt(2.0 * iell2), jnp.sqrt(iell2[iu] + iell2[ju])])  # (P, D) D_ab^½
     scales = jnp.concatenate([il, dh])  # (E + P, D)
     B_inv, half_logdet = _inverse_psd_plus_identity(scales[:, :, None] * s[None] * scales[:, None, :] + eye)
-    return iell2, dh, B_inv, half_logdet
+    return il, iell2, dh, B_inv, half_logdet
 
 
-def _first_moments(nu, fmask, lengthscales, signal_var, beta, B_inv, half_logdet):
-    """Means (E,) and ``Σ⁻¹cov[x̃, f]`` rows (E, D) from ν (N, D) and the B_a⁻¹ (E, D, D)."""
+def _first_moments(nu, fmask, il, signal_var, beta, B_inv, half_logdet):
+    """Means (E,) and ``Σ⁻¹cov[x̃, f]`` rows (E, D) from ν (N, D), Λ^-½ (E, D) and the B_a⁻¹ (E, D, D)."""
 
     def first(il_a, sf2, b, Bi, hl):
         inn = nu * il_a  # Λ^-½ ν
@@ -74,7 +74,7 @@ def _first_moments(nu, fmask, lengthscales, signal_var, beta, B_inv, half_logdet
         bq = b * q
         return jnp.sum(bq), (t * il_a).T @ bq  # (Σ+Λ)⁻¹ν = Λ^-½ B⁻¹ Λ^-½ ν
 
-    return jax.vmap(first)(1.0 / lengthscales, signal_var, beta, B_inv, half_logdet)
+    return jax.vmap(first)(il, signal_var, beta, B_inv, half_logdet)
 
 
 def _pair_factors(nu, mask, ia, ib, dh_ab, Bi, hl, lk_a, lk_b):
@@ -163,8 +163,8 @@ def moment_match(
     nu = jnp.where(mask[:, None], X, m[None, :]) - m[None, :]  # (N, D)
     iu, ju = np.triu_indices(E, k=1)  # off-diagonal output pairs a < b
 
-    iell2, dh, B_inv, half_logdet = _input_inverses(lengthscales, s, iu, ju)
-    mean, io = _first_moments(nu, mask.astype(dtype), lengthscales, signal_var, beta, B_inv[:E], half_logdet[:E])
+    il, iell2, dh, B_inv, half_logdet = _input_inverses(lengthscales, s, iu, ju)
+    mean, io = _first_moments(nu, mask.astype(dtype), il, signal_var, beta, B_inv[:E], half_logdet[:E])
     M2 = _second_moments(nu, mask, lengthscales, signal_var, beta, iK, iell2, dh, B_inv, half_logdet, iu, ju)
     cov = symmetrise(M2 - jnp.outer(mean, mean))
     return mean, cov, io.T
