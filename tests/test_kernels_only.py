@@ -109,3 +109,22 @@ def test_input_width_error_says_the_gp_inputs_are_state_and_action():
     params = init_policy(jnp.zeros(2, jnp.uint32), spec, jnp.zeros(2), jnp.eye(2))
     with pytest.raises(ValueError, match=r"gp_model.X must have shape \(N, 3\).*\[state x \(D=2\), action u \(F=1\)\]"):
         rollout(model, spec, params, jnp.zeros(2), jnp.eye(2), 3, jnp.zeros(2), jnp.ones(2))
+
+
+def test_trainer_exports_resolve_and_the_trained_policy_needs_no_mjx():
+    out = _run(f"""
+        import sys
+        for name in {HEAVY!r}:
+            sys.modules[name] = None
+        from softpeg_jax.trainer import TrainedPolicy, policy_template, trained_controller
+        assert "softpeg_jax.envs" not in sys.modules
+        print("ok")
+    """)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().endswith("ok")
+    import softpeg_jax.trainer as trainer
+
+    missing = [name for name in trainer.__all__ if not hasattr(trainer, name)]
+    assert not missing, missing
+    with pytest.raises(AttributeError, match="no_such_name"):
+        trainer.no_such_name
