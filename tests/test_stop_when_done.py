@@ -36,17 +36,38 @@ def test_done_is_success_for_the_stopping_primitives_only():
         dataclasses.replace(FIT, stops_when_done=1)
 
 
-def test_hold_when_done_latches():
-    held = jnp.zeros((), bool)
+def test_hold_while_done_holds_at_the_steps_the_condition_holds():
     u = jnp.array([0.04, 0.01])
     out = []
-    for done_now in (False, True, False, False):  # met once, then the state drifts out again
-        held, a = P.hold_when_done(held, done_now, u)
+    for done_now in (False, True, False, True):  # met, then the state settles out again, then met again
+        held, a = P.hold_while_done(done_now, u)
         out.append((bool(held), np.asarray(a).tolist()))
-    assert out == [(False, [0.04, 0.01]), (True, [0.0, 0.0]), (True, [0.0, 0.0]), (True, [0.0, 0.0])]
-    # batched: (B,) latches with (B, F) actions
-    h, a = P.hold_when_done(jnp.array([False, True, False]), jnp.array([True, False, False]), jnp.ones((3, 1)))
-    assert h.tolist() == [True, True, False] and a[:, 0].tolist() == [0.0, 0.0, 1.0]
+    assert out == [(False, [0.04, 0.01]), (True, [0.0, 0.0]), (False, [0.04, 0.01]), (True, [0.0, 0.0])]
+    # batched: (B,) flags with (B, F) actions
+    h, a = P.hold_while_done(jnp.array([True, False, True]), jnp.ones((3, 1)))
+    assert h.tolist() == [True, False, True] and a[:, 0].tolist() == [0.0, 1.0, 0.0]
+
+
+def test_align_that_settles_out_of_its_tolerance_acts_again_and_ends_inside():
+    """Held at the edge of its 0.02 rad tolerance, align's peg settles back out
+    under the wrist's spring; the controller gets the step back and the run ends
+    inside the tolerance (16 direct starts, a constant -20 mm/s push, 20 Hz)."""
+    align = PRIMITIVES["align"]
+    env = make_peg_env()
+    params = default_params()
+    u = jnp.array([-0.02, 0.0])
+
+    def run(key):
+        _, obs, acts = env.run_primitive(env.reset_to(key, params, "align"), params, "align", lambda o: u)
+        return obs, acts
+
+    obs, acts = map(np.asarray, jax.jit(jax.vmap(run))(jax.random.split(jax.random.PRNGKey(0), 16)))
+    done = np.asarray(P.done(align, obs[:, :-1]))  # (16, T) on the state before each step
+    np.testing.assert_array_equal(acts[done], 0.0)
+    np.testing.assert_array_equal(acts[~done], np.broadcast_to(np.asarray(u), acts[~done].shape))
+    settled_out = done[:, :-1] & ~done[:, 1:]
+    assert settled_out.any()  # some runs left the tolerance while held: the case the rule is for
+    assert np.asarray(P.success(align, obs[:, -1])).all()
 
 
 @pytest.fixture(scope="module")

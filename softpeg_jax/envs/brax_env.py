@@ -12,10 +12,10 @@ on the MJX peg-in-hole model.
 * reward: the paper's saturating reward exp(-1/2 (x - x_d)^T W (x - x_d)) on the
   noise-free full state (same W for both variants).
 * done: after ``spec.horizon`` steps or when the error condition fires.
-* stop rule: once the primitive's done condition (its success) has held on
-  the noise-free state before a step, the command is zero for the rest of
-  the episode (``primitives.hold_when_done``, as in PILCO's training
-  episodes); ``info["held"]`` carries the latch.
+* stop rule: at a step before which the primitive's done condition (its
+  success) holds on the noise-free state, the command is zero
+  (``primitives.hold_while_done``, as in PILCO's training episodes);
+  ``info["held"]`` says whether the last step held still.
 """
 
 from __future__ import annotations
@@ -80,10 +80,7 @@ class PegPrimitiveEnv(Env):
             raise ValueError(f"action must have shape ({self.action_size},), got {action.shape}")
         rng, k_obs = jax.random.split(state.info["rng"])
         before = self.peg.observe(state.pipeline_state, self.params)
-        # the latch belongs to the episode: brax's auto-reset swaps in a fresh start (step 0)
-        # without touching info
-        held_before = state.info["held"] & (state.pipeline_state.step > 0)
-        held, command = P.hold_when_done(held_before, P.done(self.spec, before), self._scale(action))
+        held, command = P.hold_while_done(P.done(self.spec, before), self._scale(action))
         es = self.peg.step(state.pipeline_state, command, self.params)
         full = self.peg.observe(es, self.params)
         rew = P.reward(self.spec, full)

@@ -225,14 +225,14 @@ class PegEnv:
         """Run primitive ``name`` for ``horizon`` (default spec.horizon) control steps.
 
         Sets the wrist mode of the primitive (rigid for 'approach', soft otherwise),
-        then scans ``obs_t -> controller(obs_t) -> step``; once the primitive's
-        done condition has held on the noise-free state before a step, it holds
-        still (``primitives.hold_when_done``). Returns
+        then scans ``obs_t -> controller(obs_t) -> step``; at a step before which
+        the primitive's done condition holds on the noise-free state, it holds
+        still (``primitives.hold_while_done``). Returns
         ``(final_state, obs (T+1, 6), actions (T, 2))``; obs[0] is the start
         observation, obs are what the controller saw (with params.obs_noise
         when ``key`` is given), actions are the clipped commands applied.
         """
-        from softpeg_jax.envs.primitives import PRIMITIVES, done, hold_when_done
+        from softpeg_jax.envs.primitives import PRIMITIVES, done, hold_while_done
 
         if name not in PRIMITIVES:
             raise ValueError(f"unknown primitive {name!r}; expected one of {tuple(PRIMITIVES)}")
@@ -242,15 +242,14 @@ class PegEnv:
         keys = (jax.random.split(key, T + 1) if key is not None else None)
         lim = self.config.action_limit
 
-        def body(carry, i):
-            st, held = carry
+        def body(st, i):
             k = None if keys is None else keys[i]
             o = self.observe(st, params, k)
             a = jnp.clip(jnp.asarray(controller(o)).astype(o.dtype), -lim, lim)
-            held, a = hold_when_done(held, done(spec, self.observe(st, params)), a)
-            return (self.step(st, a, params), held), (o, a)
+            _, a = hold_while_done(done(spec, self.observe(st, params)), a)
+            return self.step(st, a, params), (o, a)
 
-        (final, _), (obs, acts) = jax.lax.scan(body, (state, jnp.zeros((), bool)), jnp.arange(T))
+        final, (obs, acts) = jax.lax.scan(body, state, jnp.arange(T))
         last = self.observe(final, params, None if keys is None else keys[T])
         return final, jnp.concatenate([obs, last[None]], 0), acts
 

@@ -16,9 +16,10 @@ end of the primitive's horizon (the pre-condition on the state it starts from):
                    box, and not error (-> next primitive, else back to the
                    pre-condition)
   * done           the success condition, checked before every control step
-                   (:func:`done`); once it has held, the primitive holds still
-                   (zero velocity command) for the rest of its horizon
-                   (:func:`hold_when_done`): a primitive ends when its job is
+                   (:func:`done`); at every step before which it holds, the
+                   primitive holds still (zero velocity command), and acts
+                   again if the peg settles back out of it
+                   (:func:`hold_while_done`): a primitive ends when its job is
                    done ("until the peg fits in the hole"), in training
                    episodes, the evaluation, the skill graph and on the robot
                    alike. The designed approach and contact opt out
@@ -101,8 +102,8 @@ class PrimitiveSpec:
       action_low / action_high: (2,) bounds of the learned commands; symmetric,
         action_high = u_max of the policy's saturation (checked).
       default_action: (2,) command of the unlearned action dims in the low-dim variant.
-      stops_when_done: the primitive holds still once its success condition has
-        held before a control step (:func:`hold_when_done`); False for the
+      stops_when_done: the primitive holds still at every control step before
+        which its success condition holds (:func:`hold_while_done`); False for the
         designed approach (its P-loop stops on the target by itself) and
         contact (its job, the spring pre-load, goes on after the touch its
         success sees).
@@ -373,24 +374,25 @@ def done(spec: PrimitiveSpec, obs) -> jnp.ndarray:
     return ok if spec.stops_when_done else jnp.zeros_like(ok)
 
 
-def hold_when_done(held, done_now, action):
+def hold_while_done(done_now, action):
     """The stop rule of every primitive, one control step.
 
-    A primitive whose :func:`done` condition has held on the state before any
-    of its control steps so far holds still: its command is zero velocity for
-    the rest of its horizon (the latch does not reopen if the state drifts
-    out again). The condition is evaluated by the caller (on the noise-free
+    A primitive holds still (its command is zero velocity) at every step before
+    which its :func:`done` condition holds, and acts again at a step before
+    which it does not: held at the edge of its tolerance, a peg that settles
+    back out under the wrist's spring (align: by up to 1 mrad, 2 of 16 scripted
+    pushes at 20 Hz) gets its controller back instead of ending out of the
+    tolerance. The condition is evaluated by the caller (on the noise-free
     state in simulation, on the observation on a robot) so that one rule
     serves a fixed spec and a spec picked per step.
 
     Args:
-      held: (...) bool, the primitive has held still since an earlier step.
       done_now: (...) bool, :func:`done` on the state before this step.
       action: (..., F) the controller's command (full or selected dims).
     Returns:
-      (held (...) bool after this step's check, action (..., F): zero where held).
+      (held (...) bool: this step holds still, action (..., F): zero where held).
     """
-    held = jnp.asarray(held) | jnp.asarray(done_now)
+    held = jnp.asarray(done_now, bool)
     action = jnp.asarray(action)
     return held, jnp.where(held[..., None], jnp.zeros_like(action), action)
 

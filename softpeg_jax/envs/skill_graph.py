@@ -9,9 +9,9 @@ with ``lax.switch`` and the node's wrist mode is applied. Node bookkeeping
 
   * every step of a node other than approach: the error condition (operating
     range) aborts the attempt -> back to approach (the pre-condition / retreat),
-  * before every step: once the node's done condition has held on the
-    noise-free state, the node holds still (zero velocity) for the rest of its
-    horizon (:func:`softpeg_jax.envs.primitives.hold_when_done`, the rule the
+  * before every step: where the node's done condition holds on the
+    noise-free state, the node holds still (zero velocity) for that step
+    (:func:`softpeg_jax.envs.primitives.hold_while_done`, the rule the
     training episodes follow), so the next node starts where a trained
     successor's episodes started,
   * when a node has run its horizon: transition (or, for insertion, success)
@@ -153,7 +153,6 @@ class _GraphCarry(NamedTuple):
     entered: jax.Array  # (n_nodes,) int32 entries per node
     finished: jax.Array  # (n_nodes,) int32 finishes per node
     ins_step: jax.Array  # () int32 step insertion finished at, -1 if not
-    held: jax.Array  # () bool: the current node met its job and holds still
 
 
 def _node_flags(specs, obs):
@@ -198,7 +197,6 @@ def _advance(c: _GraphCarry, flags, step_i, horizons, max_attempts: int) -> _Gra
         entered=c.entered.at[new_node].add(moved.astype(jnp.int32)),
         finished=c.finished.at[node].add(finish_node.astype(jnp.int32)),
         ins_step=jnp.where(ins_now, step_i + 1, c.ins_step),
-        held=c.held & ~(fail | finish_node),  # a node entered anew runs until its job is done
     )
 
 
@@ -243,20 +241,20 @@ def run_skill_graph(env: PegEnv, params: PegParams, key: jax.Array,
         obs_clean = env.observe(c.state, params)
         obs = env.observe(c.state, params, k) if obs_noise else obs_clean
         node_done = jnp.stack([P.done(s, obs_clean) for s in specs])[c.node]
-        held, action = P.hold_when_done(c.held, node_done, jax.lax.switch(c.node, ctrl_fns, obs))
+        _, action = P.hold_while_done(node_done, jax.lax.switch(c.node, ctrl_fns, obs))
         st_run = env.step(env.set_mode(c.state, modes[c.node]), action, params)
         st = _tree_where(c.done, c.state, st_run)
         obs_new = env.observe(st, params)
         trace_node = jnp.where(c.done, -1, c.node)
         out = (obs_new, trace_node, jnp.where(c.done, 0.0, action), st.data.qpos)
-        c = _advance(c._replace(state=st, held=held), _node_flags(specs, obs_new), step_i, horizons_arr, max_attempts)
+        c = _advance(c._replace(state=st), _node_flags(specs, obs_new), step_i, horizons_arr, max_attempts)
         return c, out
 
     zi = jnp.zeros((), jnp.int32)
     carry0 = _GraphCarry(env.reset(k_reset, params), zi, zi, jnp.ones((), jnp.int32),
                          jnp.zeros((), bool), jnp.zeros((), bool), jnp.zeros(n_nodes, bool),
                          jnp.zeros(n_nodes, jnp.int32).at[0].set(1), jnp.zeros(n_nodes, jnp.int32),
-                         jnp.full((), -1, jnp.int32), jnp.zeros((), bool))
+                         jnp.full((), -1, jnp.int32))
     keys = jax.random.split(k_noise, total)
     c, (obs_tr, node_tr, act_tr, q_tr) = jax.lax.scan(body, carry0, (keys, jnp.arange(total, dtype=jnp.int32)))
     return GraphResult(inserted=c.inserted, stage_success=c.ever, stage_attempts=c.entered,

@@ -3,8 +3,8 @@ fixed-rate rollout of a learned primitive.
 
 - **fit / align / insertion** (soft wrist, velocity control): ``T`` steps at the
   fixed rate of ``obs -> policy(obs) -> send_velocity`` (:func:`run_primitive`);
-  once the primitive's done condition (its success) holds on an observation, it
-  sends zero velocity for the rest of ``T`` (``primitives.hold_when_done``, the
+  at a step whose observation meets the primitive's done condition (its
+  success) it sends zero velocity (``primitives.hold_while_done``, the
   simulator's rule); the error condition (or a workspace-box exit from the safety
   layer) aborts the primitive; after ``T`` steps the transition condition decides
   (the skill graph, :mod:`.skills`, goes on or retries).
@@ -259,7 +259,7 @@ def run_primitive(robot, name: str, controller: Controller, horizon: int, cfg: S
     try:
         robot.set_wrist(bool(spec.mode))
         tick = robot.now()
-        stopped = False  # the primitive's done condition held: it holds still for the rest of T
+        stopped = False  # the primitive's done condition held before this step: it holds still
         for k in range(horizon):
             obs = observer(robot.latest_pose())
             t_obs.append(robot.now())
@@ -271,7 +271,7 @@ def run_primitive(robot, name: str, controller: Controller, horizon: int, cfg: S
                 status, reason = "error", f"{name} at step {k}: {wrong}"
                 break
             was_stopped = stopped
-            stopped, action = prims.hold_when_done(stopped, prims.done(spec, obs), _action(controller, obs, name, robot))
+            stopped, action = prims.hold_while_done(prims.done(spec, obs), _action(controller, obs, name, robot))
             stopped, action = bool(stopped), np.asarray(action, np.float64)
             if stopped and not was_stopped:
                 robot.log.event(robot.now(), "primitive_done", primitive=name, step=int(k), obs=obs)

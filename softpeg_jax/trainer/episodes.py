@@ -47,7 +47,7 @@ class EpisodePlan(NamedTuple):
         is this primitive's controller, ``prev`` the earlier primitives' policies.
       specs: the :class:`~softpeg_jax.envs.primitives.PrimitiveSpec` of each
         primitive stage (the earlier primitives', then this one's): their done
-        conditions stop them (``primitives.hold_when_done``).
+        conditions stop them (``primitives.hold_while_done``).
     """
 
     stage_of_step: np.ndarray
@@ -62,12 +62,6 @@ class EpisodePlan(NamedTuple):
     def schedule(self) -> tuple:
         """What groups run together must share."""
         return (tuple(self.stage_of_step), tuple(self.settle_end), self.T, tuple(self.specs))
-
-    @property
-    def stage_start(self) -> np.ndarray:
-        """(n_steps,) bool, True at the first step of each stage (the stop latch reopens)."""
-        s = np.asarray(self.stage_of_step)
-        return np.concatenate([[True], s[1:] != s[:-1]])
 
     def done(self, stage, obs):
         """The done condition of the stage's primitive on obs (..., 6) -> bool (...);
@@ -98,10 +92,10 @@ def _concat(trees):
 def run_episodes(env, env_params, groups: Sequence[EpisodeGroup], with_steps: bool = False):
     """Run every group's episodes in one scan (one batched ``env.step`` per step).
 
-    Every primitive stage stops when its job is done: once its done condition
-    has held on the noise-free state before one of its steps, its command (the
-    full and the selected action) is zero for the rest of the stage
-    (:func:`softpeg_jax.envs.primitives.hold_when_done`), and the selected
+    Every primitive stage stops when its job is done: at each of its steps
+    before which its done condition holds on the noise-free state, its command
+    (the full and the selected action) is zero
+    (:func:`softpeg_jax.envs.primitives.hold_while_done`), and the selected
     actions returned are the ones applied.
 
     Returns, per group, ``(final EnvState (B, ...), obs (B, T+1, 6), actions
@@ -124,28 +118,22 @@ def run_episodes(env, env_params, groups: Sequence[EpisodeGroup], with_steps: bo
     observe = jax.vmap(env.observe, in_axes=(0, None, 0))
     observe_clean = jax.vmap(env.observe, in_axes=(0, None))
 
-    def body(carry, xs):
-        state, held = carry
-        stage, last_settle, first, ko, ka, ke = xs
+    def body(state, xs):
+        stage, last_settle, ko, ka, ke = xs
         obs = observe(state, env_params, ko)
-        held = held & ~first  # a stage's first step: its primitive has not held still yet
         done_now = plan0.done(stage, observe_clean(state, env_params))
-        fulls, sels, helds = [], [], []
+        fulls, sels = [], []
         for g, lo, hi in zip(groups, offsets[:-1], offsets[1:]):
             act = lambda o, k, pr, c, g=g: g.plan.act(stage, o, k, pr, c, g.final)  # noqa: E731
             full, sel = jax.vmap(act)(obs[lo:hi], ka[lo:hi], tuple(g.prev), g.ctrl_args)
-            h, full = P.hold_when_done(held[lo:hi], done_now[lo:hi], full)
-            fulls.append(full)
-            sels.append(P.hold_when_done(held[lo:hi], done_now[lo:hi], sel)[1])
-            helds.append(h)
+            fulls.append(P.hold_while_done(done_now[lo:hi], full)[1])
+            sels.append(P.hold_while_done(done_now[lo:hi], sel)[1])
         state = jax.vmap(env.step, in_axes=(0, 0, None))(state, jnp.concatenate(fulls), env_params)
         state = jax.vmap(env.end_settle, in_axes=(0, None))(state, last_settle)
-        return (state, jnp.concatenate(helds)), (obs, tuple(sels), observe(state, env_params, ke))
+        return state, (obs, tuple(sels), observe(state, env_params, ke))
 
-    xs = (jnp.asarray(plan0.stage_of_step), jnp.asarray(plan0.settle_end), jnp.asarray(plan0.stage_start),
-          k_obs, k_act, k_end)
-    held0 = jnp.zeros((int(offsets[-1]),), bool)
-    (state, _), (obs, sels, after) = jax.lax.scan(body, (state, held0), xs)
+    xs = (jnp.asarray(plan0.stage_of_step), jnp.asarray(plan0.settle_end), k_obs, k_act, k_end)
+    state, (obs, sels, after) = jax.lax.scan(body, state, xs)
     obs, after = jnp.swapaxes(obs, 0, 1), jnp.swapaxes(after, 0, 1)  # (B_all, n_steps, 6)
     T = plan0.T
     out = []
