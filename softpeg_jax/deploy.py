@@ -1,7 +1,12 @@
-"""Restore a trained policy from a run folder for deployment (the robot adapter's input).
+"""Restore a trained policy for deployment (the robot adapter's input).
 
 ``restore_policy(run_dir, primitive, variant, session)`` loads one session's
-trained policy as a jitted ``policy(obs (6,)) -> action (2,)``.
+trained policy from a sweep's run folder as a jitted ``policy(obs (6,)) ->
+action (2,)``. A single policy on disk outside a run folder (what ``softpeg
+robot learn`` writes after each learning trial, and :meth:`RestoredPolicy.save`)
+is one ``.npz`` file of the :class:`~softpeg_jax.trainer.trained.TrainedPolicy`
+leaves named by their place in the tree (``params.centres``, ``state_shift``,
+…): :func:`save_policy_file` and :func:`load_policy_file`.
 """
 
 from __future__ import annotations
@@ -36,6 +41,65 @@ class RestoredPolicy(NamedTuple):
     @property
     def spec(self):
         return self.train_config.spec
+
+    def save(self, path) -> None:
+        """Write this policy's parameters as a policy file (:func:`save_policy_file`)."""
+        save_policy_file(path, self.params)
+
+
+def _leaf_names(tree) -> list[str]:
+    """The dotted place of every leaf of ``tree`` (``params.centres``), in flattening order."""
+    names = []
+    for path, _ in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        parts = []
+        for k in path:
+            part = getattr(k, "name", None)
+            if part is None:
+                part = getattr(k, "key", getattr(k, "idx", k))
+            parts.append(str(part))
+        names.append(".".join(parts))
+    return names
+
+
+def save_policy_file(path, policy) -> None:
+    """Write one trained policy (a :class:`~softpeg_jax.trainer.trained.TrainedPolicy`
+    without a session axis) to ``path`` as an ``.npz`` of its leaves named by their
+    place in the tree; atomic (temp file + rename)."""
+    from softpeg_jax.fileio import atomic_save_npz
+
+    leaves = jax.tree_util.tree_leaves(policy)
+    atomic_save_npz(path, **{n: np.asarray(x) for n, x in zip(_leaf_names(policy), leaves)})
+
+
+def load_policy_file(path, template):
+    """Read a policy file into the structure of ``template`` (e.g.
+    :func:`~softpeg_jax.trainer.trained.policy_template` of its TrainConfig).
+
+    Files of earlier versions, whose leaves are ``leaf_00``, ``leaf_01``, … in
+    flattening order, read too.
+
+    Raises:
+      ValueError: an unreadable file, or leaves whose names or shapes do not
+        match the template (another primitive, variant or policy size).
+    """
+    names = _leaf_names(template)
+    leaves_t, treedef = jax.tree_util.tree_flatten(template)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            stored = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError) as e:
+        raise ValueError(f"{path}: not a readable policy file ({e})") from None
+    if stored and all(k.startswith("leaf_") for k in stored):  # the earlier, positional layout
+        stored = {names[int(k[5:])] if k[5:].isdigit() and int(k[5:]) < len(names) else k: v
+                  for k, v in stored.items()}
+    if sorted(stored) != sorted(names):
+        raise ValueError(f"{path}: policy leaves {sorted(stored)} do not match this policy's {sorted(names)}")
+    bad = [n for n, t in zip(names, leaves_t) if stored[n].shape != tuple(t.shape)]
+    if bad:
+        raise ValueError(f"{path}: policy leaves {bad} have shapes "
+                         f"{[stored[n].shape for n in bad]}, this policy's "
+                         f"{[tuple(t.shape) for n, t in zip(names, leaves_t) if n in bad]}")
+    return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(stored[n], t.dtype) for n, t in zip(names, leaves_t)])
 
 
 def restore_policy(run_dir: str, primitive: str, variant: str = "low", session: int = 0,

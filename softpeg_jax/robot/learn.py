@@ -34,7 +34,8 @@ Files, in ``<out>/<primitive>/`` (all written atomically: temp file + rename):
 - ``trial_NNN.npz``: obs (n+1, 6), actions (n, 2) as sent, held (n,) s each
   command was held, valid (n,) bool (held for its period),
   kind ('random' | 'policy'), status, error of the important state,
-- ``policy_NNN.npz``: the policy parameters trial NNN ran (learning trials).
+- ``policy_NNN.npz``: the policy trial NNN ran (learning trials), a policy file
+  (:func:`softpeg_jax.deploy.save_policy_file`).
 
 A restart with the same ``--out`` picks up after the last saved trial (a trial
 interrupted half-way is simply run again); ``--trials`` may be raised to go on.
@@ -139,22 +140,20 @@ def load_trials(d: Path) -> list[dict]:
 
 
 def save_policy(path: Path, params) -> None:
-    import jax
+    """Write a learning trial's policy (:func:`softpeg_jax.deploy.save_policy_file`)."""
+    from softpeg_jax.deploy import save_policy_file
 
-    leaves = jax.tree_util.tree_leaves(params)
-    atomic_save_npz(path, **{f"leaf_{i:02d}": np.asarray(x) for i, x in enumerate(leaves)})
+    save_policy_file(path, params)
 
 
 def load_policy(path: Path, template):
-    import jax
-    import jax.numpy as jnp
+    """Read a learning trial's policy (:func:`softpeg_jax.deploy.load_policy_file`)."""
+    from softpeg_jax.deploy import load_policy_file
 
-    leaves_t, treedef = jax.tree_util.tree_flatten(template)
-    with np.load(path, allow_pickle=False) as z:
-        leaves = [z[f"leaf_{i:02d}"] for i in range(len(z.files))]
-    if len(leaves) != len(leaves_t) or any(a.shape != b.shape for a, b in zip(leaves, leaves_t)):
-        raise RobotError(f"{path}: policy parameters do not match the policy spec of this session")
-    return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in leaves])
+    try:
+        return load_policy_file(path, template)
+    except ValueError as e:
+        raise RobotError(f"{e}; the policy file does not fit the policy of this session") from None
 
 
 def latest_policy_file(d: Path) -> Path | None:
