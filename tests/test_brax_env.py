@@ -61,3 +61,13 @@ def test_brax_rollout(rollout):
         assert held[first_held[b]:T, b].all()
         assert np.ptp(ys[first_held[b]:T - 1, b]) < 5e-4  # (step T - 1 shows the auto-reset's start)
     assert not held[T:].any() and ys[-1].max() > ys[T].max()
+
+
+def test_a_step_keeps_the_metrics_brax_wrappers_add():
+    """brax's training wrappers add metrics of their own (EvalWrapper: "reward") and
+    scan over steps: a step must return every metric it was given."""
+    env = PegPrimitiveEnv("fit", "low")
+    st = env.reset(jax.random.PRNGKey(0))
+    st.metrics["reward"] = st.reward
+    out = jax.jit(env.step)(st, jnp.zeros((1,)))
+    assert set(out.metrics) == {"reward", "important_error", "success"}

@@ -85,9 +85,11 @@ class PegPrimitiveEnv(Env):
         full = self.peg.observe(es, self.params)
         rew = P.reward(self.spec, full)
         done = (es.step >= self.horizon) | P.error(self.spec, full)
-        metrics = {"important_error": jnp.abs(full[self.spec.important_idx]
-                                              - self.spec.target[self.spec.important_idx]),
-                   "success": P.success(self.spec, full).astype(full.dtype)}
+        # keep the metrics brax's training wrappers add (e.g. "reward") alongside this env's
+        metrics = dict(state.metrics,
+                       important_error=jnp.abs(full[self.spec.important_idx]
+                                               - self.spec.target[self.spec.important_idx]),
+                       success=P.success(self.spec, full).astype(full.dtype))
         info = dict(state.info, rng=rng, held=held)
         return state.replace(pipeline_state=es, obs=self._obs(es, k_obs), reward=rew.astype(full.dtype),
                              done=done.astype(full.dtype), metrics=metrics, info=info)
