@@ -33,18 +33,31 @@ def rollout():
     n, t = 2, 17  # run past one episode to exercise auto-reset
     st = reset(jax.random.split(jax.random.PRNGKey(0), n))
     first = st
-    rewards, dones, ys, held = [], [], [], []
+    rewards, dones, ys, held, metrics = [], [], [], [], []
     for _ in range(t):
         st = step(st, jnp.ones((n, 1)))  # full speed +y
         rewards.append(np.asarray(st.reward))
         dones.append(np.asarray(st.done))
         ys.append(np.asarray(st.obs[:, 0]))
         held.append(np.asarray(st.info["held"]))
-    return first, np.array(rewards), np.array(dones), np.array(ys), np.array(held)
+        metrics.append({k: np.asarray(v) for k, v in st.metrics.items()})
+    return first, np.array(rewards), np.array(dones), np.array(ys), np.array(held), metrics
+
+
+def test_final_metrics_are_the_state_at_the_episode_end(rollout):
+    """final_success / final_error are zero before the step that ends an episode and the
+    step's success / error there, so their episode sums are the end state's."""
+    *_, dones, _, _, metrics = rollout
+    for t, m in enumerate(metrics):
+        np.testing.assert_array_equal(m["final_success"], dones[t] * m["success"])
+        np.testing.assert_array_equal(m["final_error"], dones[t] * m["important_error"])
+    T = PRIMITIVES["fit"].horizon
+    assert np.all(metrics[T - 1]["final_success"] == 1.0)  # full speed +y fits the peg
+    assert all(np.all(m["final_success"] == 0) and np.all(m["final_error"] == 0) for m in metrics[:T - 1])
 
 
 def test_brax_rollout(rollout):
-    first, rewards, dones, ys, held = rollout
+    first, rewards, dones, ys, held, _ = rollout
     assert first.obs.shape == (2, 2)
     assert np.all(np.isfinite(rewards)) and np.all((rewards >= 0) & (rewards <= 1))
     # moving +y at u_max drives the peg into the slot: reward rises from ~0
@@ -70,4 +83,4 @@ def test_a_step_keeps_the_metrics_brax_wrappers_add():
     st = env.reset(jax.random.PRNGKey(0))
     st.metrics["reward"] = st.reward
     out = jax.jit(env.step)(st, jnp.zeros((1,)))
-    assert set(out.metrics) == {"reward", "important_error", "success"}
+    assert set(out.metrics) == {"reward", "important_error", "success", "final_error", "final_success"}

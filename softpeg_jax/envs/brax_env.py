@@ -12,6 +12,11 @@ on the MJX peg-in-hole model.
 * reward: the paper's saturating reward exp(-1/2 (x - x_d)^T W (x - x_d)) on the
   noise-free full state (same W for both variants).
 * done: after ``spec.horizon`` steps or when the error condition fires.
+* metrics: ``important_error`` and ``success`` of the state after each step,
+  and ``final_error`` / ``final_success``, the same at the step that ends the
+  episode and zero before it, so their sums over an episode (what brax's
+  ``EvalWrapper`` reports as ``eval/episode_final_*``) are the error and
+  success at its end, the PILCO sweep's definitions.
 * stop rule: at a step before which the primitive's done condition (its
   success) holds on the noise-free state, the command is zero
   (``primitives.hold_while_done``, as in PILCO's training episodes);
@@ -58,6 +63,10 @@ class PegPrimitiveEnv(Env):
         o = self.peg.observe(es, self.params, key)
         return o[jnp.asarray(self.state_idx)]
 
+    def _error(self, full):
+        i = self.spec.important_idx
+        return jnp.abs(full[i] - self.spec.target[i])
+
     def _scale(self, action):
         lo = jnp.asarray(self.spec.action_low, action.dtype)[jnp.asarray(self.action_idx)]
         hi = jnp.asarray(self.spec.action_high, action.dtype)[jnp.asarray(self.action_idx)]
@@ -69,9 +78,8 @@ class PegPrimitiveEnv(Env):
         es = self.peg.reset_to(k_reset, self.params, self.primitive)
         full = self.peg.observe(es, self.params)
         zero = jnp.zeros((), full.dtype)
-        metrics = {"important_error": jnp.abs(full[self.spec.important_idx]
-                                              - self.spec.target[self.spec.important_idx]),
-                   "success": zero}
+        metrics = {"important_error": self._error(full), "success": zero,
+                   "final_error": zero, "final_success": zero}
         return State(pipeline_state=es, obs=self._obs(es, k_obs), reward=zero, done=zero,
                      metrics=metrics, info={"rng": k_next, "held": jnp.zeros((), bool)})
 
@@ -86,10 +94,11 @@ class PegPrimitiveEnv(Env):
         rew = P.reward(self.spec, full)
         done = (es.step >= self.horizon) | P.error(self.spec, full)
         # keep the metrics brax's training wrappers add (e.g. "reward") alongside this env's
-        metrics = dict(state.metrics,
-                       important_error=jnp.abs(full[self.spec.important_idx]
-                                               - self.spec.target[self.spec.important_idx]),
-                       success=P.success(self.spec, full).astype(full.dtype))
+        error = self._error(full)
+        success = P.success(self.spec, full).astype(full.dtype)
+        ended = done.astype(full.dtype)
+        metrics = dict(state.metrics, important_error=error, success=success,
+                       final_error=ended * error, final_success=ended * success)
         info = dict(state.info, rng=rng, held=held)
         return state.replace(pipeline_state=es, obs=self._obs(es, k_obs), reward=rew.astype(full.dtype),
                              done=done.astype(full.dtype), metrics=metrics, info=info)
