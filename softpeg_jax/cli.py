@@ -19,6 +19,7 @@ COMMANDS: dict[str, str] = {
     "sweep": "softpeg_jax.sweep.cli",
     "graph": "softpeg_jax.sweep.graph_cli",
     "robot": "softpeg_jax.robot.cli",
+    "baseline": "softpeg_jax.baseline.cli",
 }
 
 

@@ -216,14 +216,14 @@ def _session_means(err: np.ndarray) -> np.ndarray:
 DISPLAY = {"m": (1e3, "mm"), "rad": (180.0 / math.pi, "deg")}
 
 
-def _display(primitive: str) -> tuple[float, str]:
+def error_display(primitive: str) -> tuple[float, str]:
     """(scale from results.json's SI units, unit shown) of a primitive's error."""
     unit = UNITS.get(primitive, "")
     return DISPLAY.get(unit, (1.0, unit))
 
 
 def _fmt(mean_std: tuple[float, float], primitive: str) -> str:
-    scale, u = _display(primitive)
+    scale, u = error_display(primitive)
     m, s = mean_std
     if not np.isfinite(m):  # no session with a finite error at this trial
         return "—"
@@ -283,7 +283,7 @@ def _error_table(summ: dict) -> list[str]:
 
 def _significance_lines(primitive: str, t: dict) -> list[str]:
     """One primitive's Mann–Whitney p-values, mean errors and effect sizes (its ``_test``)."""
-    scale, u = _display(primitive)
+    scale, u = error_display(primitive)
     low, full = t["pair"]
     n, tested = t["n_sessions"], t["n_sessions_tested"]
     left_out = "" if tested["low"] == [n["low"]] * 2 and tested["full"] == [n["full"]] * 2 else (
@@ -444,13 +444,13 @@ def fig4_png(results: dict) -> bytes:
     colors = {"low": "tab:blue", "full": "tab:red", "low_pos": "tab:cyan", "full_pos": "tab:orange"}
     for ax, primitive in zip(axes[0], prims):
         for v, r in results["results"][primitive].items():
-            scale = _display(primitive)[0]
+            scale = error_display(primitive)[0]
             err = np.asarray(r["error"], float) * scale
             t = np.arange(1, err.shape[1] + 1)
             mean, std = session_mean(err, 0), session_std(err, 0)
             ax.errorbar(t, mean, yerr=std, color=colors.get(v), marker="o", ms=3, capsize=2,
                         label=VARIANT_LABEL.get(v, v))
-        unit = _display(primitive)[1]
+        unit = error_display(primitive)[1]
         ax.set_title(primitive)
         ax.set_xlabel("learning trial")
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
