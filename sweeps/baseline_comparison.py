@@ -25,8 +25,9 @@ def label(doc: dict) -> str:
     return f"{c['algo'].upper()}, {c['variant']}"
 
 
-def build(pilco_results: dict, baselines: dict[str, dict], after_trial: int):
-    """(figure PNG bytes, table markdown) of one comparison."""
+def build(pilco_results: dict, baselines: dict[str, dict], after_trial: int, target_variant: str = "low"):
+    """(figure PNG bytes, table markdown) of one comparison: every baseline against the
+    success rate PILCO's ``target_variant`` sessions reach after ``after_trial`` trials."""
     from softpeg_jax.baseline.compare import comparison_rows, comparison_table, pilco_marks
     from softpeg_jax.baseline.plot import curves_png
 
@@ -34,18 +35,15 @@ def build(pilco_results: dict, baselines: dict[str, dict], after_trial: int):
     primitive = configs[0]["primitive"]
     if any(c["primitive"] != primitive for c in configs):
         raise ValueError(f"the baselines learned different primitives: {sorted({c['primitive'] for c in configs})}")
-    variants = sorted({c["variant"] for c in configs})
-    if len(variants) != 1:
-        raise ValueError(f"the table compares one variant; the baselines have {variants}")
     if primitive not in pilco_results.get("results", {}):
         raise ValueError(f"the PILCO run did not learn {primitive}")
     marks = {f"PILCO, {v}": pilco_marks(pilco_results, primitive, v) for v in pilco_results["results"][primitive]}
     hz = {c["control_hz"] for c in configs} | {m["control_hz"] for m in marks.values()}
     if len(hz) != 1:
         raise ValueError(f"the runs control at different rates {sorted(hz)} Hz")
-    key = f"PILCO, {variants[0]}"
+    key = f"PILCO, {target_variant}"
     if key not in marks:
-        raise ValueError(f"the PILCO run has no {variants[0]} variant of {primitive}")
+        raise ValueError(f"the PILCO run has no {target_variant} variant of {primitive}")
     rows = comparison_rows(baselines, marks[key], after_trial)
     return curves_png(baselines, marks), comparison_table(rows)
 
@@ -64,6 +62,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, metavar="FIG.png", help="figure path (the table goes beside it, .md)")
     ap.add_argument("--after-trial", type=positive_int, default=5,
                     help="PILCO learning trial whose success rate the baselines must reach")
+    ap.add_argument("--target-variant", default="low",
+                    help="PILCO variant whose success rate the baselines must reach")
     args = ap.parse_args(argv)
     try:
         path = os.path.join(args.pilco, "results.json")
@@ -79,7 +79,7 @@ def main(argv=None) -> int:
             while name in baselines:
                 name, n = f"{label(d)} ({n})", n + 1
             baselines[name] = d
-        png, table = build(pilco, baselines, args.after_trial)
+        png, table = build(pilco, baselines, args.after_trial, args.target_variant)
         md = os.path.splitext(args.out)[0] + ".md"
         atomic_write_files({args.out: png, md: table.encode()})
     except ValueError as e:

@@ -81,13 +81,18 @@ def test_comparison_script_writes_figure_and_table(tmp_path, capsys):
     out = tmp_path / "cmp.png"
     assert main(["--pilco", str(run), "--baseline", str(base), "--out", str(out)]) == 0
     assert out.read_bytes()[:4] == b"\x89PNG" and "PPO, low" in (tmp_path / "cmp.md").read_text()
-    # a baseline of another variant than the table's, a missing folder: errors naming them
-    (base / "results.json").write_text(json.dumps(_baseline_doc(variant="full")))
+    # baselines of both variants against PILCO low's rate; another primitive, a missing
+    # folder: errors naming them
     other = tmp_path / "sac"
     other.mkdir()
-    (other / "results.json").write_text(json.dumps(_baseline_doc(algo="sac")))
+    (other / "results.json").write_text(json.dumps(_baseline_doc(algo="sac", variant="full")))
+    assert main(["--pilco", str(run), "--baseline", str(base), "--baseline", str(other), "--out", str(out)]) == 0
+    assert "SAC, full" in (tmp_path / "cmp.md").read_text()
+    align = _baseline_doc()
+    align["config"]["primitive"] = "align"
+    (other / "results.json").write_text(json.dumps(align))
     assert main(["--pilco", str(run), "--baseline", str(base), "--baseline", str(other), "--out", str(out)]) == 2
-    assert "one variant" in capsys.readouterr().err
+    assert "different primitives" in capsys.readouterr().err
     assert main(["--pilco", str(tmp_path / "nope"), "--baseline", str(base), "--out", str(out)]) == 2
     assert "results.json" in capsys.readouterr().err
 

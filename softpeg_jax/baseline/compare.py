@@ -79,7 +79,7 @@ def comparison_rows(baselines: dict[str, dict], marks: dict, after_trial: int = 
     """
     k = min(after_trial, len(marks["trial"]))
     target = marks["success"][k - 1]
-    rows = [{"method": f"PILCO, {k} learning trials", "target": target, "steps": marks["steps"][k - 1],
+    rows = [{"method": f"PILCO, {k} learning trials (random trials included)", "target": target, "steps": marks["steps"][k - 1],
              "per_seed": None, "max_steps": marks["steps"][-1]}]
     for label, doc in baselines.items():
         hit = steps_to_success(doc, target)
