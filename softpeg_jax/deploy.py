@@ -102,6 +102,48 @@ def load_policy_file(path, template):
     return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(stored[n], t.dtype) for n, t in zip(names, leaves_t)])
 
 
+def restore_session_policies(run_dir: str, primitive: str, variant: str = "low", fallback: bool = False):
+    """Every session's trained policy for ``primitive``/``variant`` from a run folder.
+
+    Returns ``(train_config, policies)``: the sessions' TrainConfig and their
+    :class:`~softpeg_jax.trainer.trained.TrainedPolicy` with a leading session
+    axis (n_sessions, ...); ``trained_controller(train_config, policy_i)`` runs
+    one. The finished policies if the primitive completed, else the latest of a
+    primitive in progress; ``fallback`` as in :func:`restore_policy`.
+
+    Raises:
+      CheckpointError: missing folder, config or checkpoint; an invalid config;
+        a primitive or variant the run did not train (or has not trained yet).
+    """
+    run = RunFolder(run_dir)
+    try:
+        config = read_sweep_config(run)
+        _check_trained(run, config, primitive, variant)
+        state = run.restore_latest(fallback=fallback)
+        if state is None:
+            raise CheckpointError(f"run folder {run.path} has no checkpoint yet")
+        pi = config.primitives.index(primitive)
+        if primitive in state["policies"]:
+            tree = state["policies"][primitive][variant]
+        elif state["progress"]["primitive"] == pi and variant in state["sessions"]:
+            tree = state["sessions"][variant]["policy"]
+        else:
+            raise CheckpointError(f"primitive {primitive!r} has not been trained yet in {run.path}")
+    finally:
+        run.close()
+    tcfg = config.train_config(primitive, variant)
+    return tcfg, from_tree(policy_template(tcfg, config.n_sessions), tree, f"policies.{primitive}.{variant}")
+
+
+def _check_trained(run, config, primitive: str, variant: str) -> None:
+    if primitive not in config.primitives:
+        raise CheckpointError(f"run {run.path} did not train primitive {primitive!r} "
+                              f"(it trained {list(config.primitives)})")
+    if variant not in config.variants:
+        raise CheckpointError(f"run {run.path} did not train variant {variant!r} "
+                              f"(it trained {list(config.variants)})")
+
+
 def restore_policy(run_dir: str, primitive: str, variant: str = "low", session: int = 0,
                    fallback: bool = False) -> RestoredPolicy:
     """Load session ``session``'s policy for ``primitive``/``variant`` from a run folder.
@@ -125,35 +167,18 @@ def restore_policy(run_dir: str, primitive: str, variant: str = "low", session: 
     run = RunFolder(run_dir)
     try:
         config = read_sweep_config(run)
-        if primitive not in config.primitives:
-            raise CheckpointError(f"run {run.path} did not train primitive {primitive!r} "
-                                  f"(it trained {list(config.primitives)})")
-        if variant not in config.variants:
-            raise CheckpointError(f"run {run.path} did not train variant {variant!r} "
-                                  f"(it trained {list(config.variants)})")
-        try:
-            index = None if isinstance(session, (bool, np.bool_)) else operator.index(session)
-        except TypeError:
-            index = None
-        n = config.n_sessions
-        if index is None or not 0 <= index < n:
-            raise CheckpointError(f"session {session!r} out of range: the run has {n} sessions "
-                                  f"(an integer in [0, {n}))")
-        state = run.restore_latest(fallback=fallback)
-        if state is None:
-            raise CheckpointError(f"run folder {run.path} has no checkpoint yet")
-        pi = config.primitives.index(primitive)
-        if primitive in state["policies"]:
-            tree = state["policies"][primitive][variant]
-        elif state["progress"]["primitive"] == pi and variant in state["sessions"]:
-            tree = state["sessions"][variant]["policy"]
-        else:
-            raise CheckpointError(f"primitive {primitive!r} has not been trained yet in {run.path}")
+        _check_trained(run, config, primitive, variant)
     finally:
         run.close()
-    tcfg = config.train_config(primitive, variant)
-    params_all = from_tree(policy_template(tcfg, config.n_sessions), tree,
-                           f"policies.{primitive}.{variant}")
+    try:
+        index = None if isinstance(session, (bool, np.bool_)) else operator.index(session)
+    except TypeError:
+        index = None
+    n = config.n_sessions
+    if index is None or not 0 <= index < n:
+        raise CheckpointError(f"session {session!r} out of range: the run has {n} sessions "
+                              f"(an integer in [0, {n}))")
+    tcfg, params_all = restore_session_policies(run_dir, primitive, variant, fallback)
     params = jax.tree_util.tree_map(lambda a: a[index], params_all)
     controller = trained_controller(tcfg, params)
     policy = jax.jit(lambda obs: controller(jnp.asarray(obs))[0])

@@ -155,3 +155,20 @@ def test_a_short_run_writes_results_plot_and_a_restorable_checkpoint(tmp_path, a
         load_baseline_policy(str(out), seed=3)
     with pytest.raises(ValueError, match="at step 7"):
         load_baseline_policy(str(out), step=7)
+
+
+def test_sequential_start_config_and_flags(tmp_path, capsys):
+    from softpeg_jax.cli import main
+
+    with pytest.raises(ValueError, match="no sequential start"):
+        BaselineConfig(primitive="fit", start="sequential", start_run="x")
+    with pytest.raises(ValueError, match="needs start_run"):
+        BaselineConfig(primitive="align", start="sequential")
+    with pytest.raises(ValueError, match="only read with"):
+        BaselineConfig(primitive="align", start_run="x")
+    with pytest.raises(ValueError, match="unknown start"):
+        BaselineConfig(start="random")
+    out = tmp_path / "out"
+    assert main(["baseline", "--primitive", "align", "--start", "sequential", "--start-run",
+                 str(tmp_path / "no_run"), "--out", str(out)]) == 2
+    assert "no_run" in capsys.readouterr().err and not out.exists()  # nothing written

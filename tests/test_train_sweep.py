@@ -741,3 +741,30 @@ def test_a_deferred_compilation_waits_for_the_first_trials_stages():
                           (gate,))
         gate.set_result(None)
         assert fut.result(timeout=10) is None and compiled == [1]
+
+
+def test_sequential_start_runs_a_drawn_session_of_the_learned_earlier_primitives(uninterrupted):
+    """The model-free baseline's sequential start: from fit's direct start, one
+    session's learned fit policy (drawn by the key) for its T steps, as
+    restore_policy's controller runs it."""
+    from softpeg_jax.baseline.train import sequential_start
+    from softpeg_jax.deploy import restore_session_policies
+    from softpeg_jax.envs import PegConfig, default_params, make_peg_env
+
+    out, _ = uninterrupted
+    tcfg, policies = restore_session_policies(out, "fit", "low")
+    assert jax.tree_util.tree_leaves(policies)[0].shape[0] == TINY.n_sessions
+    peg, params = make_peg_env(PegConfig()), default_params()
+    start = sequential_start(peg, params, "align", out, "low")
+    key = jax.random.PRNGKey(3)
+    got = jax.jit(start)(key)
+    k_reset, k_session = jax.random.split(key)
+    s = int(jax.random.randint(k_session, (), 0, TINY.n_sessions))
+    restored = restore_policy(out, "fit", "low", session=s)
+    want, _, _ = peg.run_primitive(peg.reset_to(k_reset, params, "fit"), params, "fit", restored.policy,
+                                   horizon=tcfg.T)
+    np.testing.assert_allclose(np.asarray(got.data.qpos), np.asarray(want.data.qpos), atol=1e-12)
+    with pytest.raises(ValueError, match="first learned primitive"):
+        sequential_start(peg, params, "fit", out, "low")
+    with pytest.raises(CheckpointError, match="align"):
+        sequential_start(peg, params, "insertion", out, "low")  # the run learned fit only

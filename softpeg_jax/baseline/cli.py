@@ -29,7 +29,7 @@ PLOT_FILE = "curves.png"
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from softpeg_jax.baseline.train import ALGOS, VARIANTS, BaselineConfig
+    from softpeg_jax.baseline.train import ALGOS, START_MODES, VARIANTS, BaselineConfig
     from softpeg_jax.cli import DefaultsHelpFormatter, positive_int, positive_float
     from softpeg_jax.names import LEARNED
 
@@ -49,6 +49,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--num-eval-envs", type=positive_int, default=d.num_eval_envs,
                    help="episodes per evaluation")
     p.add_argument("--learning-rate", type=positive_float, default=d.learning_rate, help="Adam step size")
+    p.add_argument("--start", choices=START_MODES, default=d.start,
+                   help="episode start: the primitive's own distribution, or where --start-run's "
+                        "learned earlier primitives leave the peg")
+    p.add_argument("--start-run", metavar="RUN", help="softpeg sweep run folder for --start sequential")
+    p.add_argument("--start-variant", choices=VARIANTS, default=d.start_variant,
+                   help="the --start-run variant whose earlier primitives run first")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
 
 
@@ -58,7 +64,9 @@ def _config(args):
 
     return BaselineConfig(algo=args.algo, primitive=args.primitive, variant=args.variant, steps=args.steps,
                           control_hz=args.control_hz, num_envs=args.num_envs, num_evals=args.num_evals,
-                          num_eval_envs=args.num_eval_envs, learning_rate=args.learning_rate)
+                          num_eval_envs=args.num_eval_envs, learning_rate=args.learning_rate,
+                          start=args.start, start_variant=args.start_variant,
+                          start_run=None if args.start_run is None else os.path.abspath(args.start_run))
 
 
 def read_baseline_results(folder: str) -> dict:
@@ -116,10 +124,16 @@ def run(args: argparse.Namespace) -> int:
     from softpeg_jax.fileio import atomic_write_bytes, atomic_write_text
     from softpeg_jax.sweep.report import error_display
 
+    from softpeg_jax.checkpoint import CheckpointError
+
     try:
         config = _config(args)
+        if config.start == "sequential":
+            from softpeg_jax.baseline.train import make_env
+
+            make_env(config)  # the start run's policies restore (errors before the folder is written)
         runs = _prepare_folder(args.out, config)
-    except (ValueError, OSError) as e:
+    except (ValueError, OSError, CheckpointError) as e:
         print(f"softpeg baseline: error: {e}", file=sys.stderr)
         return 2
     done = {r["seed"] for r in runs}

@@ -1,7 +1,9 @@
 """Model-free baselines: brax's PPO and SAC on one learned primitive of the MJX model.
 
 The environment is :class:`~softpeg_jax.envs.brax_env.PegPrimitiveEnv`: the
-PILCO sweep's start distribution (the direct protocol), action bounds,
+PILCO sweep's start distribution (the direct protocol; or, with
+``start='sequential'``, where a PILCO run's learned earlier primitives leave
+the peg, :func:`sequential_start`), action bounds,
 control rate, horizon T, stop rule, saturating reward and success condition;
 the low variant observes the lower dimensional state, the full one all six
 coordinates. brax evaluates the policy (deterministic, ``num_eval_envs``
@@ -31,6 +33,7 @@ from softpeg_jax.names import LEARNED
 
 ALGOS = ("ppo", "sac")
 VARIANTS = ("low", "full")
+START_MODES = ("direct", "sequential")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +51,11 @@ class BaselineConfig:
       num_eval_envs: episodes per evaluation.
       learning_rate: Adam step size of the networks.
       discounting: discount factor (a T = 10-15 step task: 0.97).
+      start: 'direct' (the primitive's own start distribution) or 'sequential'
+        (where ``start_run``'s learned earlier primitives leave the peg).
+      start_run: a ``softpeg sweep`` run folder that learned the primitives
+        before this one at this control rate (``start='sequential'`` only).
+      start_variant: which of its variants' policies run first.
     """
 
     algo: str = "ppo"
@@ -60,6 +68,9 @@ class BaselineConfig:
     num_eval_envs: int = 64
     learning_rate: float = 3e-4
     discounting: float = 0.97
+    start: str = "direct"
+    start_run: str | None = None
+    start_variant: str = "low"
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -76,6 +87,16 @@ class BaselineConfig:
         check_real("learning_rate", self.learning_rate, low=0)
         if not 0.0 < self.discounting <= 1.0:
             raise ValueError(f"discounting must be in (0, 1], got {self.discounting}")
+        if self.start not in START_MODES:
+            raise ValueError(f"unknown start {self.start!r}; expected one of {START_MODES}")
+        if self.start == "sequential":
+            if self.primitive == LEARNED[0]:
+                raise ValueError(f"{LEARNED[0]} is the first learned primitive: it has no sequential start")
+            if not self.start_run:
+                raise ValueError("start='sequential' needs start_run, a sweep run folder that learned "
+                                 f"{', '.join(LEARNED[:LEARNED.index(self.primitive)])}")
+        elif self.start_run is not None:
+            raise ValueError("start_run is only read with start='sequential'")
         if self.algo == "ppo" and self.num_envs % _PPO_MINIBATCHES:
             raise ValueError(f"PPO's num_envs must be a multiple of its {_PPO_MINIBATCHES} "
                              f"minibatches, got {self.num_envs}")
@@ -126,7 +147,52 @@ def make_env(config: BaselineConfig):
     from softpeg_jax.envs.brax_env import PegPrimitiveEnv
     from softpeg_jax.sweep_config import peg_config_at
 
-    return PegPrimitiveEnv(config.primitive, config.variant, config=peg_config_at(config.control_hz))
+    env = PegPrimitiveEnv(config.primitive, config.variant, config=peg_config_at(config.control_hz))
+    if config.start == "sequential":
+        env.start = sequential_start(env.peg, env.params, config.primitive, config.start_run,
+                                     config.start_variant)
+    return env
+
+
+def sequential_start(peg, params, primitive: str, run_dir: str, variant: str = "low"):
+    """``start(key) -> EnvState``: the sequential protocol's start of ``primitive``.
+
+    From the first learned primitive's direct start, one session of the sweep
+    run ``run_dir`` (drawn uniformly per episode) runs its learned policies of
+    every earlier primitive for their T steps (noise-free observations, the
+    stop rule), as the sweep's sequential training episodes do; the episode of
+    ``primitive`` starts where they leave the peg. CheckpointError or ValueError
+    naming the run if it did not learn them (at ``peg``'s control rate).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from softpeg_jax.deploy import restore_session_policies
+    from softpeg_jax.envs.primitives import PRIMITIVES
+    from softpeg_jax.trainer.trained import trained_controller
+
+    earlier = LEARNED[:LEARNED.index(primitive)]
+    if not earlier:
+        raise ValueError(f"{primitive} is the first learned primitive: it has no sequential start")
+    stages = []
+    for q in earlier:
+        tcfg, policies = restore_session_policies(run_dir, q, variant)
+        if tcfg.env.control_hz != peg.config.control_hz:
+            raise ValueError(f"run {run_dir} controls at {tcfg.env.control_hz:g} Hz, "
+                             f"the baseline at {peg.config.control_hz:g} Hz")
+        stages.append((q, tcfg, jax.tree.map(jnp.asarray, policies)))
+    n_sessions = jax.tree.leaves(stages[0][2])[0].shape[0]
+
+    def start(key):
+        k_reset, k_session = jax.random.split(key)
+        s = jax.random.randint(k_session, (), 0, n_sessions)
+        es = peg.reset_to(k_reset, params, earlier[0])
+        for q, tcfg, policies in stages:
+            controller = trained_controller(tcfg, jax.tree.map(lambda a: a[s], policies))
+            es, _, _ = peg.run_primitive(es, params, q, lambda o, c=controller: c(o)[0], horizon=tcfg.T)
+        return peg.set_mode(es, PRIMITIVES[primitive].mode)
+
+    return start
 
 
 def train_baseline(config: BaselineConfig, seed: int, checkpoint_dir: str | None = None,

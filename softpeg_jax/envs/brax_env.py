@@ -3,7 +3,9 @@ lower dimensional ('low') or full ('full') variant, so brax's trainers can run
 on the MJX peg-in-hole model.
 
 * reset(rng): ``PegEnv.reset_to(rng, params, primitive)`` (the primitive's
-  initial-state distribution).
+  initial-state distribution, the direct protocol), or ``start(rng)`` where
+  one is given (e.g. the state where learned earlier primitives leave the peg,
+  :func:`softpeg_jax.baseline.train.sequential_start`).
 * obs: the variant's state ``project_obs(spec, obs6)`` (noisy if the params
   carry obs_noise > 0).
 * action: in [-1, 1]^k (brax policies squash with tanh), mapped affinely to
@@ -25,6 +27,8 @@ on the MJX peg-in-hole model.
 
 from __future__ import annotations
 
+from typing import Any, Callable
+
 import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
@@ -44,10 +48,14 @@ class PegPrimitiveEnv(Env):
       config: PegConfig (default PegConfig()).
       params: PegParams (default default_params()); validated here.
       horizon: episode length in control steps (default spec.horizon).
+      start: ``start(rng) -> EnvState``, the state an episode starts from, in
+        the primitive's wrist mode (None: ``PegEnv.reset_to``); its step
+        counter is set to 0.
     """
 
     def __init__(self, primitive: str = "fit", variant: str = "low", config: PegConfig | None = None,
-                 params: PegParams | None = None, horizon: int | None = None):
+                 params: PegParams | None = None, horizon: int | None = None,
+                 start: Callable[[jax.Array], Any] | None = None):
         if primitive not in P.LEARNED:
             raise ValueError(f"unknown primitive {primitive!r}; expected one of {P.LEARNED}")
         self.spec = P.PRIMITIVES[primitive]
@@ -58,6 +66,7 @@ class PegPrimitiveEnv(Env):
         self.peg = make_peg_env(config)
         self.params = validate_params(params if params is not None else default_params(config))
         self.horizon = check_count("horizon", self.spec.horizon if horizon is None else horizon)
+        self.start = start
 
     def _obs(self, es, key):
         o = self.peg.observe(es, self.params, key)
@@ -75,7 +84,11 @@ class PegPrimitiveEnv(Env):
 
     def reset(self, rng: jax.Array) -> State:
         k_reset, k_obs, k_next = jax.random.split(rng, 3)
-        es = self.peg.reset_to(k_reset, self.params, self.primitive)
+        if self.start is None:
+            es = self.peg.reset_to(k_reset, self.params, self.primitive)
+        else:
+            es = self.start(k_reset)
+            es = es.replace(step=jnp.zeros_like(es.step))
         full = self.peg.observe(es, self.params)
         zero = jnp.zeros((), full.dtype)
         metrics = {"important_error": self._error(full), "success": zero,
