@@ -17,10 +17,14 @@ def test_config_validation_names_the_field():
                        (dict(variant="tiny"), "unknown variant"), (dict(steps=0), "steps"),
                        (dict(steps=2.5), "steps"), (dict(num_evals=1), "num_evals"),
                        (dict(control_hz=-5.0), "control_hz"), (dict(discounting=1.5), "discounting"),
-                       (dict(num_envs=6), "minibatches")]:
+                       (dict(num_envs=6), "minibatches"), (dict(reward="dense"), "unknown reward")]:
         with pytest.raises(ValueError, match=match):
             BaselineConfig(**bad)
-    c = BaselineConfig(algo="sac", num_envs=6)  # SAC has no minibatch constraint
+    from softpeg_jax.baseline.train import REWARDS
+    from softpeg_jax.envs.brax_env import REWARDS as ENV_REWARDS
+
+    assert REWARDS == ENV_REWARDS
+    c = BaselineConfig(algo="sac", num_envs=6, reward="shaped")  # SAC has no minibatch constraint
     assert BaselineConfig.from_json(c.to_json()) == c
     with pytest.raises(ValueError, match="unknown baseline settings"):
         BaselineConfig.from_json({**c.to_json(), "gamma": 0.9})

@@ -84,3 +84,15 @@ def test_a_step_keeps_the_metrics_brax_wrappers_add():
     st.metrics["reward"] = st.reward
     out = jax.jit(env.step)(st, jnp.zeros((1,)))
     assert set(out.metrics) == {"reward", "important_error", "success", "final_error", "final_success"}
+
+
+def test_shaped_reward_adds_the_scaled_error():
+    env = PegPrimitiveEnv("fit", "low")
+    shaped = PegPrimitiveEnv("fit", "low", reward="shaped")
+    assert shaped.error_scale == pytest.approx(0.01003)  # fit's mean start, 10 mm from the axis
+    key = jax.random.PRNGKey(1)
+    a = jax.jit(env.step)(env.reset(key), jnp.ones((1,)))
+    b = jax.jit(shaped.step)(shaped.reset(key), jnp.ones((1,)))
+    np.testing.assert_allclose(b.reward, a.reward - a.metrics["important_error"] / 0.01003, rtol=1e-12)
+    with pytest.raises(ValueError, match="unknown reward"):
+        PegPrimitiveEnv("fit", reward="dense")

@@ -29,7 +29,7 @@ PLOT_FILE = "curves.png"
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from softpeg_jax.baseline.train import ALGOS, START_MODES, VARIANTS, BaselineConfig
+    from softpeg_jax.baseline.train import ALGOS, REWARDS, START_MODES, VARIANTS, BaselineConfig
     from softpeg_jax.cli import DefaultsHelpFormatter, positive_int, positive_float
     from softpeg_jax.names import LEARNED
 
@@ -49,6 +49,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--num-eval-envs", type=positive_int, default=d.num_eval_envs,
                    help="episodes per evaluation")
     p.add_argument("--learning-rate", type=positive_float, default=d.learning_rate, help="Adam step size")
+    p.add_argument("--reward", choices=REWARDS, default=d.reward,
+                   help="the paper's saturating reward, or it minus the scaled important-state error")
     p.add_argument("--start", choices=START_MODES, default=d.start,
                    help="episode start: the primitive's own distribution, or where --start-run's "
                         "learned earlier primitives leave the peg")
@@ -65,7 +67,7 @@ def _config(args):
     return BaselineConfig(algo=args.algo, primitive=args.primitive, variant=args.variant, steps=args.steps,
                           control_hz=args.control_hz, num_envs=args.num_envs, num_evals=args.num_evals,
                           num_eval_envs=args.num_eval_envs, learning_rate=args.learning_rate,
-                          start=args.start, start_variant=args.start_variant,
+                          reward=args.reward, start=args.start, start_variant=args.start_variant,
                           start_run=None if args.start_run is None else os.path.abspath(args.start_run))
 
 

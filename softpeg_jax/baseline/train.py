@@ -34,6 +34,7 @@ from softpeg_jax.names import LEARNED
 ALGOS = ("ppo", "sac")
 VARIANTS = ("low", "full")
 START_MODES = ("direct", "sequential")
+REWARDS = ("saturating", "shaped")  # = envs.brax_env.REWARDS (tests/test_baseline.py checks)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,6 +57,9 @@ class BaselineConfig:
       start_run: a ``softpeg sweep`` run folder that learned the primitives
         before this one at this control rate (``start='sequential'`` only).
       start_variant: which of its variants' policies run first.
+      reward: 'saturating' (PILCO's) or 'shaped' (the saturating one minus the
+        important-state error over its size at the start; see
+        :mod:`softpeg_jax.envs.brax_env`).
     """
 
     algo: str = "ppo"
@@ -71,6 +75,7 @@ class BaselineConfig:
     start: str = "direct"
     start_run: str | None = None
     start_variant: str = "low"
+    reward: str = "saturating"
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -87,6 +92,8 @@ class BaselineConfig:
         check_real("learning_rate", self.learning_rate, low=0)
         if not 0.0 < self.discounting <= 1.0:
             raise ValueError(f"discounting must be in (0, 1], got {self.discounting}")
+        if self.reward not in REWARDS:
+            raise ValueError(f"unknown reward {self.reward!r}; expected one of {REWARDS}")
         if self.start not in START_MODES:
             raise ValueError(f"unknown start {self.start!r}; expected one of {START_MODES}")
         if self.start == "sequential":
@@ -147,7 +154,8 @@ def make_env(config: BaselineConfig):
     from softpeg_jax.envs.brax_env import PegPrimitiveEnv
     from softpeg_jax.sweep_config import peg_config_at
 
-    env = PegPrimitiveEnv(config.primitive, config.variant, config=peg_config_at(config.control_hz))
+    env = PegPrimitiveEnv(config.primitive, config.variant, config=peg_config_at(config.control_hz),
+                          reward=config.reward)
     if config.start == "sequential":
         env.start = sequential_start(env.peg, env.params, config.primitive, config.start_run,
                                      config.start_variant)

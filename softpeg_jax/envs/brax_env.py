@@ -12,7 +12,10 @@ on the MJX peg-in-hole model.
   [spec.action_low, spec.action_high] for the learned dims; unlearned dims get
   ``spec.default_action``.
 * reward: the paper's saturating reward exp(-1/2 (x - x_d)^T W (x - x_d)) on the
-  noise-free full state (same W for both variants).
+  noise-free full state (same W for both variants); ``reward="shaped"`` adds
+  -|e| / e0, the important-state error e over its size e0 at the primitive's
+  mean start (at least its success tolerance), a slope everywhere for
+  learners that find no gradient in the saturating one far from the target.
 * done: after ``spec.horizon`` steps or when the error condition fires.
 * metrics: ``important_error`` and ``success`` of the state after each step,
   and ``final_error`` / ``final_success``, the same at the step that ends the
@@ -39,6 +42,9 @@ from softpeg_jax.envs.peg_env import make_peg_env
 from softpeg_jax.checks import check_count
 
 
+REWARDS = ("saturating", "shaped")
+
+
 class PegPrimitiveEnv(Env):
     """brax Env of one learned primitive.
 
@@ -48,6 +54,7 @@ class PegPrimitiveEnv(Env):
       config: PegConfig (default PegConfig()).
       params: PegParams (default default_params()); validated here.
       horizon: episode length in control steps (default spec.horizon).
+      reward: 'saturating' (the paper's, PILCO's) or 'shaped' (see the module).
       start: ``start(rng) -> EnvState``, the state an episode starts from, in
         the primitive's wrist mode (None: ``PegEnv.reset_to``); its step
         counter is set to 0.
@@ -55,7 +62,7 @@ class PegPrimitiveEnv(Env):
 
     def __init__(self, primitive: str = "fit", variant: str = "low", config: PegConfig | None = None,
                  params: PegParams | None = None, horizon: int | None = None,
-                 start: Callable[[jax.Array], Any] | None = None):
+                 start: Callable[[jax.Array], Any] | None = None, reward: str = "saturating"):
         if primitive not in P.LEARNED:
             raise ValueError(f"unknown primitive {primitive!r}; expected one of {P.LEARNED}")
         self.spec = P.PRIMITIVES[primitive]
@@ -67,6 +74,11 @@ class PegPrimitiveEnv(Env):
         self.params = validate_params(params if params is not None else default_params(config))
         self.horizon = check_count("horizon", self.spec.horizon if horizon is None else horizon)
         self.start = start
+        if reward not in REWARDS:
+            raise ValueError(f"unknown reward {reward!r}; expected one of {REWARDS}")
+        self.reward_kind = reward
+        i = self.spec.important_idx
+        self.error_scale = max(abs(self.spec.init_mean[i] - self.spec.target[i]), self.spec.success_tol)
 
     def _obs(self, es, key):
         o = self.peg.observe(es, self.params, key)
@@ -105,6 +117,8 @@ class PegPrimitiveEnv(Env):
         es = self.peg.step(state.pipeline_state, command, self.params)
         full = self.peg.observe(es, self.params)
         rew = P.reward(self.spec, full)
+        if self.reward_kind == "shaped":
+            rew = rew - self._error(full) / self.error_scale
         done = (es.step >= self.horizon) | P.error(self.spec, full)
         # keep the metrics brax's training wrappers add (e.g. "reward") alongside this env's
         error = self._error(full)
