@@ -21,8 +21,10 @@ import sys
 
 
 def label(doc: dict) -> str:
+    """'PPO, low, 16 envs' (', shaped reward' where it is not PILCO's)."""
     c = doc["config"]
-    return f"{c['algo'].upper()}, {c['variant']}"
+    shaped = ", shaped reward" if c.get("reward", "saturating") != "saturating" else ""
+    return f"{c['algo'].upper()}, {c['variant']}, {c['num_envs']} envs{shaped}"
 
 
 def build(pilco_results: dict, baselines: dict[str, dict], after_trial: int, target_variant: str = "low"):

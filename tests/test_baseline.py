@@ -73,6 +73,8 @@ def test_steps_to_pilco_success_and_the_table():
     assert rows[1]["steps"] is None and rows[1]["per_seed"] == [4000, None]
     table = comparison_table(rows)
     assert "not within 4,000" in table and "PILCO, 5 learning trials" in table
+    rows = comparison_rows({"PPO, low": doc}, marks, after_trial=3)
+    assert "| 4,000 | 3 min | 13 min | 4,000, — |" in comparison_table(rows)
 
 
 def test_comparison_script_writes_figure_and_table(tmp_path, capsys):
@@ -91,7 +93,7 @@ def test_comparison_script_writes_figure_and_table(tmp_path, capsys):
     other.mkdir()
     (other / "results.json").write_text(json.dumps(_baseline_doc(algo="sac", variant="full")))
     assert main(["--pilco", str(run), "--baseline", str(base), "--baseline", str(other), "--out", str(out)]) == 0
-    assert "SAC, full" in (tmp_path / "cmp.md").read_text()
+    assert "SAC, full, 128 envs" in (tmp_path / "cmp.md").read_text()
     align = _baseline_doc()
     align["config"]["primitive"] = "align"
     (other / "results.json").write_text(json.dumps(align))

@@ -97,7 +97,9 @@ def comparison_table(rows: list[dict]) -> str:
              "| method | env steps | robot time at 20 Hz | at 5 Hz | per seed |", "|---|---|---|---|---|"]
 
     def secs(s):
-        return "—" if s is None else (f"{s:.0f} s" if s < 600 else f"{s / 3600:.2g} h")
+        if s is None:
+            return "—"
+        return f"{s:.0f} s" if s < 120 else (f"{s / 60:.0f} min" if s < 7200 else f"{s / 3600:.1f} h")
 
     for r in rows:
         steps = f"not within {r['max_steps']:,}" if r["steps"] is None else f"{r['steps']:,}"
