@@ -27,6 +27,11 @@ def curves_png(baselines: dict[str, dict], pilco: dict[str, dict] | None = None)
 
     from softpeg_jax.sweep.report import STATE_NAME, error_display
 
+    def positive(x, *ys):
+        """The points with x > 0 (the log axes have no place for the evaluation at step 0)."""
+        keep = np.asarray(x, float) > 0
+        return (np.asarray(x, float)[keep],) + tuple(np.asarray(y, float)[keep] for y in ys)
+
     docs = list(baselines.values())
     primitive = docs[0]["config"]["primitive"]
     scale, unit = error_display(primitive)
@@ -35,12 +40,14 @@ def curves_png(baselines: dict[str, dict], pilco: dict[str, dict] | None = None)
         c = _COLORS[i % len(_COLORS)]
         for r in doc["runs"]:
             for col, x in ((0, "steps"), (1, "wall_s")):
-                axes[0, col].plot(r[x], r["success"], color=c, lw=0.6, alpha=0.4)
-                axes[1, col].plot(r[x], np.asarray(r["error"]) * scale, color=c, lw=0.6, alpha=0.4)
+                xs, succ, err = positive(r[x], r["success"], r["error"])
+                axes[0, col].plot(xs, succ, color=c, lw=0.6, alpha=0.4)
+                axes[1, col].plot(xs, err * scale, color=c, lw=0.6, alpha=0.4)
         m = mean_curve(doc)
         for col, x in ((0, "steps"), (1, "wall_s")):
-            axes[0, col].plot(m[x], m["success"], color=c, lw=2, label=f"{label} ({m['n_seeds']} seeds)")
-            axes[1, col].plot(m[x], np.asarray(m["error"]) * scale, color=c, lw=2)
+            xs, succ, err = positive(m[x], m["success"], m["error"])
+            axes[0, col].plot(xs, succ, color=c, lw=2, label=f"{label} ({m['n_seeds']} seeds)")
+            axes[1, col].plot(xs, err * scale, color=c, lw=2)
     for j, (label, marks) in enumerate((pilco or {}).items()):
         c = ("tab:blue", "tab:red", "tab:cyan", "tab:orange")[j % 4]
         for col, x in ((0, "steps"), (1, "wall_s")):
