@@ -300,7 +300,8 @@ def load_baseline_policy(folder: str, seed: int = 0, step: int | None = None, de
     from brax.training import checkpoint
     from brax.training.acme import running_statistics
 
-    env = make_env(config)
+    # the network's sizes only: a sequential start's run need not be at hand to deploy
+    env = make_env(dataclasses.replace(config, start="direct", start_run=None))
     if config.algo == "ppo":
         from brax.training.agents.ppo import networks
         net = networks.make_ppo_networks(env.observation_size, env.action_size,
