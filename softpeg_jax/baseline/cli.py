@@ -121,19 +121,15 @@ def run(args: argparse.Namespace) -> int:
     import jax
 
     from softpeg_jax.baseline.plot import curves_png
-    from softpeg_jax.baseline.train import train_baseline
-    from softpeg_jax.checkpoint import json_text
+    from softpeg_jax.baseline.train import make_env, train_baseline
+    from softpeg_jax.checkpoint import CheckpointError, json_text
     from softpeg_jax.fileio import atomic_write_bytes, atomic_write_text
     from softpeg_jax.sweep.report import error_display
 
-    from softpeg_jax.checkpoint import CheckpointError
-
     try:
         config = _config(args)
-        if config.start == "sequential":
-            from softpeg_jax.baseline.train import make_env
-
-            make_env(config)  # the start run's policies restore (errors before the folder is written)
+        # once for every seed; a sequential start's run restores here, before the folder is written
+        env = make_env(config)
         runs = _prepare_folder(args.out, config)
     except (ValueError, OSError, CheckpointError) as e:
         print(f"softpeg baseline: error: {e}", file=sys.stderr)
@@ -153,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
                   f"return {row['reward']:.2f}  ({row['wall_s']:.0f} s)", flush=True)
 
         ckpt = os.path.abspath(os.path.join(args.out, "checkpoints", f"seed_{seed}"))
-        curve, _, _ = train_baseline(config, seed, checkpoint_dir=ckpt, progress=show)
+        curve, _, _ = train_baseline(config, seed, checkpoint_dir=ckpt, progress=show, env=env)
         runs = sorted(runs + [curve.to_json()], key=lambda r: r["seed"])
         doc = {"config": config.to_json(), "device": device, "backend": jax.default_backend(), "runs": runs}
         atomic_write_text(os.path.join(args.out, RESULTS_FILE), json_text(doc))

@@ -204,16 +204,18 @@ def sequential_start(peg, params, primitive: str, run_dir: str, variant: str = "
 
 
 def train_baseline(config: BaselineConfig, seed: int, checkpoint_dir: str | None = None,
-                   progress: Callable[[dict], None] | None = None):
+                   progress: Callable[[dict], None] | None = None, env=None):
     """Train one seed. Returns (curve, make_policy, params) as brax's ``train`` returns the
     last two; ``progress(row)`` is called after each evaluation with its row
-    (``steps``, ``wall_s``, ``success``, ``error``, ``reward``, ``steps_per_s``)."""
+    (``steps``, ``wall_s``, ``success``, ``error``, ``reward``, ``steps_per_s``).
+    ``env``: :func:`make_env`'s environment of ``config`` (None: built here), so
+    several seeds share one (a sequential start restores its run's policies once)."""
     import jax
 
     from softpeg_jax.baseline.compat import patch_brax_training
 
     patch_brax_training()
-    env = make_env(config)
+    env = make_env(config) if env is None else env
     T = env.horizon
     rows: list[dict] = []
     start = time.monotonic()
