@@ -13,6 +13,13 @@ single session and a batch of sessions (vmap), in float64.
     python -m benchmarks.benchmark_kernels            # full table (GPU-sized)
     python -m benchmarks.benchmark_kernels --quick    # small smoke run
     python -m benchmarks.benchmark_kernels --out bench.json
+    python -m benchmarks.benchmark_kernels --gp fitc --inducing 100 --sizes 200,400,800,1600
+
+With ``--gp vfe|fitc`` the GP fit is the sparse one (M = ``--inducing``
+inducing inputs drawn from the rows, O(N M²) a step instead of O(N³)) and
+the rollout runs on the fitted sparse model, whose M rows replace the N
+(:mod:`softpeg_jax.gp.sparse`): run the same sizes with ``--gp exact`` for
+the comparison.
 """
 
 from __future__ import annotations
@@ -42,7 +49,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from softpeg_jax.gp import GPFitConfig, make_gp_model, pair_sums  # noqa: E402
+from softpeg_jax.gp import GPFitConfig, SparseGPConfig, make_gp_model, pair_sums  # noqa: E402
 from softpeg_jax.gp.fit import fit_gp_core  # noqa: E402
 from softpeg_jax.pilco.rollout import expected_return_core  # noqa: E402
 from softpeg_jax.policy import PolicySpec, init_policy  # noqa: E402
@@ -147,6 +154,15 @@ def bench_rollout(spec, m0, s0, models, params, batch, horizon, reps):
     return _time(jax.vmap(vg), (models, params), reps)
 
 
+def sparse_models(X, Y, cfg):
+    """The fitted sparse GPs of the sessions' data (X (B, N, D+F), Y (B, N, D)):
+    the rollout's models when ``cfg.sparse`` is set (M rows each)."""
+    keys = jax.random.split(jax.random.PRNGKey(1), X.shape[0])
+    mask = jnp.ones(X.shape[:2], bool)
+    fit = jax.jit(jax.vmap(lambda k, x, y, m: fit_gp_core(k, x, y, m, cfg)[0]))
+    return jax.block_until_ready(fit(keys, X, Y, mask))
+
+
 def bench_fit(X, Y, batch, cfg, reps):
     N = X.shape[1]
     keys = jax.random.split(jax.random.PRNGKey(0), batch)
@@ -176,6 +192,9 @@ def main(argv=None):
     ap.add_argument("--fill", type=float, default=1.0,
                     help="fraction of the N rows in use in the rollout's GP, from the front (the sweep's "
                          "buffer is filled trial by trial; default 1)")
+    ap.add_argument("--gp", choices=("exact", "vfe", "fitc"), default="exact",
+                    help="dynamics GP: exact (N rows) or sparse with --inducing M inputs (default exact)")
+    ap.add_argument("--inducing", type=int, default=100, metavar="M", help="inducing inputs of a sparse GP")
     ap.add_argument("--skip-fit", action="store_true")
     ap.add_argument("--skip-rollout", action="store_true")
     ap.add_argument("--pair-impl", choices=("xla", "pallas", "interpret"), default=None,
@@ -203,10 +222,13 @@ def main(argv=None):
     batches = [int(s) for s in (a.batches or ("1,4" if a.quick else "1,60")).split(",")]
     fit_steps = a.fit_steps if a.fit_steps is not None else (20 if a.quick else 100)
     reps = a.reps if a.reps is not None else (2 if a.quick else 3)
-    cfg = GPFitConfig(n_restarts=a.fit_restarts, n_steps=fit_steps)
+    if a.inducing < 1:
+        ap.error(f"--inducing must be >= 1, got {a.inducing}")
+    sparse = None if a.gp == "exact" else SparseGPConfig(a.gp, a.inducing)
+    cfg = GPFitConfig(n_restarts=a.fit_restarts, n_steps=fit_steps, sparse=sparse)
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, python {platform.python_version()}, "
-          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, pairs {pair_sums.pair_impl()} (N >= {pair_sums.FUSED_MIN_N}, tile {pair_sums.BLOCK}), float64, horizon {a.horizon}, H={a.n_basis}, rows in use {a.fill:g} N, fit: adam {fit_steps} steps x {a.fit_restarts} restarts")
+          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, pairs {pair_sums.pair_impl()} (N >= {pair_sums.FUSED_MIN_N}, tile {pair_sums.BLOCK}), float64, horizon {a.horizon}, H={a.n_basis}, rows in use {a.fill:g} N, fit: adam {fit_steps} steps x {a.fit_restarts} restarts, GP {a.gp}" + (f" (M = {a.inducing})" if sparse else ""))
     hdr = f"{'dims':<5} {'N':>4} {'batch':>5} | {'rollout v&g ms':>14} {'compile s':>9} | {'GP fit ms':>10} {'compile s':>9}"
     print(hdr)
     print("-" * len(hdr))
@@ -216,7 +238,10 @@ def main(argv=None):
         for N in sizes:
             for B in batches:
                 spec, m0, s0, X, Y, models, params = _problem(N + B, N, D, F, B, a.n_basis, a.fill)
-                row = dict(dims=dims, gp_inputs=D + F, outputs=D, N=N, batch=B)
+                row = dict(dims=dims, gp_inputs=D + F, outputs=D, N=N, batch=B, gp=a.gp,
+                           inducing=a.inducing if sparse else None)
+                if sparse is not None and not a.skip_rollout:
+                    models = sparse_models(X, Y, cfg)
                 if not a.skip_rollout:
                     t, c = bench_rollout(spec, m0, s0, models, params, B, a.horizon, reps)
                     row.update(rollout_vg_s=t, rollout_compile_s=c)
@@ -229,7 +254,7 @@ def main(argv=None):
                 print(f"{dims:<5} {N:>4} {B:>5} | {f('rollout_vg_s')} {g('rollout_compile_s')} | "
                       f"{f('fit_s')[4:]} {g('fit_compile_s')}", flush=True)
     result = dict(device=dev.device_kind, platform=dev.platform, jax=jax.__version__, horizon=a.horizon, fill=a.fill,
-                  n_basis=a.n_basis, fit_steps=fit_steps, fit_restarts=a.fit_restarts, reps=reps, rows=rows)
+                  n_basis=a.n_basis, gp=a.gp, inducing=a.inducing if sparse else None, fit_steps=fit_steps, fit_restarts=a.fit_restarts, reps=reps, rows=rows)
     if a.out:
         with open(a.out, "w") as fh:
             json.dump(result, fh, indent=2)
