@@ -12,6 +12,7 @@ import dataclasses
 
 from softpeg_jax.checkpoint import CheckpointError
 from softpeg_jax.checks import check_count, check_flag, check_real
+from softpeg_jax.design_grid import check_design, design_json, n_cells
 from softpeg_jax.gp import GPFitConfig
 from softpeg_jax.pilco.optimise import PolicyOptConfig
 from softpeg_jax.names import LEARNED, VARIANTS
@@ -85,6 +86,12 @@ class SweepConfig:
         comparison within each master seed too. A sweep of one master seed is
         the same, session for session, as that seed's part of a larger one.
       float64: compute in float64 (needs ``jax_enable_x64``; the CLI sets it).
+      design: a grid of model parameters (:mod:`softpeg_jax.design_grid`:
+        ``(name, values)`` pairs; the cells are the Cartesian product, the
+        first name slowest); empty: every session runs the default model.
+        Each cell has ``n_seeds * len(seeds)`` sessions per variant, with the
+        same session keys in every cell; all ``n_sessions`` of every cell
+        train together (session ``i`` belongs to cell ``i // sessions_per_cell``).
     """
 
     primitives: tuple[str, ...] = LEARNED
@@ -99,6 +106,7 @@ class SweepConfig:
     graph_retries: int = 2
     seeds: tuple[int, ...] = (0,)
     float64: bool = True
+    design: tuple = ()
 
     def __post_init__(self) -> None:
         for name in ("primitives", "variants"):
@@ -147,11 +155,22 @@ class SweepConfig:
             raise ValueError(f"duplicate master seeds in {tuple(seeds)}")
         object.__setattr__(self, "seeds", tuple(seeds))
         object.__setattr__(self, "float64", check_flag("SweepConfig.float64", self.float64))
+        object.__setattr__(self, "design", check_design(self.design))
+
+    @property
+    def sessions_per_cell(self) -> int:
+        """Sessions per variant of one design cell: ``n_seeds`` for each master seed."""
+        return self.n_seeds * len(self.seeds)
+
+    @property
+    def n_cells(self) -> int:
+        """Cells of the design grid (1 without one)."""
+        return n_cells(self.design)
 
     @property
     def n_sessions(self) -> int:
-        """Sessions per variant: ``n_seeds`` for each master seed."""
-        return self.n_seeds * len(self.seeds)
+        """Sessions per variant, trained together: ``sessions_per_cell`` for each design cell."""
+        return self.sessions_per_cell * self.n_cells
 
     @property
     def n_random_trials(self) -> int:
@@ -181,6 +200,10 @@ class SweepConfig:
         out = {}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
+            if f.name == "design":
+                if v:  # written only for a grid: a plain sweep's config.json is as before
+                    out[f.name] = design_json(v)
+                continue
             out[f.name] = _train_json(v) if f.name == "train" else (list(v) if isinstance(v, tuple) else v)
         return out
 

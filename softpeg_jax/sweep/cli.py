@@ -7,6 +7,7 @@ import dataclasses
 import shlex
 import sys
 
+from softpeg_jax.design_grid import DESIGN_PARAMS, parse_vary
 from softpeg_jax.names import LEARNED, VARIANTS
 
 # the presets of softpeg_jax.sweep_config.PRESETS (named here: the parser imports no JAX)
@@ -52,6 +53,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="fit and optimise on the buffer's filled part, in this many steps of its capacity "
                         "(1: always all of it; paper preset: 2; results equal to rounding)")
     p.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
+    p.add_argument("--vary", action="append", type=vary_arg, metavar="NAME=V1,V2,...",
+                   help="a design grid: train every cell of the Cartesian product of the --vary lists "
+                        "(each with --seeds sessions per variant, all in one vectorised program); "
+                        "NAME one of " + ", ".join(DESIGN_PARAMS) + " (SI units); repeat the flag "
+                        "for each parameter; results.json gets a 'cells' list, table.md a section "
+                        "per cell, design.png the heat maps")
     g = p.add_argument_group("scale-out (never changes the results)")
     g.add_argument("--coordinator", help="multi-process: coordinator HOST:PORT (process 0's); "
                    "or env JAX_COORDINATOR_ADDRESS")
@@ -87,6 +94,15 @@ def seed_list(text: str) -> tuple[int, ...]:
     return seeds
 
 
+def vary_arg(text: str) -> tuple[str, tuple[float, ...]]:
+    """argparse type of ``--vary``: ``NAME=V1,V2,...`` -> ``(NAME, (V1, V2, ...))``
+    (:func:`softpeg_jax.design_grid.parse_vary`)."""
+    try:
+        return parse_vary(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def _chunk(text: str):
     if text in ("auto", "none"):
         return None if text == "none" else "auto"
@@ -120,7 +136,7 @@ def config_from_args(args: argparse.Namespace):
 # the flags that override a preset's SweepConfig field: (args attribute, field)
 _OVERRIDES = (("seeds", "n_seeds"), ("master_seeds", "seeds"), ("primitives", "primitives"),
               ("variants", "variants"), ("protocol", "protocol"), ("checkpoint_every", "checkpoint_every"),
-              ("row_buckets", "row_buckets"))
+              ("row_buckets", "row_buckets"), ("vary", "design"))
 # the flags that override a preset's training settings: (args attribute, sweep_training knob)
 _TRAINING_OVERRIDES = (("trials", "n_learning_trials"),)
 
@@ -163,7 +179,8 @@ def run(args: argparse.Namespace) -> int:
             return 130
         print(report.markdown_table(results))
         finished = results["partial"]["finished"] if "partial" in results else list(results["results"])
-        print(f"wrote {args.out}/results.json, table.md, fig4.png (finished primitives: {','.join(finished)})")
+        print(f"wrote {args.out}/results.json, table.md, fig4.png{_design_files(results)} "
+              f"(finished primitives: {','.join(finished)})")
         return 0
     precompile = _precompile(args)
     try:
@@ -185,5 +202,10 @@ def run(args: argparse.Namespace) -> int:
     if not dist.is_main_process():
         return 0
     print(report.markdown_table(results))
-    print(f"wrote {args.out}/results.json, table.md, fig4.png")
+    print(f"wrote {args.out}/results.json, table.md, fig4.png{_design_files(results)}")
     return 0
+
+
+def _design_files(results: dict) -> str:
+    """The design grid's output files in the "wrote ..." line (none without a grid)."""
+    return ", design.png" if results.get("cells") else ""

@@ -23,9 +23,9 @@ import numpy as np
 
 from softpeg_jax import checkpoint as ckpt
 from softpeg_jax import distributed as dist
-from softpeg_jax.envs import default_params
 from softpeg_jax.trainer.train import TrialMetrics
 from softpeg_jax.sweep.background import BackgroundCompiler
+from softpeg_jax.sweep.design import place_params, sweep_params
 from softpeg_jax.sweep.evaluate import evaluate_policies, evaluation_chunk
 from softpeg_jax.sweep.programs import PrimitivePrograms, previous_policies, programs_for, session_keys, sweep_env
 from softpeg_jax.sweep.results import SweepResults, assemble_results, devices_line
@@ -56,8 +56,8 @@ class SweepSetting(NamedTuple):
     mesh: Any  # its mesh, or None
     layout: dist.SessionLayout
     env: Any
-    env_params: Any
-    env_params_in: Any  # env_params replicated over the layout
+    env_params: Any  # one PegParams set, or one per session (a design grid)
+    env_params_in: Any  # env_params on the layout's devices (replicated, or sharded like the sessions)
     progress: Callable[[str], None]  # silent but on the main process
     precompile: bool | int
     main: bool  # whether this process writes the run folder's files
@@ -198,8 +198,8 @@ def start_sweep(config: SweepConfig, out_dir: str, resume: bool, parallel, progr
     dist.barrier("softpeg-run-folder")
     env = sweep_env(config)
     dist.localise_env_model(env)
-    env_params = default_params()
-    setting = SweepSetting(config, run, parallel, mesh, layout, env, env_params, layout.replicate(env_params),
+    env_params = sweep_params(config)  # one set, or one per session of a design grid
+    setting = SweepSetting(config, run, parallel, mesh, layout, env, env_params, place_params(layout, env_params),
                            progress, precompile, main)
     try:
         state = run.restore_latest() if resume else None
@@ -463,7 +463,7 @@ def _report_from_checkpoint(run, config, out_dir, progress, device) -> dict:
             "checkpoint (edited by hand?)")
     sub = dataclasses.replace(config, primitives=done)
     policies = policies_from_tree(state["policies"], config)
-    evaluation = evaluate_policies(sub, sweep_env(config), default_params(), policies, progress)
+    evaluation = evaluate_policies(sub, sweep_env(config), sweep_params(config), policies, progress)
     graph, clips = _learned_graph(sub, policies, {}, progress)
     results = assemble_results(sub, {p: state["metrics"][p] for p in done}, evaluation,
                                state.get("timing", {}), state.get("trained_on", {}), graph)

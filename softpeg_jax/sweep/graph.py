@@ -20,12 +20,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from softpeg_jax.names import LEARNED
-from softpeg_jax.envs import default_params
 from softpeg_jax.envs.learned_graph import make_learned_graph
 from softpeg_jax.envs.skill_graph import graph_horizons, summarise_graph
 from softpeg_jax.trainer.trained import trained_controller
 from softpeg_jax.sweep_config import SweepConfig
+from softpeg_jax.sweep.design import split_cells, sweep_params, tile_cells
 from softpeg_jax.sweep.programs import sweep_env
+
 
 def has_graph(config: SweepConfig) -> bool:
     """Whether the sweep learns every primitive the graph needs."""
@@ -35,14 +36,14 @@ def has_graph(config: SweepConfig) -> bool:
 def graph_keys(config: SweepConfig, runs: int) -> dict[str, jax.Array]:
     """variant -> (n_sessions, runs, 2) keys: for each master seed in turn, from the
     seed + 20 000 and the variant's index (apart from training's and the
-    per-primitive evaluation's keys)."""
+    per-primitive evaluation's keys; the same in every design cell)."""
     def of_seed(seed):
         base = jax.random.PRNGKey(seed + 20_000)
         return {v: jax.random.split(jax.random.fold_in(base, i), (config.n_seeds, runs))
                 for i, v in enumerate(config.variants)}
 
     per_seed = [of_seed(s) for s in config.seeds]
-    return {v: jnp.concatenate([k[v] for k in per_seed]) for v in config.variants}
+    return tile_cells(config, {v: jnp.concatenate([k[v] for k in per_seed]) for v in config.variants})
 
 
 def _controllers_factory(config: SweepConfig, variant: str):
@@ -61,7 +62,8 @@ def graph_program(config: SweepConfig, retries: int):
     """The jitted ``(policies, env_params, keys) -> ({variant: outcome}, {variant: clip})``.
 
     ``policies``: {variant: {primitive: TrainedPolicy with a leading session axis}};
-    ``keys``: {variant: (S, R, 2)}. The outcome holds, with leading axes (S, R),
+    ``keys``: {variant: (S, R, 2)}; ``env_params``: one PegParams set, or with a
+    design grid one per session (leaves (S, ...)). The outcome holds, with leading axes (S, R),
     what :func:`summarise_graph` reads (``inserted``, ``attempts``,
     ``stage_attempts``, ``stage_finishes``, ``insert_step``); the clip holds the
     traces (``qpos_trace``, ``node_trace``, ``obs_trace``) of the first run that
@@ -72,11 +74,13 @@ def graph_program(config: SweepConfig, retries: int):
     graphs = {v: make_learned_graph(env, _controllers_factory(config, v), horizons, max_attempts=retries + 1)
               for v in config.variants}
 
+    params_axis = 0 if config.design else None
+
     def program(policies, env_params, keys):
         outcome, clip = {}, {}
         for v, graph in graphs.items():
             runs = jax.vmap(graph, in_axes=(None, None, 0))
-            res = jax.vmap(runs, in_axes=(0, None, 0))(policies[v], env_params, keys[v])
+            res = jax.vmap(runs, in_axes=(0, params_axis, 0))(policies[v], env_params, keys[v])
             outcome[v] = {"inserted": res.inserted, "attempts": res.attempts,
                           "stage_attempts": res.stage_attempts, "stage_finishes": res.stage_finishes,
                           "insert_step": res.insert_step}
@@ -104,8 +108,9 @@ def evaluate_graph(config: SweepConfig, policies: dict, runs: int | None = None,
     Returns:
       ``(graph, clips)``: graph = {variant: :func:`summarise_graph` dict plus
       ``"retries"``, ``"horizons"`` (approach, contact, fit, align, insertion) and
-      ``"control_hz"``}; clips = {variant: traces of one run (numpy), see
-      :func:`graph_program`}.
+      ``"control_hz"``; with a design grid also ``"cells"``: the same summary of
+      each cell's sessions, in the grid's order}; clips = {variant: traces of
+      one run (numpy), see :func:`graph_program`}.
     Raises:
       ValueError: the sweep did not learn every primitive of the graph, or bad counts.
     """
@@ -118,11 +123,14 @@ def evaluate_graph(config: SweepConfig, policies: dict, runs: int | None = None,
     retries = check_count("graph retries", config.graph_retries if retries is None else retries, 0)
     program, horizons, dt = graph_program(config, retries)
     pols = {v: {p: policies[p][v] for p in LEARNED} for v in config.variants}
-    outcome, clip = jax.device_get(program(pols, default_params(), graph_keys(config, runs)))
+    outcome, clip = jax.device_get(program(pols, sweep_params(config), graph_keys(config, runs)))
     graph, clips = {}, {}
     for v in config.variants:
-        summary = summarise_graph(_Outcome(**outcome[v]), dt)
-        summary.update(retries=retries, horizons=list(horizons), control_hz=config.control_hz)
+        extra = dict(retries=retries, horizons=list(horizons), control_hz=config.control_hz)
+        summary = dict(summarise_graph(_Outcome(**outcome[v]), dt), **extra)
+        if config.design:
+            summary["cells"] = [dict(summarise_graph(_Outcome(**o), dt), **extra)
+                                for o in split_cells(config, outcome[v])]
         graph[v] = summary
         clips[v] = {k: np.asarray(a) for k, a in clip[v].items()}
         ps = summary["primitive_success"]

@@ -15,6 +15,7 @@ from softpeg_jax.trainer.episodes import left_operating_range, run_episodes
 from softpeg_jax.names import LEARNED
 from softpeg_jax.trainer.train import act_groups, make_train
 from softpeg_jax.pipeline import LearnPipeline
+from softpeg_jax.sweep.design import tile_cells
 from softpeg_jax.sweep_config import SweepConfig, row_buckets
 
 
@@ -41,15 +42,20 @@ class PrimitivePrograms:
     With a ``mesh`` (see :mod:`softpeg_jax.distributed`) every program is a
     ``shard_map`` over the mesh's session axis: inputs must be global arrays
     whose session axis is a multiple of the mesh size (``SessionLayout.put``)
-    and env_params replicated. ``session_chunk`` runs each device's sessions'
+    and env_params replicated, or, with ``per_session_params`` (default: the
+    sweep has a design grid), one PegParams set per session (leaves (sessions,
+    ...), laid out like the sessions: every variant's session i runs set i).
+    ``session_chunk`` runs each device's sessions'
     learning that many at a time (``lax.map``; the episodes, whose memory is
     small, always run on all of them together); ``remat`` rematerialises the
     rollout in the policy gradient. Neither changes the results.
     """
 
     def __init__(self, sweep: SweepConfig, primitive: str, env=None, *, mesh=None,
-                 session_chunk: int | None = None, remat: bool = False):
+                 session_chunk: int | None = None, remat: bool = False, per_session_params: bool | None = None):
         self.mesh, self.session_chunk, self.remat = mesh, session_chunk, remat
+        self.per_session_params = bool(sweep.design) if per_session_params is None else bool(per_session_params)
+        shared = () if self.per_session_params else None  # the env_params argument's replication
 
         def tcfg(v):
             c = sweep.train_config(primitive, v)
@@ -97,9 +103,11 @@ class PrimitivePrograms:
                 rep = lambda tree: jax.tree_util.tree_map(lambda a: jnp.repeat(a, R, axis=0), tree)  # noqa: E731
                 groups.append(t.runs.episode_group(k_start, k_ep, rep(tuple(prev[v])), rep(policies[v])))
                 shapes.append((S, R))
+            # per-session parameters: each session's set for its R runs (every variant's S are alike)
+            params = rep(env_params) if self.per_session_params else env_params
             out = {}
             for g, v, (S, R), (_, obs, _, ends, steps) in zip(
-                    groups, self.trainers, shapes, run_episodes(env, env_params, groups, with_steps=True)):
+                    groups, self.trainers, shapes, run_episodes(env, params, groups, with_steps=True)):
                 left = left_operating_range(g.plan, self.chain, *steps)
                 out[v] = (jnp.concatenate([ends, obs[:, -1:]], axis=1).reshape(S, R, -1, 6),
                           left.reshape(S, R, -1))
@@ -112,7 +120,7 @@ class PrimitivePrograms:
         self.begin = dist.shard_sessions(begin, mesh, (), n_args=3)
         # the learning trial: per variant GP fit and policy optimisation (chunked: the
         # memory is there), then the joint episodes; separate programs (see pipeline)
-        stages = {"act": dist.shard_sessions(act, mesh, replicated_args=(2,), n_args=4)}
+        stages = {"act": dist.shard_sessions(act, mesh, replicated_args=shared or (2,), n_args=4)}
         first = sweep.train_config(primitive, sweep.variants[0])
         self.horizon = first.T
         buckets = row_buckets(first.capacity, sweep.row_buckets)  # then self.learn.buckets
@@ -125,7 +133,7 @@ class PrimitivePrograms:
                 stages[f"policy:{v}@{r}"] = stages[f"policy:{v}"]  # one jit; a program per GP shape
         self.learn = LearnPipeline(
             names, stages, None if mesh is None else NamedSharding(mesh, PartitionSpec(dist.AXIS)))
-        self.evaluate = dist.shard_sessions(evaluate, mesh, replicated_args=(1,), n_args=4)
+        self.evaluate = dist.shard_sessions(evaluate, mesh, replicated_args=shared or (1,), n_args=4)
 
     def init(self, keys, env_params, prev, act=None) -> dict:
         """New sessions and their random trials -> {variant: (Session, TrialMetrics
@@ -167,16 +175,19 @@ def primitive_programs(config: SweepConfig, primitive: str, mesh=None, session_c
                        remat: bool = False) -> PrimitivePrograms:
     """Cached :class:`PrimitivePrograms` (a resumed or repeated sweep reuses compilations,
     also one that differs only in the settings the programs do not depend on:
-    ``seed``, ``eval_runs``, ``checkpoint_every``, which are inputs or host-side)."""
+    ``seed``, ``eval_runs``, ``checkpoint_every``, which are inputs or host-side,
+    and the design grid's values: only whether there is one, which makes the
+    env parameters per session, shapes the programs)."""
     key = dataclasses.replace(config, seeds=tuple(range(len(config.seeds))), eval_runs=1, checkpoint_every=1,
-                              graph_runs=1, graph_retries=0)
-    return _cached_programs(key, primitive, mesh, session_chunk, remat)
+                              graph_runs=1, graph_retries=0, design=())
+    return _cached_programs(key, primitive, mesh, session_chunk, remat, bool(config.design))
 
 
 @functools.lru_cache(maxsize=16)
-def _cached_programs(config: SweepConfig, primitive: str, mesh, session_chunk, remat: bool) -> PrimitivePrograms:
+def _cached_programs(config: SweepConfig, primitive: str, mesh, session_chunk, remat: bool,
+                     per_session_params: bool = False) -> PrimitivePrograms:
     return PrimitivePrograms(config, primitive, sweep_env(config), mesh=mesh, session_chunk=session_chunk,
-                             remat=remat)
+                             remat=remat, per_session_params=per_session_params)
 
 
 def sweep_env(config: SweepConfig):
@@ -193,7 +204,8 @@ def _peg_env(peg_config):
 def session_keys(config: SweepConfig, primitive_index: int) -> dict[str, jax.Array]:
     """variant -> (n_sessions, ...) keys of primitive ``primitive_index``'s sessions: for
     each master seed in turn, ``n_seeds`` keys from the seed, the primitive's index and
-    the variant's index in ``config.variants``."""
+    the variant's index in ``config.variants``; with a design grid, the same
+    keys for every cell (:func:`~softpeg_jax.sweep.design.tile_cells`)."""
     def of_seed(seed):
         base = jax.random.fold_in(jax.random.PRNGKey(seed), primitive_index)
         return {v: jax.random.split(jax.random.fold_in(base, i), config.n_seeds)
@@ -201,8 +213,8 @@ def session_keys(config: SweepConfig, primitive_index: int) -> dict[str, jax.Arr
 
     per_seed = [of_seed(s) for s in config.seeds]
     if len(per_seed) == 1:
-        return per_seed[0]
-    return {v: jnp.concatenate([k[v] for k in per_seed]) for v in config.variants}
+        return tile_cells(config, per_seed[0])
+    return tile_cells(config, {v: jnp.concatenate([k[v] for k in per_seed]) for v in config.variants})
 
 
 

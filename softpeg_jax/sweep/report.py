@@ -352,7 +352,10 @@ def _evaluation_note(results: dict) -> list[str]:
 
 
 def markdown_table(results: dict) -> str:
-    """The sweep's table (markdown): errors, convergence, success, significance."""
+    """The sweep's table (markdown): errors, convergence, success, significance (a design grid's: per cell)."""
+    if results.get("cells"):
+        from softpeg_jax.sweep.design_report import design_markdown
+        return design_markdown(results)
     summ = summarise(results)
     lines = _heading(results) + _error_table(summ) + _significance(summ) + _across_seeds(results)
     lines += _evaluation_note(results)

@@ -7,6 +7,8 @@ from typing import Any
 
 import jax
 
+from softpeg_jax.design_grid import grid_cells
+from softpeg_jax.sweep.design import split_cells
 from softpeg_jax.sweep.state import SweepRecord
 from softpeg_jax.sweep_config import SweepConfig
 
@@ -26,8 +28,51 @@ def assemble_results(config: SweepConfig, metrics, evaluation, timing, trained_o
     ``trained_on``: primitive -> device kind(s) its training ran on (a resumed
     run may span several); ``device`` summarises it. ``graph``: the learned
     skill graph's summary per variant (:func:`softpeg_jax.sweep.graph.evaluate_graph`),
-    written under ``"graph"`` when given.
+    written under ``"graph"`` when given. With a design grid the session axis of
+    ``"results"`` holds every cell's sessions (cell after cell), and ``"cells"``
+    each cell's part (:func:`design_cells`).
     """
+    doc = {
+        "config": config.to_json(),
+        "results": trial_results(config, metrics),
+        "evaluation": _pooled(evaluation),
+        "timing": timing,
+        "device": devices_line(trained_on or {}) or jax.devices()[0].device_kind,
+        "trained_on": dict(trained_on or {}),
+        "backend": jax.default_backend(),
+    }
+    if graph is not None:
+        doc["graph"] = {v: {k: x for k, x in g.items() if k != "cells"} for v, g in graph.items()}
+    if config.design:
+        doc["cells"] = design_cells(config, metrics, evaluation, graph)
+    return doc
+
+
+def _pooled(evaluation: dict) -> dict:
+    """The evaluation document over every session (without its per-cell parts)."""
+    return {p: {v: {k: x for k, x in ev.items() if k != "cells"} for v, ev in per.items()}
+            for p, per in evaluation.items()}
+
+
+def design_cells(config: SweepConfig, metrics: dict, evaluation: dict, graph: dict | None) -> list[dict]:
+    """results.json's ``"cells"``: per cell of the design grid, in its order,
+    ``{"params": {name: value}, "results": ..., "evaluation": ..., "graph": ...}``,
+    each as the whole document's (:func:`trial_results`; the evaluation of the
+    cell's sessions; the learned skill graph's, where it ran), of the cell's sessions."""
+    per_cell = split_cells(config, metrics)
+    cells = []
+    for c, params in enumerate(grid_cells(config.design)):
+        entry = {"params": params, "results": trial_results(config, per_cell[c]),
+                 "evaluation": {p: {v: ev["cells"][c] for v, ev in per.items()} for p, per in evaluation.items()}}
+        if graph is not None:
+            entry["graph"] = {v: g["cells"][c] for v, g in graph.items()}
+        cells.append(entry)
+    return cells
+
+
+def trial_results(config: SweepConfig, metrics: dict) -> dict:
+    """results.json's ``"results"``: per primitive and variant the learning trials'
+    (sessions, trials) lists (and the random trials' errors) of the host ``metrics``."""
     r = config.n_random_trials
     res: dict[str, Any] = {}
     for primitive, per_var in metrics.items():
@@ -43,18 +88,7 @@ def assemble_results(config: SweepConfig, metrics, evaluation, timing, trained_o
                 "gp_noise_var": m["noise_var"][:, r:].tolist(),
                 "gp_signal_var": m["signal_var"][:, r:].tolist(),
             }
-    doc = {
-        "config": config.to_json(),
-        "results": res,
-        "evaluation": evaluation,
-        "timing": timing,
-        "device": devices_line(trained_on or {}) or jax.devices()[0].device_kind,
-        "trained_on": dict(trained_on or {}),
-        "backend": jax.default_backend(),
-    }
-    if graph is not None:
-        doc["graph"] = graph
-    return doc
+    return res
 
 
 @dataclasses.dataclass(frozen=True)

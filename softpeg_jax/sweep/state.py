@@ -144,7 +144,8 @@ def sessions_from_tree(tree: dict, progs, config: SweepConfig) -> dict:
 
 def write_outputs(run: RunFolder, results: dict, clips: dict | None = None) -> None:
     """results.json, table.md and fig4.png (and with the learned skill graph graph.png
-    and, from ``clips``, graph.gif of one run) into the run folder, all or nothing.
+    and, from ``clips``, graph.gif of one run; with a design grid design.png, the heat
+    maps) into the run folder, all or nothing.
 
     All three are made and written to temporaries first, then renamed over the
     old ones (:func:`~softpeg_jax.fileio.atomic_write_files`): a failure in any
@@ -162,6 +163,10 @@ def write_outputs(run: RunFolder, results: dict, clips: dict | None = None) -> N
             config = SweepConfig.from_json(results["config"])
             v = next(iter(clips))
             files[join("graph.gif")] = clip_gif(config, clips[v], v)
+    if results.get("cells"):  # a design grid: its heat maps
+        from softpeg_jax.sweep.design_report import design_png
+
+        files[join("design.png")] = design_png(results)
     files[join("table.md")] = markdown_table(results).encode()
     files[join("results.json")] = json_text(results).encode()  # last: it marks a finished run
     atomic_write_files(files)

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from softpeg_jax.envs import primitives as P
+from softpeg_jax.envs.model import params_batch_shape
 
 
 class EpisodePlan(NamedTuple):
@@ -105,6 +106,10 @@ def run_episodes(env, env_params, groups: Sequence[EpisodeGroup], with_steps: bo
     fifth entry ``(before, after)``, both (B, n_steps, 6): the observation
     before and after every control step of the whole episode (settling and
     earlier primitives included; ``plan.stage_of_step`` says whose step it is).
+
+    ``env_params`` is one PegParams set, shared by every episode, or one set
+    per session: leaves with a leading axis B equal to every group's size,
+    session i of each group running set i (:func:`episode_params`).
     """
     plan0 = groups[0].plan
     for g in groups[1:]:
@@ -112,11 +117,14 @@ def run_episodes(env, env_params, groups: Sequence[EpisodeGroup], with_steps: bo
             raise ValueError("run_episodes: groups must share the step schedule (same primitive and protocol)")
     sizes = [int(g.k_start.shape[0]) for g in groups]
     offsets = np.cumsum([0] + sizes)
-    starts = [jax.vmap(g.plan.start, in_axes=(0, 0, None))(g.k_start, g.k_ep, env_params) for g in groups]
+    groups_params, all_params, ax = episode_params(env_params, sizes)
+    starts = [jax.vmap(g.plan.start, in_axes=(0, 0, ax))(g.k_start, g.k_ep, gp)
+              for g, gp in zip(groups, groups_params)]
     state = _concat([s for s, _ in starts])
     k_obs, k_act, k_end = (jnp.swapaxes(k, 0, 1) for k in _concat([ks for _, ks in starts]))
-    observe = jax.vmap(env.observe, in_axes=(0, None, 0))
-    observe_clean = jax.vmap(env.observe, in_axes=(0, None))
+    env_params = all_params
+    observe = jax.vmap(env.observe, in_axes=(0, ax, 0))
+    observe_clean = jax.vmap(env.observe, in_axes=(0, ax))
 
     def body(state, xs):
         stage, last_settle, ko, ka, ke = xs
@@ -128,7 +136,7 @@ def run_episodes(env, env_params, groups: Sequence[EpisodeGroup], with_steps: bo
             full, sel = jax.vmap(act)(obs[lo:hi], ka[lo:hi], tuple(g.prev), g.ctrl_args)
             fulls.append(P.hold_while_done(done_now[lo:hi], full)[1])
             sels.append(P.hold_while_done(done_now[lo:hi], sel)[1])
-        state = jax.vmap(env.step, in_axes=(0, 0, None))(state, jnp.concatenate(fulls), env_params)
+        state = jax.vmap(env.step, in_axes=(0, 0, ax))(state, jnp.concatenate(fulls), env_params)
         state = jax.vmap(env.end_settle, in_axes=(0, None))(state, last_settle)
         return state, (obs, tuple(sels), observe(state, env_params, ke))
 
@@ -143,6 +151,21 @@ def run_episodes(env, env_params, groups: Sequence[EpisodeGroup], with_steps: bo
         out.append((st, o, jnp.swapaxes(sels[i], 0, 1)[:, -T:], after[lo:hi][:, plan0.stage_ends])
                    + (((obs[lo:hi], after[lo:hi]),) if with_steps else ()))
     return out
+
+
+def episode_params(env_params, sizes: Sequence[int]):
+    """:func:`run_episodes`' parameters: ``(per group, for all the groups' episodes
+    together, vmap axis)``. One shared set: itself everywhere, axis None. One set per
+    session (leading axis B): each group's B sets, those repeated for every group
+    (concatenated as the groups' episodes are), axis 0; ValueError unless every
+    group has B sessions."""
+    batch = params_batch_shape(env_params)
+    if batch == ():
+        return [env_params] * len(sizes), env_params, None
+    if len(batch) != 1 or any(n != batch[0] for n in sizes):
+        raise ValueError(f"run_episodes: per-session env_params of batch shape {batch} for groups of "
+                         f"{list(sizes)} sessions (each group needs one set per session)")
+    return [env_params] * len(sizes), _concat([env_params] * len(sizes)), 0
 
 
 def left_operating_range(plan: EpisodePlan, specs: Sequence, before, after):

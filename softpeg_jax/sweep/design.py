@@ -1,0 +1,76 @@
+"""A sweep over a design grid (:attr:`SweepConfig.design`): per-session model parameters
+and the results of each cell.
+
+The cells are folded into the session axis: a sweep of C cells with S
+sessions per cell trains ``C * S`` sessions of every variant together, session
+``c * S + j`` running cell ``c``'s model with the session keys of session
+``j`` of a sweep without a grid (so every cell sees the same random starts,
+noise and initial policies, and cell ``c`` of a grid equals a sweep of that
+cell alone). The programs take one :class:`~softpeg_jax.envs.model.PegParams`
+per session (leaves (C * S, ...), sharded like the sessions) where a plain
+sweep replicates one set (:func:`sweep_params`, :func:`place_params`).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from softpeg_jax.design_grid import cell_params, grid_cells
+from softpeg_jax.envs.model import default_params, params_batch_shape
+from softpeg_jax.sweep_config import SweepConfig
+
+
+def sweep_params(config: SweepConfig):
+    """The model parameters of the sweep's sessions: one PegParams set (default
+    parameters) without a grid; with one, leaves with a leading axis of
+    ``config.n_sessions`` (cell ``c``'s set on rows ``c * S .. (c + 1) * S - 1``,
+    S = ``config.sessions_per_cell``)."""
+    base = default_params()
+    if not config.design:
+        return base
+    cells = [cell_params(base, cell) for cell in grid_cells(config.design)]
+    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *cells)  # (C, ...)
+    return jax.tree_util.tree_map(lambda a: jnp.repeat(a, config.sessions_per_cell, axis=0), stacked)
+
+
+def per_session(env_params) -> bool:
+    """Whether ``env_params`` holds one parameter set per session (batched leaves)."""
+    return params_batch_shape(env_params) != ()
+
+
+def place_params(layout, env_params):
+    """``env_params`` on the devices of ``layout``: replicated (one set) or, per session,
+    sharded like the sessions (:meth:`~softpeg_jax.distributed.SessionLayout.put`)."""
+    return layout.put(env_params) if per_session(env_params) else layout.replicate(env_params)
+
+
+def tile_cells(config: SweepConfig, keys: dict[str, Any]) -> dict[str, Any]:
+    """Per-cell keys ``{variant: (sessions_per_cell, ...)}`` repeated for every cell ->
+    ``(n_sessions, ...)`` (unchanged without a grid)."""
+    if config.n_cells == 1:
+        return keys
+    return {v: jnp.concatenate([k] * config.n_cells) for v, k in keys.items()}
+
+
+def cell_rows(config: SweepConfig, cell: int) -> slice:
+    """The session rows of cell index ``cell``."""
+    s = config.sessions_per_cell
+    return slice(cell * s, (cell + 1) * s)
+
+
+def cell_config(config: SweepConfig, cell: int) -> SweepConfig:
+    """The config of a sweep of cell index ``cell`` alone (a grid of one cell)."""
+    import dataclasses
+
+    values = grid_cells(config.design)[cell]
+    return dataclasses.replace(config, design=tuple((n, (v,)) for n, v in values.items()))
+
+
+def split_cells(config: SweepConfig, tree) -> list:
+    """``tree`` (numpy leaves with a leading session axis of ``n_sessions``) per cell."""
+    return [jax.tree_util.tree_map(lambda a: np.asarray(a)[cell_rows(config, c)], tree)
+            for c in range(config.n_cells)]

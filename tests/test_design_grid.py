@@ -1,0 +1,173 @@
+"""Sweeps over a design grid of model parameters (``softpeg sweep --vary``).
+
+Small sizes: 2 cells x 2 sessions x 2 variants, 1 random + 2 learning trials,
+tiny budgets (those of tests/test_train_sweep.py). Two sweeps: the grid, and
+one of its cells alone (the programs compile once for each session count).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from softpeg_jax import cli
+from softpeg_jax.checkpoint import CheckpointError, RunFolder
+from softpeg_jax.design_grid import check_design, grid_cells, parse_vary
+from softpeg_jax.sweep import SweepConfig, run_sweep, sweep_training
+from softpeg_jax.sweep.design import cell_config, sweep_params
+from softpeg_jax.sweep.state import check_resumable
+
+GRID = SweepConfig(primitives=("fit",), variants=("low", "full"), n_seeds=2, eval_runs=2,
+                   train=sweep_training(n_random_trials=1, n_learning_trials=2, n_basis=3, gp_restarts=1,
+                                        gp_steps=8, opt_restarts=1, opt_steps=4),
+                   design=(("wrist_rot_stiffness", (0.2, 0.8)), ("clearance", (5e-4,))))
+
+
+@pytest.fixture(scope="module")
+def grid_run(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("runs") / "grid")
+    return out, run_sweep(GRID, out, progress=lambda s: None)
+
+
+def _assert_same(a, b, path="doc"):
+    """Equal documents: the same keys, strings and bools, numbers to float tolerance (nan == nan)."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and set(a) == set(b), f"{path}: keys {sorted(a)} vs {sorted(b)}"
+        for k in a:
+            _assert_same(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, list):
+        assert isinstance(b, list) and len(a) == len(b), f"{path}: lengths differ"
+        np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=1e-9, atol=1e-12,
+                                   err_msg=path) if a and not isinstance(a[0], (str, dict)) else [
+            _assert_same(x, y, f"{path}[{i}]") for i, (x, y) in enumerate(zip(a, b))]
+    elif isinstance(a, float) or isinstance(b, float):
+        assert (math.isnan(a) and math.isnan(b)) or a == pytest.approx(b, rel=1e-9, abs=1e-12), path
+    else:
+        assert a == b, f"{path}: {a!r} vs {b!r}"
+
+
+def test_a_cell_equals_a_sweep_of_that_cell_alone(grid_run, tmp_path):
+    out, grid = grid_run
+    assert [c["params"] for c in grid["cells"]] == grid_cells(GRID.design)
+    assert len(grid["results"]["fit"]["low"]["error"]) == GRID.n_sessions == 4  # cells x sessions
+    alone_cfg = cell_config(GRID, 1)
+    assert alone_cfg.design == (("wrist_rot_stiffness", (0.8,)), ("clearance", (5e-4,)))
+    alone = run_sweep(alone_cfg, str(tmp_path / "alone"), progress=lambda s: None)
+    (only,) = alone["cells"]
+    cell = grid["cells"][1]
+    assert only["params"] == cell["params"] == {"wrist_rot_stiffness": 0.8, "clearance": 5e-4}
+    _assert_same(cell["results"], only["results"], "results")
+    _assert_same(cell["evaluation"], only["evaluation"], "evaluation")
+    # a grid of one cell: its cell is the whole run
+    _assert_same(alone["results"], only["results"], "alone.results")
+    # the cells differ (the model does): the first cell's trials are not the second's
+    assert grid["cells"][0]["results"]["fit"]["low"]["error"] != cell["results"]["fit"]["low"]["error"]
+
+
+def test_the_grid_run_writes_cells_table_and_heat_maps(grid_run):
+    out, grid = grid_run
+    stored = json.load(open(os.path.join(out, "config.json")))
+    assert stored["design"] == [["wrist_rot_stiffness", [0.2, 0.8]], ["clearance", [5e-4]]]
+    doc = json.load(open(os.path.join(out, "results.json")))
+    assert [c["params"] for c in doc["cells"]] == [c["params"] for c in grid["cells"]]
+    assert set(doc["cells"][0]["results"]["fit"]) == {"low", "full"}
+    assert "cells" not in doc["evaluation"]["fit"]["low"]
+    table = open(os.path.join(out, "table.md")).read()
+    assert "## Wrist design: 2 cells" in table and "### Cell 1: wrist_rot_stiffness=0.8, clearance=0.0005" in table
+    assert "Best cell" in table and "fit / low: cell" in table
+    png = open(os.path.join(out, "design.png"), "rb").read()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    from softpeg_jax.sweep.design_report import best_cells, heat_map_values
+
+    best = best_cells(grid)["fit"]["low"]
+    k, n = best["successes"]
+    assert n == GRID.sessions_per_cell and 0 <= best["ci95"][0] <= k / n <= best["ci95"][1] <= 1
+    assert heat_map_values(grid, "fit", "full", "final_success_rate").shape == (2, 1)
+
+
+def test_a_resume_with_another_grid_is_refused(grid_run):
+    out, _ = grid_run
+    check_resumable(RunFolder(out), GRID)  # the same grid: no error
+    for other in (dataclasses.replace(GRID, design=(("wrist_rot_stiffness", (0.2, 0.4)), ("clearance", (5e-4,)))),
+                  dataclasses.replace(GRID, design=())):
+        with pytest.raises(CheckpointError, match="design: stored"):
+            check_resumable(RunFolder(out), other)
+    with pytest.raises(CheckpointError, match="design: stored"):
+        run_sweep(dataclasses.replace(GRID, design=GRID.design[::-1]), out, resume=True, progress=lambda s: None)
+
+
+def test_cells_fold_into_the_session_axis():
+    cfg = dataclasses.replace(GRID, design=(("wrist_lin_stiffness", (500.0, 2000.0)), ("friction", (0.2, 0.4, 0.6))))
+    assert cfg.n_cells == 6 and cfg.sessions_per_cell == 2 and cfg.n_sessions == 12
+    p = sweep_params(cfg)
+    assert p.wrist_stiffness.shape == (12, 3) and p.friction.shape == (12,)
+    np.testing.assert_array_equal(p.wrist_stiffness[:, 0], np.repeat([500.0] * 3 + [2000.0] * 3, 2))
+    np.testing.assert_array_equal(p.wrist_stiffness[:, 1], p.wrist_stiffness[:, 0])
+    np.testing.assert_array_equal(p.friction, np.tile(np.repeat([0.2, 0.4, 0.6], 2), 2))
+    assert float(p.wrist_stiffness[0, 2]) == 0.4  # the other entries keep the defaults
+    assert SweepConfig.from_json(json.loads(json.dumps(cfg.to_json()))) == cfg
+    assert "design" not in dataclasses.replace(cfg, design=()).to_json()  # a plain sweep's config.json
+
+
+@pytest.mark.parametrize("text, message", [
+    ("wrist_rot_stiffness", "NAME=V1,V2"),
+    ("stiffness=1,2", "unknown design parameter 'stiffness'"),
+    ("clearance=", "comma-separated list of numbers"),
+    ("clearance=1e-3,,2e-3", "comma-separated list of numbers"),
+    ("clearance=1e-3,wide", "'wide' is not a number"),
+    ("clearance=1e-3,inf", "finite"),
+    ("friction=nan", "finite"),
+    ("clearance=1e-3,1e-3", "repeated value"),
+])
+def test_malformed_vary_strings_are_refused(text, message):
+    with pytest.raises(ValueError, match=message):
+        parse_vary(text)
+
+
+@pytest.mark.parametrize("design, message", [
+    ((("wrist_rot_stiffness", (0.4, -0.1)),), "wrist_rot_stiffness=-0.1 is refused by the model: .*> 0"),
+    ((("wrist_lin_stiffness", (0.0,)),), "wrist_lin_stiffness=0 is refused by the model"),
+    ((("clearance", (0.0,)),), "clearance=0 is refused by the model: PegParams.clearance must be > 0"),
+    ((("clearance", (-2e-4,)),), "clearance=-0.0002 is refused"),
+    ((("wrist_rot_damping", (-1.0,)),), "wrist_rot_damping=-1 is refused by the model: .*>= 0"),
+    ((("peg_width", (0.0,)),), "peg_width=0 is refused"),
+    ((("clearance", (1e-3,)), ("clearance", (2e-3,))), "clearance is given twice"),
+    ((("hole_y", (0.0,)),), "unknown design parameter 'hole_y'"),
+    ((("clearance", ()),), "non-empty list"),
+    ((("clearance", (float("nan"),)),), "finite"),
+    ((("clearance", (True,)),), "finite numbers"),
+    ((("clearance",),), r"\(name, values\) pair"),
+])
+def test_invalid_designs_are_refused(design, message):
+    with pytest.raises(ValueError, match=message):
+        check_design(design)
+    with pytest.raises(ValueError, match=message):
+        dataclasses.replace(GRID, design=design)
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--vary", "wrist_rot_stiffness=0.2;0.4"], "is not a number"),
+    (["--vary", "stiffness=1"], "unknown design parameter"),
+    (["--vary", "clearance=0.5e-3", "--vary", "clearance=1e-3"], "clearance is given twice"),
+    (["--vary", "clearance=0,1e-3"], "clearance=0 is refused by the model"),
+    (["--vary", "wrist_rot_stiffness=-0.2"], "refused by the model"),
+])
+def test_the_cli_refuses_a_bad_grid_before_anything_runs(flags, message, tmp_path, capsys):
+    out = tmp_path / "run"
+    try:
+        code = cli.main(["sweep", "--preset", "quick", "--primitives", "fit", "--out", str(out)] + flags)
+    except SystemExit as e:  # the flag's own parse error
+        code = e.code
+    assert code == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()  # no run folder, not even an empty one
+
+
+def test_report_takes_the_grid_from_the_run_folder(tmp_path, capsys):
+    assert cli.main(["sweep", "--out", str(tmp_path), "--report", "--vary", "clearance=1e-3"]) == 2
+    assert "drop --vary" in capsys.readouterr().err
