@@ -108,12 +108,14 @@ def design_markdown(results: dict) -> str:
     lines = R._heading(results) + [f"## Wrist design: {len(results['cells'])} cells of {grid}; the "
                                    "sessions above are per cell, with the same session seeds in every cell", ""]
     lines += _best_lines(results) + [""]
+    note = []
     for c, (cell, summ) in enumerate(zip(results["cells"], cell_summaries(results))):
-        lines += [f"### Cell {c}: {cell_label(cell['params'])}", ""]
-        lines += R._error_table(summ) + R._significance(summ) + [""]
+        table = R._error_table(summ)
+        table, note = table[:-2], table[-1:]  # the note on the columns: once, at the end
+        lines += [f"### Cell {c}: {cell_label(cell['params'])}", ""] + table + R._significance(summ) + [""]
         if cell.get("graph"):
-            lines += [R.graph_section(cell_document(results, cell)), ""]
-    return "\n".join(lines)
+            lines += [R.graph_section(cell_document(results, cell)).replace("## ", "#### ", 1), ""]
+    return "\n".join(lines + note + R._evaluation_note(results) + [""])
 
 
 def grid_axes(results: dict) -> tuple[list[str], list[tuple[float, ...]], tuple[int, ...]]:
@@ -152,7 +154,8 @@ def design_png(results: dict) -> bytes:
         for v, ax in zip(variants, ax_row):
             grid = heat_map_values(results, primitive, v, key)
             grid = grid[(slice(None),) * min(2, len(shape)) + rest]
-            _heat_panel(ax, grid if grid.ndim == 2 else grid[None, :], names, values, cmap)
+            _heat_panel(ax, grid if grid.ndim == 2 else grid[None, :], names, values, cmap,
+                        (0.0, 1.0) if key == "final_success_rate" else None)
             unit = f" [{R.error_display(primitive)[1]}]" if key == "final_error" else ""
             extra = "".join(f", {n}={values[2 + i][j]:g}" for i, (n, j) in enumerate(zip(names[2:], rest)))
             ax.set_title(f"{primitive} / {v}: {title}{unit}{extra}", fontsize=8)
@@ -163,18 +166,24 @@ def design_png(results: dict) -> bytes:
     return buf.getvalue()
 
 
-def _heat_panel(ax, grid: np.ndarray, names: list[str], values: list, cmap: str) -> None:
+def _heat_panel(ax, grid: np.ndarray, names: list[str], values: list, cmap: str,
+                limits: tuple[float, float] | None) -> None:
     """One heat map (rows: the first parameter, columns: the second; one row when the
-    design has one), each cell annotated with its value ("—" where nan)."""
+    design has one), each cell annotated with its value ("—" where nan, e.g. no session
+    converged); ``limits``: the colour scale (None: the finite values' range)."""
     finite = grid[np.isfinite(grid)]
+    if limits is None and finite.size:
+        limits = (float(finite.min()), float(finite.max()))
     im = ax.imshow(np.ma.masked_invalid(grid), cmap=cmap, aspect="auto",
-                   vmin=finite.min() if finite.size else None, vmax=finite.max() if finite.size else None)
+                   vmin=None if limits is None else limits[0], vmax=None if limits is None else limits[1])
     ax.figure.colorbar(im, ax=ax, fraction=0.046)
+    label = lambda n: f"{n} [{DESIGN_PARAMS[n].unit}]" if DESIGN_PARAMS[n].unit else n  # noqa: E731
     cols, rows = (values[1], values[0]) if len(values) > 1 else (values[0], ())
     ax.set_xticks(range(len(cols)), [f"{x:g}" for x in cols], fontsize=7)
-    ax.set_xlabel(names[1] if len(names) > 1 else names[0], fontsize=8)
+    ax.set_xlabel(label(names[1] if len(names) > 1 else names[0]), fontsize=8)
     ax.set_yticks(range(len(rows)), [f"{x:g}" for x in rows], fontsize=7)
-    ax.set_ylabel(names[0] if len(names) > 1 else "", fontsize=8)
+    ax.set_ylabel(label(names[0]) if len(names) > 1 else "", fontsize=8)
     for (i, j), x in np.ndenumerate(grid):
+        r, g, b, _ = im.cmap(im.norm(x)) if np.isfinite(x) else (1.0, 1.0, 1.0, 1.0)
         ax.text(j, i, "—" if not np.isfinite(x) else f"{x:.3g}", ha="center", va="center", fontsize=7,
-                color="white")
+                color="black" if 0.299 * r + 0.587 * g + 0.114 * b > 0.5 else "white")
