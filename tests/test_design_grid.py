@@ -1,8 +1,10 @@
 """Sweeps over a design grid of model parameters (``softpeg sweep --vary``).
 
 Small sizes: 2 cells x 2 sessions x 2 variants, 1 random + 2 learning trials,
-tiny budgets (those of tests/test_train_sweep.py). Two sweeps: the grid, and
-one of its cells alone (the programs compile once for each session count).
+tiny budgets (those of tests/test_train_sweep.py). The grid's programs compile
+once: a grid of the same cells in the other order reuses them (the programs
+depend on the number of sessions, not on the grid's values). A sweep of one
+cell alone has other shapes, so compiles again: that test is marked slow.
 """
 
 from __future__ import annotations
@@ -51,10 +53,25 @@ def _assert_same(a, b, path="doc"):
         assert a == b, f"{path}: {a!r} vs {b!r}"
 
 
-def test_a_cell_equals_a_sweep_of_that_cell_alone(grid_run, tmp_path):
+def test_a_cell_does_not_depend_on_the_other_cells(grid_run, tmp_path):
+    """The grid's cells in the other order: each cell's results are the same where it sits."""
     out, grid = grid_run
     assert [c["params"] for c in grid["cells"]] == grid_cells(GRID.design)
     assert len(grid["results"]["fit"]["low"]["error"]) == GRID.n_sessions == 4  # cells x sessions
+    flipped = dataclasses.replace(GRID, design=(("wrist_rot_stiffness", (0.8, 0.2)), ("clearance", (5e-4,))))
+    other = run_sweep(flipped, str(tmp_path / "flipped"), progress=lambda s: None)
+    for c in range(2):
+        mine, theirs = grid["cells"][c], other["cells"][1 - c]
+        assert mine["params"] == theirs["params"]
+        _assert_same(mine["results"], theirs["results"], f"cell {c} results")
+        _assert_same(mine["evaluation"], theirs["evaluation"], f"cell {c} evaluation")
+    # the cells differ (the model does): the first cell's trials are not the second's
+    assert grid["cells"][0]["results"]["fit"]["low"]["error"] != grid["cells"][1]["results"]["fit"]["low"]["error"]
+
+
+@pytest.mark.slow
+def test_a_cell_equals_a_sweep_of_that_cell_alone(grid_run, tmp_path):
+    out, grid = grid_run
     alone_cfg = cell_config(GRID, 1)
     assert alone_cfg.design == (("wrist_rot_stiffness", (0.8,)), ("clearance", (5e-4,)))
     alone = run_sweep(alone_cfg, str(tmp_path / "alone"), progress=lambda s: None)
@@ -65,8 +82,6 @@ def test_a_cell_equals_a_sweep_of_that_cell_alone(grid_run, tmp_path):
     _assert_same(cell["evaluation"], only["evaluation"], "evaluation")
     # a grid of one cell: its cell is the whole run
     _assert_same(alone["results"], only["results"], "alone.results")
-    # the cells differ (the model does): the first cell's trials are not the second's
-    assert grid["cells"][0]["results"]["fit"]["low"]["error"] != cell["results"]["fit"]["low"]["error"]
 
 
 def test_the_grid_run_writes_cells_table_and_heat_maps(grid_run):
@@ -171,3 +186,22 @@ def test_the_cli_refuses_a_bad_grid_before_anything_runs(flags, message, tmp_pat
 def test_report_takes_the_grid_from_the_run_folder(tmp_path, capsys):
     assert cli.main(["sweep", "--out", str(tmp_path), "--report", "--vary", "clearance=1e-3"]) == 2
     assert "drop --vary" in capsys.readouterr().err
+
+
+def test_the_wrist_design_script_checks_its_arguments(capsys):
+    from sweeps import wrist_design
+
+    with pytest.raises(SystemExit) as e:
+        wrist_design.main(["--help"])
+    assert e.value.code == 0 and "rotational stiffness" in capsys.readouterr().out
+    for flags, message in ((["--rot-stiffness", "0.2,-0.4"], "wrist_rot_stiffness=-0.4 is refused"),
+                           (["--clearance", "1e-3,x"], "'x' is not a number"),
+                           (["--clearance", "0"], "clearance=0 is refused"), ([], "--out")):
+        with pytest.raises(SystemExit) as e:
+            wrist_design.main((["--out", "unused"] if flags else []) + flags)
+        assert e.value.code == 2 and message in capsys.readouterr().err
+    args = wrist_design.parse_args(["--out", "x", "--rot-stiffness", "0.2,0.8", "--clearance", "2.5e-4", "--seeds", "3"])
+    config = wrist_design.study_config(args)
+    assert config.primitives == ("fit", "align") and config.variants == ("low", "full")
+    assert config.design == (("wrist_rot_stiffness", (0.2, 0.8)), ("clearance", (2.5e-4,)))
+    assert config.n_cells == 2 and config.n_sessions == 6
