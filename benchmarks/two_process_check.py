@@ -10,8 +10,9 @@ and checks that results.json of (2), written by process 0, equals (1).
 
 ``--worker`` runs one sweep process (used by this script and by
 tests/test_distributed.py): ``--worker OUT MODE [--coordinator ... --num-processes
-... --process-id ...] [--chunk C] [--remat]`` with MODE ``single`` (no mesh)
-or ``mesh``. Fake devices come from XLA_FLAGS set by the caller.
+... --process-id ...] [--chunk C] [--remat] [--grid]`` with MODE ``single`` (no mesh)
+or ``mesh``; ``--grid``: over the design grid :data:`GRID` (one set of model
+parameters per session). Fake devices come from XLA_FLAGS set by the caller.
 """
 
 from __future__ import annotations
@@ -35,11 +36,16 @@ FAST_XLA = ("--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_pas
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def tiny_config(n_seeds: int = 3):
+#: the design grid of ``--grid``: two cells
+GRID = (("wrist_rot_stiffness", (0.2, 0.8)),)
+
+
+def tiny_config(n_seeds: int = 3, design: tuple = ()):
     from softpeg_jax.sweep import SweepConfig, sweep_training
 
     return SweepConfig(primitives=("fit",), variants=("low",), n_seeds=n_seeds, eval_runs=2, checkpoint_every=1,
-        train=sweep_training(n_random_trials=1, n_learning_trials=1, n_basis=3, gp_restarts=1, gp_steps=8, opt_restarts=1, opt_steps=4))
+        train=sweep_training(n_random_trials=1, n_learning_trials=1, n_basis=3, gp_restarts=1, gp_steps=8, opt_restarts=1, opt_steps=4),
+        design=design)
 
 
 def worker(argv) -> int:
@@ -52,6 +58,7 @@ def worker(argv) -> int:
     p.add_argument("--process-id", type=int)
     p.add_argument("--chunk", type=int)
     p.add_argument("--remat", action="store_true")
+    p.add_argument("--grid", action="store_true")
     a = p.parse_args(argv)
     import faulthandler
     import signal
@@ -67,7 +74,7 @@ def worker(argv) -> int:
     par = None if a.mode == "single" else dist.Parallel(session_chunk=a.chunk, remat=a.remat)
     t0 = time.perf_counter()
     try:
-        res = run_sweep(tiny_config(a.seeds), a.out, parallel=par, progress=lambda s: None)
+        res = run_sweep(tiny_config(a.seeds, GRID if a.grid else ()), a.out, parallel=par, progress=lambda s: None)
     except BaseException:
         import traceback
 
@@ -154,7 +161,7 @@ def compare(a, b, path="", rtol=1e-9, atol=1e-12) -> list[str]:
 def load_results(out: str) -> dict:
     with open(os.path.join(out, "results.json")) as f:
         r = json.load(f)
-    return {"results": r["results"], "evaluation": r["evaluation"]}
+    return {k: r[k] for k in ("results", "evaluation", "cells") if k in r}
 
 
 def main(argv=None) -> int:

@@ -1,10 +1,11 @@
 """Sweeps over a design grid of model parameters (``softpeg sweep --vary``).
 
-Small sizes: 2 cells x 2 sessions x 2 variants, 1 random + 2 learning trials,
-tiny budgets (those of tests/test_train_sweep.py). The grid's programs compile
-once: a grid of the same cells in the other order reuses them (the programs
-depend on the number of sessions, not on the grid's values). A sweep of one
-cell alone has other shapes, so compiles again: that test is marked slow.
+Small sizes: 2 cells x 2 sessions of the low variant, 1 random + 2 learning
+trials, tiny budgets (those of tests/test_train_sweep.py). The grid's programs
+compile once: a grid of the same cells in the other order reuses them (the
+programs depend on the number of sessions, not on the grid's values). A sweep
+of one cell alone has other shapes and compiles again: that test (with both
+variants, whose episodes share one batched MJX step) is marked slow.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from softpeg_jax.sweep import SweepConfig, run_sweep, sweep_training
 from softpeg_jax.sweep.design import cell_config, sweep_params
 from softpeg_jax.sweep.state import check_resumable
 
-GRID = SweepConfig(primitives=("fit",), variants=("low", "full"), n_seeds=2, eval_runs=2,
+GRID = SweepConfig(primitives=("fit",), variants=("low",), n_seeds=2, eval_runs=2,
                    train=sweep_training(n_random_trials=1, n_learning_trials=2, n_basis=3, gp_restarts=1,
                                         gp_steps=8, opt_restarts=1, opt_steps=4),
                    design=(("wrist_rot_stiffness", (0.2, 0.8)), ("clearance", (5e-4,))))
@@ -70,9 +71,11 @@ def test_a_cell_does_not_depend_on_the_other_cells(grid_run, tmp_path):
 
 
 @pytest.mark.slow
-def test_a_cell_equals_a_sweep_of_that_cell_alone(grid_run, tmp_path):
-    out, grid = grid_run
-    alone_cfg = cell_config(GRID, 1)
+def test_a_cell_equals_a_sweep_of_that_cell_alone(tmp_path):
+    both = dataclasses.replace(GRID, variants=("low", "full"))
+    grid = run_sweep(both, str(tmp_path / "grid"), progress=lambda s: None)
+    assert set(grid["cells"][1]["results"]["fit"]) == {"low", "full"}
+    alone_cfg = cell_config(both, 1)
     assert alone_cfg.design == (("wrist_rot_stiffness", (0.8,)), ("clearance", (5e-4,)))
     alone = run_sweep(alone_cfg, str(tmp_path / "alone"), progress=lambda s: None)
     (only,) = alone["cells"]
@@ -90,7 +93,7 @@ def test_the_grid_run_writes_cells_table_and_heat_maps(grid_run):
     assert stored["design"] == [["wrist_rot_stiffness", [0.2, 0.8]], ["clearance", [5e-4]]]
     doc = json.load(open(os.path.join(out, "results.json")))
     assert [c["params"] for c in doc["cells"]] == [c["params"] for c in grid["cells"]]
-    assert set(doc["cells"][0]["results"]["fit"]) == {"low", "full"}
+    assert set(doc["cells"][0]["results"]["fit"]) == {"low"}
     assert "cells" not in doc["evaluation"]["fit"]["low"]
     table = open(os.path.join(out, "table.md")).read()
     assert "## Wrist design: 2 cells" in table and "### Cell 1: wrist_rot_stiffness=0.8, clearance=0.0005" in table
@@ -102,7 +105,7 @@ def test_the_grid_run_writes_cells_table_and_heat_maps(grid_run):
     best = best_cells(grid)["fit"]["low"]
     k, n = best["successes"]
     assert n == GRID.sessions_per_cell and 0 <= best["ci95"][0] <= k / n <= best["ci95"][1] <= 1
-    assert heat_map_values(grid, "fit", "full", "final_success_rate").shape == (2, 1)
+    assert heat_map_values(grid, "fit", "low", "final_success_rate").shape == (2, 1)
 
 
 def test_a_resume_with_another_grid_is_refused(grid_run):
@@ -114,6 +117,27 @@ def test_a_resume_with_another_grid_is_refused(grid_run):
             check_resumable(RunFolder(out), other)
     with pytest.raises(CheckpointError, match="design: stored"):
         run_sweep(dataclasses.replace(GRID, design=GRID.design[::-1]), out, resume=True, progress=lambda s: None)
+
+
+def test_report_and_resume_of_a_grid_run_follow_its_grid(grid_run, tmp_path):
+    """--report and --resume read the grid from config.json: the same cells as the run."""
+    import shutil
+
+    from softpeg_jax.sweep import report_interrupted
+
+    out, grid = grid_run
+    copy = str(tmp_path / "copy")
+    shutil.copytree(out, copy)
+    os.remove(os.path.join(copy, "results.json"))  # as if stopped during the evaluation
+    reported = report_interrupted(copy, progress=lambda s: None)
+    assert reported["reported_from_checkpoint"] and "partial" not in reported
+    for a, b in zip(grid["cells"], reported["cells"]):
+        _assert_same(a, b, "reported cell")
+    assert os.path.isfile(os.path.join(copy, "design.png"))
+    os.remove(os.path.join(copy, "results.json"))
+    resumed = run_sweep(GRID, copy, resume=True, progress=lambda s: None)
+    for a, b in zip(grid["cells"], resumed["cells"]):
+        _assert_same(a, b, "resumed cell")
 
 
 def test_cells_fold_into_the_session_axis():
@@ -205,3 +229,17 @@ def test_the_wrist_design_script_checks_its_arguments(capsys):
     assert config.primitives == ("fit", "align") and config.variants == ("low", "full")
     assert config.design == (("wrist_rot_stiffness", (0.2, 0.8)), ("clearance", (2.5e-4,)))
     assert config.n_cells == 2 and config.n_sessions == 6
+
+
+@pytest.mark.slow
+def test_a_sharded_grid_equals_the_single_device_grid(tmp_path):
+    """Per-session parameters sharded like the sessions: 2 cells x 1 session on 2 fake
+    CPU devices (one session each) give the single-device results, cell by cell."""
+    from benchmarks import two_process_check as tpc
+
+    procs = {"single": tpc.spawn([str(tmp_path / "single"), "single", "--seeds", "1", "--grid"], 1),
+             "mesh2": tpc.spawn([str(tmp_path / "mesh2"), "mesh", "--seeds", "1", "--grid"], 2)}
+    infos = tpc.finish_all(procs)
+    assert infos["mesh2"]["devices"] == 2 and infos["mesh2"]["parallel"]["n_devices"] == 2
+    ref, got = (tpc.load_results(str(tmp_path / n)) for n in ("single", "mesh2"))
+    assert len(ref["cells"]) == 2 and tpc.compare(ref, got) == []

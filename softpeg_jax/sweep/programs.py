@@ -55,7 +55,8 @@ class PrimitivePrograms:
                  session_chunk: int | None = None, remat: bool = False, per_session_params: bool | None = None):
         self.mesh, self.session_chunk, self.remat = mesh, session_chunk, remat
         self.per_session_params = bool(sweep.design) if per_session_params is None else bool(per_session_params)
-        shared = () if self.per_session_params else None  # the env_params argument's replication
+        # the env_params argument: sharded like the sessions, or replicated
+        env_arg = lambda i: () if self.per_session_params else (i,)  # noqa: E731
 
         def tcfg(v):
             c = sweep.train_config(primitive, v)
@@ -120,7 +121,7 @@ class PrimitivePrograms:
         self.begin = dist.shard_sessions(begin, mesh, (), n_args=3)
         # the learning trial: per variant GP fit and policy optimisation (chunked: the
         # memory is there), then the joint episodes; separate programs (see pipeline)
-        stages = {"act": dist.shard_sessions(act, mesh, replicated_args=shared or (2,), n_args=4)}
+        stages = {"act": dist.shard_sessions(act, mesh, replicated_args=env_arg(2), n_args=4)}
         first = sweep.train_config(primitive, sweep.variants[0])
         self.horizon = first.T
         buckets = row_buckets(first.capacity, sweep.row_buckets)  # then self.learn.buckets
@@ -133,7 +134,7 @@ class PrimitivePrograms:
                 stages[f"policy:{v}@{r}"] = stages[f"policy:{v}"]  # one jit; a program per GP shape
         self.learn = LearnPipeline(
             names, stages, None if mesh is None else NamedSharding(mesh, PartitionSpec(dist.AXIS)))
-        self.evaluate = dist.shard_sessions(evaluate, mesh, replicated_args=shared or (1,), n_args=4)
+        self.evaluate = dist.shard_sessions(evaluate, mesh, replicated_args=env_arg(1), n_args=4)
 
     def init(self, keys, env_params, prev, act=None) -> dict:
         """New sessions and their random trials -> {variant: (Session, TrialMetrics
