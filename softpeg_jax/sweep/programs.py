@@ -55,8 +55,7 @@ class PrimitivePrograms:
                  session_chunk: int | None = None, remat: bool = False, per_session_params: bool | None = None):
         self.mesh, self.session_chunk, self.remat = mesh, session_chunk, remat
         self.per_session_params = bool(sweep.design) if per_session_params is None else bool(per_session_params)
-        # the env_params argument: sharded like the sessions, or replicated
-        env_arg = lambda i: () if self.per_session_params else (i,)  # noqa: E731
+        env_arg = lambda i: () if self.per_session_params else (i,)  # noqa: E731 (env_params: sharded, or replicated)
 
         def tcfg(v):
             c = sweep.train_config(primitive, v)
@@ -92,27 +91,7 @@ class PrimitivePrograms:
         self.chain = tuple(PRIMITIVES[p] for p in sweep.train_config(primitive, sweep.variants[0])
                            .previous_primitives()) + (PRIMITIVES[primitive],)
 
-        def evaluate(policies, env_params, keys, prev):
-            """{variant: (ends (S, R, stages, 6), left (S, R, stages) bool)}: the observation
-            at the end of each primitive of the chain, and whether it ever left its
-            operating range (:func:`~softpeg_jax.trainer.episodes.left_operating_range`).
-            Every variant's sessions x runs on one MJX step (Trainer.runs.run_chain's key use)."""
-            groups, shapes = [], []
-            for v, t in self.trainers.items():
-                S, R = keys[v].shape[:2]
-                k_start, k_ep = jax.vmap(jax.random.split, out_axes=1)(keys[v].reshape((S * R,) + keys[v].shape[2:]))
-                rep = lambda tree: jax.tree_util.tree_map(lambda a: jnp.repeat(a, R, axis=0), tree)  # noqa: E731
-                groups.append(t.runs.episode_group(k_start, k_ep, rep(tuple(prev[v])), rep(policies[v])))
-                shapes.append((S, R))
-            # per-session parameters: each session's set for its R runs (every variant's S are alike)
-            params = rep(env_params) if self.per_session_params else env_params
-            out = {}
-            for g, v, (S, R), (_, obs, _, ends, steps) in zip(
-                    groups, self.trainers, shapes, run_episodes(env, params, groups, with_steps=True)):
-                left = left_operating_range(g.plan, self.chain, *steps)
-                out[v] = (jnp.concatenate([ends, obs[:, -1:]], axis=1).reshape(S, R, -1, 6),
-                          left.reshape(S, R, -1))
-            return out
+        evaluate = functools.partial(evaluation_runs, self.trainers, env, self.chain, self.per_session_params)
 
         # the random trials: new sessions, then each trial through the learn pipeline's
         # act stage with random plans, then the initial policies (see init)
@@ -170,6 +149,31 @@ class PrimitivePrograms:
         tracing the optimisation (those of ``Trainer.stages.random_plan``, the same): with
         them the ``act`` stage is lowered first (:meth:`LearnPipeline.lower_stages`)."""
         return {v: jax.eval_shape(jax.vmap(t.stages.random_plan), sessions[v]) for v, t in self.trainers.items()}
+
+
+def evaluation_runs(trainers: dict, env, chain: tuple, per_session_params: bool, policies, env_params, keys,
+                    prev) -> dict:
+    """:attr:`PrimitivePrograms.evaluate` (before its ``jit``): ``{variant: (ends (S, R,
+    stages, 6), left (S, R, stages) bool)}``, the observation at the end of each
+    primitive of ``chain`` and whether it ever left its operating range
+    (:func:`~softpeg_jax.trainer.episodes.left_operating_range`), of R runs per
+    session (``keys`` {variant: (S, R, ...)}). Every variant's sessions x runs on one
+    MJX step (Trainer.runs.run_chain's key use); with ``per_session_params`` each
+    session's parameter set for its R runs."""
+    groups, shapes = [], []
+    for v, t in trainers.items():
+        S, R = keys[v].shape[:2]
+        k_start, k_ep = jax.vmap(jax.random.split, out_axes=1)(keys[v].reshape((S * R,) + keys[v].shape[2:]))
+        rep = lambda tree: jax.tree_util.tree_map(lambda a: jnp.repeat(a, R, axis=0), tree)  # noqa: E731
+        groups.append(t.runs.episode_group(k_start, k_ep, rep(tuple(prev[v])), rep(policies[v])))
+        shapes.append((S, R))
+    params = rep(env_params) if per_session_params else env_params  # every variant's S are alike
+    out = {}
+    for g, v, (S, R), (_, obs, _, ends, steps) in zip(
+            groups, trainers, shapes, run_episodes(env, params, groups, with_steps=True)):
+        left = left_operating_range(g.plan, chain, *steps)
+        out[v] = (jnp.concatenate([ends, obs[:, -1:]], axis=1).reshape(S, R, -1, 6), left.reshape(S, R, -1))
+    return out
 
 
 def primitive_programs(config: SweepConfig, primitive: str, mesh=None, session_chunk=None,
