@@ -243,3 +243,35 @@ def test_a_sharded_grid_equals_the_single_device_grid(tmp_path):
     assert infos["mesh2"]["devices"] == 2 and infos["mesh2"]["parallel"]["n_devices"] == 2
     ref, got = (tpc.load_results(str(tmp_path / n)) for n in ("single", "mesh2"))
     assert len(ref["cells"]) == 2 and tpc.compare(ref, got) == []
+
+
+@pytest.mark.slow
+def test_the_learned_graph_runs_each_cells_model():
+    """The learned skill graph of a grid: each cell's summary equals the graph of that cell
+    alone (initial, untrained policies: the graph's program, not what training gives)."""
+    import jax
+    import jax.numpy as jnp
+
+    from softpeg_jax.names import LEARNED
+    from softpeg_jax.policy import init_policy
+    from softpeg_jax.sweep.graph import evaluate_graph
+    from softpeg_jax.trainer.trained import TrainedPolicy
+
+    cfg = dataclasses.replace(GRID, primitives=LEARNED, graph_runs=2, graph_retries=0, n_seeds=1)
+
+    def policies(config):
+        out = {}
+        for i, p in enumerate(LEARNED):
+            tc = config.train_config(p, "low")
+            d = len(tc.dims.state_idx)
+            one = lambda k: TrainedPolicy(init_policy(k, tc.policy_spec, jnp.zeros(d), jnp.eye(d)),  # noqa: E731
+                                          jnp.zeros(d), jnp.ones(d))
+            keys = jax.random.split(jax.random.PRNGKey(i), config.sessions_per_cell)
+            out[p] = {"low": jax.vmap(one)(jnp.concatenate([keys] * config.n_cells))}
+        return out
+
+    grid, _ = evaluate_graph(cfg, policies(cfg), progress=lambda s: None)
+    alone, _ = evaluate_graph(cell_config(cfg, 1), policies(cell_config(cfg, 1)), progress=lambda s: None)
+    assert len(grid["low"]["cells"]) == 2 and grid["low"]["runs"] == 2 * 2
+    _assert_same(grid["low"]["cells"][1], alone["low"]["cells"][0], "graph cell 1")
+    assert alone["low"]["cells"][0]["runs"] == alone["low"]["runs"] == 2
