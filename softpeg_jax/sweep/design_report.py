@@ -145,7 +145,8 @@ def design_png(results: dict) -> bytes:
     import matplotlib.pyplot as plt
 
     names, values, shape = grid_axes(results)
-    variants = list(results["cells"][0]["results"][next(iter(results["cells"][0]["results"]))])
+    per_variant = results["cells"][0]["results"][next(iter(results["cells"][0]["results"]))]
+    variants = [v for v in results["config"].get("variants", per_variant) if v in per_variant]  # the config's order
     rests = list(np.ndindex(*shape[2:]))
     rows = [(p, q, r) for p in results["cells"][0]["results"] for q in HEAT_MAPS for r in rests]
     fig, axes = plt.subplots(len(rows), len(variants), figsize=(3.8 * len(variants), 3.0 * len(rows)),
