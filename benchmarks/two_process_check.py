@@ -147,6 +147,10 @@ def compare(a, b, path="", rtol=1e-9, atol=1e-12) -> list[str]:
         if set(a) != set(b):
             return [f"{path}: keys {sorted(a)} vs {sorted(b)}"]
         return [d for k in a for d in compare(a[k], b[k], f"{path}.{k}", rtol, atol)]
+    if isinstance(a, list) and any(isinstance(v, dict) for v in a):  # e.g. a design grid's cells
+        if not isinstance(b, list) or len(a) != len(b):
+            return [f"{path}: {len(a)} entries vs {b!r:.80}"]
+        return [d for i, (x, y) in enumerate(zip(a, b)) for d in compare(x, y, f"{path}[{i}]", rtol, atol)]
     if isinstance(a, str) or isinstance(b, str) or (
             isinstance(a, list) and any(isinstance(v, str) for v in a)):  # names, e.g. "chain"
         return [] if a == b else [f"{path}: {a!r} vs {b!r}"]
