@@ -275,3 +275,15 @@ def test_the_learned_graph_runs_each_cells_model():
     assert len(grid["low"]["cells"]) == 2 and grid["low"]["runs"] == 2 * 2
     _assert_same(grid["low"]["cells"][1], alone["low"]["cells"][0], "graph cell 1")
     assert alone["low"]["cells"][0]["runs"] == alone["low"]["runs"] == 2
+
+
+@pytest.mark.slow
+def test_a_grid_of_the_default_model_equals_a_sweep_without_a_grid(tmp_path):
+    """One set of parameters per session (the grid's programs) against one shared set:
+    the same numbers where every session's set is the default one."""
+    default = dataclasses.replace(GRID, design=(("clearance", (1e-4,)),))  # default_params().clearance
+    grid = run_sweep(default, str(tmp_path / "grid"), progress=lambda s: None)
+    plain = run_sweep(dataclasses.replace(GRID, design=()), str(tmp_path / "plain"), progress=lambda s: None)
+    assert "cells" not in plain
+    _assert_same(grid["cells"][0]["results"], plain["results"], "results")
+    _assert_same(grid["cells"][0]["evaluation"], plain["evaluation"], "evaluation")
