@@ -71,6 +71,13 @@ def cell_config(config: SweepConfig, cell: int) -> SweepConfig:
 
 
 def split_cells(config: SweepConfig, tree) -> list:
-    """``tree`` (numpy leaves with a leading session axis of ``n_sessions``) per cell."""
-    return [jax.tree_util.tree_map(lambda a: np.asarray(a)[cell_rows(config, c)], tree)
-            for c in range(config.n_cells)]
+    """``tree`` (nested dicts, tuples and lists of arrays with a leading session axis of
+    ``n_sessions``) per cell, the dicts' keys in their order."""
+    def rows(node, sl):
+        if isinstance(node, dict):
+            return {k: rows(x, sl) for k, x in node.items()}
+        if isinstance(node, (tuple, list)):
+            return type(node)(rows(x, sl) for x in node)
+        return np.asarray(node)[sl]
+
+    return [rows(tree, cell_rows(config, c)) for c in range(config.n_cells)]
