@@ -287,3 +287,14 @@ def test_a_grid_of_the_default_model_equals_a_sweep_without_a_grid(tmp_path):
     assert "cells" not in plain
     _assert_same(grid["cells"][0]["results"], plain["results"], "results")
     _assert_same(grid["cells"][0]["evaluation"], plain["evaluation"], "evaluation")
+
+
+@pytest.mark.slow
+def test_a_precompiled_grid_run_equals_the_grid_run(grid_run, tmp_path):
+    """--precompile lowers the grid's programs with the per-session parameters: the same cells."""
+    _, grid = grid_run
+    pre = run_sweep(GRID, str(tmp_path / "pre"), progress=lambda s: None, precompile=1)
+    assert any(k.startswith("background/") for k in pre["timing"])
+    for a, b in zip(grid["cells"], pre["cells"]):
+        _assert_same(a["results"], b["results"], "precompiled results")
+        _assert_same(a["evaluation"], b["evaluation"], "precompiled evaluation")
