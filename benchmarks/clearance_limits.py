@@ -35,10 +35,16 @@ def _floats(text: str, flag: str) -> list[float]:
     return vals
 
 
-def graph_over_clearances(hz: float, clearances_m, runs: int) -> list[dict]:
+def graph_over(hz: float, name: str, values, runs: int) -> list[dict]:
+    """The scripted skill graph at ``hz`` over design parameter ``name``
+    (:data:`~softpeg_jax.design_grid.DESIGN_PARAMS`) set to each of ``values`` (SI),
+    ``runs`` resets each (hole jittered ±3 mm), in one jitted call: a row per value
+    with runs inserted, inserted at the first try, per-node entries / finishes and
+    the mean final tip height (m)."""
     import jax
     import jax.numpy as jnp
 
+    from softpeg_jax.design_grid import set_param
     from softpeg_jax.envs import default_params
     from softpeg_jax.envs.scripted import make_run_scripted
     from softpeg_jax.envs.skill_graph import graph_horizons
@@ -47,21 +53,33 @@ def graph_over_clearances(hz: float, clearances_m, runs: int) -> list[dict]:
     cfg = peg_config_at(hz)
     p = default_params(cfg)
     hole_y = jax.random.uniform(jax.random.PRNGKey(0), (runs,), p.hole_y.dtype, -0.003, 0.003)
-    batch = [jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (runs,) + x.shape), p)
-             .replace(hole_y=hole_y, clearance=jnp.full((runs,), c, p.clearance.dtype)) for c in clearances_m]
+    batch = [jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (runs,) + x.shape), set_param(p, name, v))
+             .replace(hole_y=hole_y) for v in values]
     params = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *batch)
     horizons = graph_horizons(hz, None if hz == 20.0 else (10, 10, 15))
     run = make_run_scripted(cfg, 3, horizons)
-    res = run(params, jax.random.split(jax.random.PRNGKey(1), runs * len(clearances_m)))
-    k = len(clearances_m)
+    res = run(params, jax.random.split(jax.random.PRNGKey(1), runs * len(values)))
+    k = len(values)
     ins = np.asarray(res.inserted).reshape(k, runs)
     att = np.asarray(res.attempts).reshape(k, runs)
     ent = np.asarray(res.stage_attempts).reshape(k, runs, -1).sum(1)
     fin = np.asarray(res.stage_finishes).reshape(k, runs, -1).sum(1)
     z = np.asarray(res.final_obs).reshape(k, runs, 6)[..., 1]
-    return [dict(clearance=c, inserted=int(ins[i].sum()), first=int((ins[i] & (att[i] == 1)).sum()),
+    return [dict(value=v, inserted=int(ins[i].sum()), first=int((ins[i] & (att[i] == 1)).sum()),
                  entries=ent[i].tolist(), finishes=fin[i].tolist(), final_z=float(z[i].mean()))
-            for i, c in enumerate(clearances_m)]
+            for i, v in enumerate(values)]
+
+
+def print_graph_table(hz: float, name: str, rows, runs: int, scale: float, unit: str, seconds: float) -> None:
+    """One markdown table of :func:`graph_over`'s rows, the values shown times ``scale`` in ``unit``."""
+    print(f"\nscripted skill graph at {hz:g} Hz over {name}, {runs} runs each, hole jitter ±3 mm ({seconds:.0f} s)")
+    print(f"| {name} {unit} | inserted | first try | finishes / entries (approach, contact, fit, align, "
+          "insertion) | mean final z mm |")
+    print("|---|---|---|---|---|")
+    for r in rows:
+        fe = ", ".join(f"{f}/{e}" for f, e in zip(r["finishes"], r["entries"]))
+        print(f"| {r['value'] * scale:g} | {r['inserted']}/{runs} | {r['first']}/{runs} | {fe} | "
+              f"{r['final_z'] * 1e3:.2f} |")
 
 
 def insertion_over_tilts(tilts) -> list[dict]:
@@ -97,6 +115,10 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=int, default=16, help="scripted graph runs per clearance")
     ap.add_argument("--tilts", default="-0.045,-0.035,-0.03,-0.025,-0.02,-0.01,0,0.02",
                     help="insertion start tilts, rad (empty: skip table 2)")
+    ap.add_argument("--stiffness", action="store_true",
+                    help="tables over the wrist's stiffness (--rot, --lin) at the default clearance instead")
+    ap.add_argument("--rot", default="0.05,0.1,0.2,0.4,0.8,1.6,3.2", help="rotational stiffness, N·m/rad")
+    ap.add_argument("--lin", default="250,500,1000,2000,4000", help="y/z stiffness, N/m")
     args = ap.parse_args(argv)
     if not (np.isfinite(args.hz) and args.hz > 0):
         raise SystemExit(f"--hz: expected a rate > 0, got {args.hz}")
@@ -108,18 +130,16 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    t0 = time.time()
-    rows = graph_over_clearances(args.hz, [c * 1e-3 for c in clearances], args.runs)
-    print(f"scripted skill graph at {args.hz:g} Hz, {args.runs} runs per clearance, hole jitter ±3 mm "
-          f"({time.time() - t0:.0f} s)")
-    print("| clearance mm | inserted | first try | finishes / entries (approach, contact, fit, align, "
-          "insertion) | mean final z mm |")
-    print("|---|---|---|---|---|")
-    for r in rows:
-        fe = ", ".join(f"{f}/{e}" for f, e in zip(r["finishes"], r["entries"]))
-        print(f"| {r['clearance'] * 1e3:g} | {r['inserted']}/{args.runs} | {r['first']}/{args.runs} | {fe} | "
-              f"{r['final_z'] * 1e3:.2f} |")
-    if args.tilts.strip():
+    tables = [("clearance", clearances, 1e-3, "mm")]
+    if args.stiffness:
+        tables = [("wrist_rot_stiffness", _floats(args.rot, "--rot"), 1.0, "N·m/rad"),
+                  ("wrist_lin_stiffness", _floats(args.lin, "--lin"), 1.0, "N/m")]
+    for name, values, scale, unit in tables:
+        t0 = time.time()
+        rows = graph_over(args.hz, name, [v * scale for v in values], args.runs)
+        print_graph_table(args.hz, name, rows, args.runs, 1.0 / scale, unit, time.time() - t0)
+        sys.stdout.flush()
+    if args.tilts.strip() and not args.stiffness:
         print("\nscripted insertion from insertion's direct placement with the tilt set (default clearance)")
         print("| placed tilt rad | settled start tilt rad | end z mm | success |")
         print("|---|---|---|---|")

@@ -12,7 +12,7 @@ import dataclasses
 
 from softpeg_jax.checkpoint import CheckpointError
 from softpeg_jax.checks import check_count, check_flag, check_real
-from softpeg_jax.design_grid import check_design, design_json, n_cells
+from softpeg_jax.design_grid import check_design, check_randomise, design_json, n_cells
 from softpeg_jax.gp import GPFitConfig
 from softpeg_jax.pilco.optimise import PolicyOptConfig
 from softpeg_jax.names import LEARNED, VARIANTS
@@ -92,6 +92,13 @@ class SweepConfig:
         Each cell has ``n_seeds * len(seeds)`` sessions per variant, with the
         same session keys in every cell; all ``n_sessions`` of every cell
         train together (session ``i`` belongs to cell ``i // sessions_per_cell``).
+      randomise: domain randomisation, ``(name, (low, high))`` pairs of names not in
+        ``design``: each session draws its own value of each name uniformly from
+        [low, high] (:func:`~softpeg_jax.sweep.design.session_values`; session ``j``
+        of a master seed draws the same values in every cell and variant).
+        Every value is checked against the model's bounds and its measured stable
+        range at ``control_hz`` (:data:`~softpeg_jax.design_grid.MEASURED_LIMITS`),
+        as the design's are.
     """
 
     primitives: tuple[str, ...] = LEARNED
@@ -107,6 +114,7 @@ class SweepConfig:
     seeds: tuple[int, ...] = (0,)
     float64: bool = True
     design: tuple = ()
+    randomise: tuple = ()
 
     def __post_init__(self) -> None:
         for name in ("primitives", "variants"):
@@ -155,7 +163,8 @@ class SweepConfig:
             raise ValueError(f"duplicate master seeds in {tuple(seeds)}")
         object.__setattr__(self, "seeds", tuple(seeds))
         object.__setattr__(self, "float64", check_flag("SweepConfig.float64", self.float64))
-        object.__setattr__(self, "design", check_design(self.design))
+        object.__setattr__(self, "design", check_design(self.design, self.control_hz))
+        object.__setattr__(self, "randomise", check_randomise(self.randomise, self.control_hz, self.design))
 
     @property
     def sessions_per_cell(self) -> int:
@@ -171,6 +180,11 @@ class SweepConfig:
     def n_sessions(self) -> int:
         """Sessions per variant, trained together: ``sessions_per_cell`` for each design cell."""
         return self.sessions_per_cell * self.n_cells
+
+    @property
+    def per_session_params(self) -> bool:
+        """Whether every session has its own model parameters (a design grid or a randomisation)."""
+        return bool(self.design or self.randomise)
 
     @property
     def n_random_trials(self) -> int:
@@ -200,8 +214,8 @@ class SweepConfig:
         out = {}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if f.name == "design":
-                if v:  # written only for a grid: a plain sweep's config.json is as before
+            if f.name in ("design", "randomise"):
+                if v:  # written only when given: a plain sweep's config.json is as before
                     out[f.name] = design_json(v)
                 continue
             out[f.name] = _train_json(v) if f.name == "train" else (list(v) if isinstance(v, tuple) else v)

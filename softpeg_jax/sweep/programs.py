@@ -54,7 +54,7 @@ class PrimitivePrograms:
     def __init__(self, sweep: SweepConfig, primitive: str, env=None, *, mesh=None,
                  session_chunk: int | None = None, remat: bool = False, per_session_params: bool | None = None):
         self.mesh, self.session_chunk, self.remat = mesh, session_chunk, remat
-        self.per_session_params = bool(sweep.design) if per_session_params is None else bool(per_session_params)
+        self.per_session_params = sweep.per_session_params if per_session_params is None else bool(per_session_params)
         env_arg = lambda i: () if self.per_session_params else (i,)  # noqa: E731 (env_params: sharded, or replicated)
 
         def tcfg(v):
@@ -185,7 +185,7 @@ def primitive_programs(config: SweepConfig, primitive: str, mesh=None, session_c
     env parameters per session, shapes the programs)."""
     key = dataclasses.replace(config, seeds=tuple(range(len(config.seeds))), eval_runs=1, checkpoint_every=1,
                               graph_runs=1, graph_retries=0, design=())
-    return _cached_programs(key, primitive, mesh, session_chunk, remat, bool(config.design))
+    return _cached_programs(key, primitive, mesh, session_chunk, remat, config.per_session_params)
 
 
 @functools.lru_cache(maxsize=16)
