@@ -13,7 +13,13 @@ placement with the tilt set to each value (rad): the settled start tilt,
 where the tip ends, and whether insertion succeeded (a peg tilted too far
 jams on the slot's walls).
 
+With ``--stiffness``, table 1 is over the wrist's rotational stiffness
+(``--rot``, N·m/rad) and then its y/z stiffness (``--lin``, N/m) at the
+default clearance, and table 2 is skipped: the measured ranges of
+``softpeg_jax.design_grid.MEASURED_LIMITS`` (docs/model.md "Measured limits").
+
     python -m benchmarks.clearance_limits [--hz 20] [--clearances 1,0.5,0.25,0.1,0.05,0.02]
+    python -m benchmarks.clearance_limits --stiffness [--hz 5] [--rot 0.05,...,3.2] [--lin 250,...,4000]
 """
 
 from __future__ import annotations

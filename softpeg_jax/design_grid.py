@@ -54,8 +54,8 @@ Design = tuple[tuple[str, tuple[float, ...]], ...]
 #: "Measured limits"). Names not listed have only the model's bounds.
 MEASURED_LIMITS: dict[str, dict[float, tuple[float, float]]] = {
     "clearance": {20.0: (5e-5, 1e-3), 5.0: (3.5e-5, 1e-3)},
-    "wrist_rot_stiffness": {20.0: (0.05, 3.2)},
-    "wrist_lin_stiffness": {20.0: (500.0, 4000.0)},
+    "wrist_rot_stiffness": {20.0: (0.05, 3.2), 5.0: (0.4, 3.2)},
+    "wrist_lin_stiffness": {20.0: (500.0, 4000.0), 5.0: (250.0, 2000.0)},
 }
 
 
