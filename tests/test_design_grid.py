@@ -245,33 +245,39 @@ def test_a_sharded_grid_equals_the_single_device_grid(tmp_path):
     assert len(ref["cells"]) == 2 and tpc.compare(ref, got) == []
 
 
-@pytest.mark.slow
-def test_the_learned_graph_runs_each_cells_model():
-    """The learned skill graph of a grid: each cell's summary equals the graph of that cell
-    alone (initial, untrained policies: the graph's program, not what training gives)."""
+def _initial_policies(config) -> dict:
+    """{primitive: {variant: TrainedPolicy}}: initial (untrained) policies of every learned
+    primitive and variant, one per session (the same in every design cell)."""
     import jax
     import jax.numpy as jnp
 
     from softpeg_jax.names import LEARNED
     from softpeg_jax.policy import init_policy
-    from softpeg_jax.sweep.graph import evaluate_graph
     from softpeg_jax.trainer.trained import TrainedPolicy
 
-    cfg = dataclasses.replace(GRID, primitives=LEARNED, graph_runs=2, graph_retries=0, n_seeds=1)
-
-    def policies(config):
-        out = {}
-        for i, p in enumerate(LEARNED):
-            tc = config.train_config(p, "low")
+    out = {}
+    for i, p in enumerate(LEARNED):
+        out[p] = {}
+        for v in config.variants:
+            tc = config.train_config(p, v)
             d = len(tc.dims.state_idx)
             one = lambda k: TrainedPolicy(init_policy(k, tc.policy_spec, jnp.zeros(d), jnp.eye(d)),  # noqa: E731
                                           jnp.zeros(d), jnp.ones(d))
             keys = jax.random.split(jax.random.PRNGKey(i), config.sessions_per_cell)
-            out[p] = {"low": jax.vmap(one)(jnp.concatenate([keys] * config.n_cells))}
-        return out
+            out[p][v] = jax.vmap(one)(jnp.concatenate([keys] * config.n_cells))
+    return out
 
-    grid, _ = evaluate_graph(cfg, policies(cfg), progress=lambda s: None)
-    alone, _ = evaluate_graph(cell_config(cfg, 1), policies(cell_config(cfg, 1)), progress=lambda s: None)
+
+@pytest.mark.slow
+def test_the_learned_graph_runs_each_cells_model():
+    """The learned skill graph of a grid: each cell's summary equals the graph of that cell
+    alone (initial, untrained policies: the graph's program, not what training gives)."""
+    from softpeg_jax.names import LEARNED
+    from softpeg_jax.sweep.graph import evaluate_graph
+
+    cfg = dataclasses.replace(GRID, primitives=LEARNED, graph_runs=2, graph_retries=0, n_seeds=1)
+    grid, _ = evaluate_graph(cfg, _initial_policies(cfg), progress=lambda s: None)
+    alone, _ = evaluate_graph(cell_config(cfg, 1), _initial_policies(cell_config(cfg, 1)), progress=lambda s: None)
     assert len(grid["low"]["cells"]) == 2 and grid["low"]["runs"] == 2 * 2
     _assert_same(grid["low"]["cells"][1], alone["low"]["cells"][0], "graph cell 1")
     assert alone["low"]["cells"][0]["runs"] == alone["low"]["runs"] == 2

@@ -7,7 +7,7 @@ import dataclasses
 import shlex
 import sys
 
-from softpeg_jax.design_grid import DESIGN_PARAMS, parse_vary
+from softpeg_jax.design_grid import DESIGN_PARAMS, parse_randomise, parse_vary
 from softpeg_jax.names import LEARNED, VARIANTS
 
 # the presets of softpeg_jax.sweep_config.PRESETS (named here: the parser imports no JAX)
@@ -58,7 +58,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "(each with --seeds sessions per variant, all in one vectorised program); "
                         "NAME one of " + ", ".join(DESIGN_PARAMS) + " (SI units); repeat the flag "
                         "for each parameter; results.json gets a 'cells' list, table.md a section "
-                        "per cell, design.png the heat maps")
+                        "per cell, design.png the heat maps; values outside the model's measured "
+                        "stable range (docs/model.md) are refused")
+    p.add_argument("--randomise", action="append", type=randomise_arg, metavar="NAME=LOW:HIGH",
+                   help="domain randomisation: each session draws its own value of NAME uniformly from "
+                        "[LOW, HIGH] (same names as --vary, not the same name as a --vary; repeat the "
+                        "flag for each parameter); results.json gets 'session_params'")
     g = p.add_argument_group("scale-out (never changes the results)")
     g.add_argument("--coordinator", help="multi-process: coordinator HOST:PORT (process 0's); "
                    "or env JAX_COORDINATOR_ADDRESS")
@@ -94,13 +99,20 @@ def seed_list(text: str) -> tuple[int, ...]:
     return seeds
 
 
-def vary_arg(text: str) -> tuple[str, tuple[float, ...]]:
-    """argparse type of ``--vary``: ``NAME=V1,V2,...`` -> ``(NAME, (V1, V2, ...))``
-    (:func:`softpeg_jax.design_grid.parse_vary`)."""
-    try:
-        return parse_vary(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
+def _arg_type(parse):
+    """An argparse type from a parser that raises ValueError (argparse's error, its text)."""
+    def arg(text: str):
+        try:
+            return parse(text)
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+
+    arg.__doc__ = f"argparse type of :func:`softpeg_jax.design_grid.{parse.__name__}`."
+    return arg
+
+
+vary_arg = _arg_type(parse_vary)  # --vary NAME=V1,V2,... -> (NAME, (V1, V2, ...))
+randomise_arg = _arg_type(parse_randomise)  # --randomise NAME=LOW:HIGH -> (NAME, (LOW, HIGH))
 
 
 def _chunk(text: str):
@@ -136,7 +148,7 @@ def config_from_args(args: argparse.Namespace):
 # the flags that override a preset's SweepConfig field: (args attribute, field)
 _OVERRIDES = (("seeds", "n_seeds"), ("master_seeds", "seeds"), ("primitives", "primitives"),
               ("variants", "variants"), ("protocol", "protocol"), ("checkpoint_every", "checkpoint_every"),
-              ("row_buckets", "row_buckets"), ("vary", "design"))
+              ("row_buckets", "row_buckets"), ("vary", "design"), ("randomise", "randomise"))
 # the flags that override a preset's training settings: (args attribute, sweep_training knob)
 _TRAINING_OVERRIDES = (("trials", "n_learning_trials"),)
 

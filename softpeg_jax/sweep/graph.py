@@ -24,7 +24,7 @@ from softpeg_jax.envs.learned_graph import make_learned_graph
 from softpeg_jax.envs.skill_graph import graph_horizons, summarise_graph
 from softpeg_jax.trainer.trained import trained_controller
 from softpeg_jax.sweep_config import SweepConfig
-from softpeg_jax.sweep.design import split_cells, sweep_params, tile_cells
+from softpeg_jax.sweep.design import per_session, split_cells, sweep_params, tile_cells
 from softpeg_jax.sweep.programs import sweep_env
 
 
@@ -58,12 +58,13 @@ def _controllers_factory(config: SweepConfig, variant: str):
 
 
 @functools.lru_cache(maxsize=8)
-def graph_program(config: SweepConfig, retries: int):
+def graph_program(config: SweepConfig, retries: int, batched_params: bool | None = None):
     """The jitted ``(policies, env_params, keys) -> ({variant: outcome}, {variant: clip})``.
 
     ``policies``: {variant: {primitive: TrainedPolicy with a leading session axis}};
-    ``keys``: {variant: (S, R, 2)}; ``env_params``: one PegParams set, or with a
-    design grid one per session (leaves (S, ...)). The outcome holds, with leading axes (S, R),
+    ``keys``: {variant: (S, R, 2)}; ``env_params``: one PegParams set, or with
+    ``batched_params`` (default ``config.per_session_params``: a design grid or a
+    randomisation) one per session (leaves (S, ...)). The outcome holds, with leading axes (S, R),
     what :func:`summarise_graph` reads (``inserted``, ``attempts``,
     ``stage_attempts``, ``stage_finishes``, ``insert_step``); the clip holds the
     traces (``qpos_trace``, ``node_trace``, ``obs_trace``) of the first run that
@@ -74,7 +75,8 @@ def graph_program(config: SweepConfig, retries: int):
     graphs = {v: make_learned_graph(env, _controllers_factory(config, v), horizons, max_attempts=retries + 1)
               for v in config.variants}
 
-    params_axis = 0 if config.design else None
+    batched = config.per_session_params if batched_params is None else batched_params
+    params_axis = 0 if batched else None
 
     def program(policies, env_params, keys):
         outcome, clip = {}, {}
@@ -94,7 +96,7 @@ def graph_program(config: SweepConfig, retries: int):
 
 
 def evaluate_graph(config: SweepConfig, policies: dict, runs: int | None = None,
-                   retries: int | None = None, progress=print) -> tuple[dict, dict]:
+                   retries: int | None = None, progress=print, env_params=None) -> tuple[dict, dict]:
     """Run the learned skill graph ``runs`` times per session of every variant.
 
     Args:
@@ -105,6 +107,10 @@ def evaluate_graph(config: SweepConfig, policies: dict, runs: int | None = None,
       retries: failed attempts that go back to the pre-condition and try again;
         default ``config.graph_retries``.
       progress: called with one line per variant.
+      env_params: the model the graph runs (one PegParams set, or one per session:
+        leaves (n_sessions, ...)); default the sweep's own
+        (:func:`~softpeg_jax.sweep.design.sweep_params`). Transfer evaluation
+        (:func:`~softpeg_jax.sweep.transfer.transfer_graphs`) passes others.
     Returns:
       ``(graph, clips)``: graph = {variant: :func:`summarise_graph` dict plus
       ``"retries"``, ``"horizons"`` (approach, contact, fit, align, insertion) and
@@ -121,9 +127,10 @@ def evaluate_graph(config: SweepConfig, policies: dict, runs: int | None = None,
                          f"{', '.join(config.primitives)}")
     runs = check_count("graph runs", config.graph_runs if runs is None else runs)
     retries = check_count("graph retries", config.graph_retries if retries is None else retries, 0)
-    program, horizons, dt = graph_program(config, retries)
+    env_params = sweep_params(config) if env_params is None else env_params
+    program, horizons, dt = graph_program(config, retries, per_session(env_params))
     pols = {v: {p: policies[p][v] for p in LEARNED} for v in config.variants}
-    outcome, clip = jax.device_get(program(pols, sweep_params(config), graph_keys(config, runs)))
+    outcome, clip = jax.device_get(program(pols, env_params, graph_keys(config, runs)))
     graph, clips = {}, {}
     for v in config.variants:
         extra = dict(retries=retries, horizons=list(horizons), control_hz=config.control_hz)

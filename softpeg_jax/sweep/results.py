@@ -8,7 +8,7 @@ from typing import Any
 import jax
 
 from softpeg_jax.design_grid import grid_cells
-from softpeg_jax.sweep.design import split_cells
+from softpeg_jax.sweep.design import session_params_json, split_cells
 from softpeg_jax.sweep.state import SweepRecord
 from softpeg_jax.sweep_config import SweepConfig
 
@@ -30,7 +30,8 @@ def assemble_results(config: SweepConfig, metrics, evaluation, timing, trained_o
     skill graph's summary per variant (:func:`softpeg_jax.sweep.graph.evaluate_graph`),
     written under ``"graph"`` when given. With a design grid the session axis of
     ``"results"`` holds every cell's sessions (cell after cell), and ``"cells"``
-    each cell's part (:func:`design_cells`).
+    each cell's part (:func:`design_cells`). With a randomisation, ``"session_params"``
+    holds each session's randomised values (:func:`~softpeg_jax.sweep.design.session_params_json`).
     """
     doc = {
         "config": config.to_json(),
@@ -45,6 +46,8 @@ def assemble_results(config: SweepConfig, metrics, evaluation, timing, trained_o
         doc["graph"] = {v: {k: x for k, x in g.items() if k != "cells"} for v, g in graph.items()}
     if config.design:
         doc["cells"] = design_cells(config, metrics, evaluation, graph)
+    if config.randomise:
+        doc["session_params"] = session_params_json(config)
     return doc
 
 
