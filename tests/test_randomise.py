@@ -157,3 +157,24 @@ def test_transfer_at_the_training_parameters_is_the_runs_own_graph():
     assert [c["params"] for c in doc["cells"]] == [{"wrist_rot_stiffness": 0.4}, {"wrist_rot_stiffness": 3.2}]
     assert doc["runs"] == 2 and doc["retries"] == 0
     _assert_same(doc["cells"][0]["graph"], own, "transfer at the training parameters")
+
+
+@pytest.mark.slow
+def test_softpeg_graph_vary_at_the_training_parameters_gives_the_runs_own_graph(tmp_path, capsys):
+    """A tiny randomised sweep of every primitive, then ``softpeg graph --vary`` at the
+    default stiffness (which it trained on): transfer.json's cell is results.json's graph."""
+    from tests.test_design_grid import _assert_same
+
+    cfg = dataclasses.replace(RANDOM, primitives=("fit", "align", "insertion"), n_seeds=1, graph_runs=2,
+                              graph_retries=0, randomise=(("friction", (0.3, 0.6)),),
+                              train=sweep_training(n_random_trials=1, n_learning_trials=1, n_basis=3,
+                                                   gp_restarts=1, gp_steps=4, opt_restarts=1, opt_steps=2))
+    out = str(tmp_path / "run")
+    results = run_sweep(cfg, out, progress=lambda s: None)
+    assert cli.main(["graph", "--run", out, "--vary", "wrist_rot_stiffness=0.4,1.6"]) == 0
+    assert "Transfer" in capsys.readouterr().out
+    with open(os.path.join(out, "transfer.json")) as f:
+        doc = json.load(f)
+    assert doc["transfer"] == [["wrist_rot_stiffness", [0.4, 1.6]]] and len(doc["cells"]) == 2
+    _assert_same(doc["cells"][0]["graph"], json.loads(json.dumps(results["graph"])), "transfer vs own graph")
+    assert not os.path.exists(os.path.join(out, "graph.json"))  # the run's own graph files untouched
