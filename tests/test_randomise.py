@@ -178,3 +178,8 @@ def test_softpeg_graph_vary_at_the_training_parameters_gives_the_runs_own_graph(
     assert doc["transfer"] == [["wrist_rot_stiffness", [0.4, 1.6]]] and len(doc["cells"]) == 2
     _assert_same(doc["cells"][0]["graph"], json.loads(json.dumps(results["graph"])), "transfer vs own graph")
     assert not os.path.exists(os.path.join(out, "graph.json"))  # the run's own graph files untouched
+
+
+def test_report_takes_the_randomisation_from_the_run_folder(tmp_path, capsys):
+    assert cli.main(["sweep", "--out", str(tmp_path), "--report", "--randomise", "friction=0.3:0.5"]) == 2
+    assert "drop --randomise" in capsys.readouterr().err
