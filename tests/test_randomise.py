@@ -17,7 +17,7 @@ import pytest
 
 from softpeg_jax import cli
 from softpeg_jax.checkpoint import RunFolder
-from softpeg_jax.design_grid import check_randomise, parse_randomise
+from softpeg_jax.design_grid import check_randomise
 from softpeg_jax.sweep import SweepConfig, run_sweep, sweep_training
 from softpeg_jax.sweep.design import session_values, sweep_params
 
@@ -55,18 +55,6 @@ def test_every_design_cell_draws_the_same_values():
     assert SweepConfig.from_json(cfg.to_json()) == cfg and cfg.to_json()["randomise"] == [["friction", [0.3, 0.6]]]
 
 
-@pytest.mark.parametrize("text, message", [
-    ("friction=0.6:0.3", "LOW 0.6 > HIGH 0.3"),
-    ("stiffness=1:2", "unknown design parameter 'stiffness'"),
-    ("friction=0.3", "NAME=LOW:HIGH"),
-    ("friction=0.3:x", "'x' is not a number"),
-    ("friction=0.3:inf", "finite"),
-])
-def test_malformed_randomise_strings_are_refused(text, message):
-    with pytest.raises(ValueError, match=message):
-        parse_randomise(text)
-
-
 @pytest.mark.parametrize("randomise, design, message", [
     ((("wrist_rot_stiffness", (0.2, 10.0)),), (), r"randomised parameter wrist_rot_stiffness=10 N·m/rad "
                                                   r"is outside the model's stable range \[0.05, 3.2\]"),
@@ -89,6 +77,9 @@ def test_invalid_randomisations_are_refused(randomise, design, message):
 @pytest.mark.parametrize("flags, message", [
     (["--randomise", "friction=0.6:0.3"], "LOW 0.6 > HIGH 0.3"),
     (["--randomise", "stiffness=1:2"], "unknown design parameter"),
+    (["--randomise", "friction=0.3"], "NAME=LOW:HIGH"),
+    (["--randomise", "friction=0.3:x"], "'x' is not a number"),
+    (["--randomise", "friction=0.3:inf"], "finite"),
     (["--randomise", "wrist_lin_stiffness=100:1000"], "wrist_lin_stiffness=100 N/m is outside"),
     (["--randomise", "friction=0.2:0.5", "--vary", "friction=0.4"], "either varied over the grid or randomised"),
     (["--preset", "robot", "--randomise", "clearance=3e-5:1e-4"], "measured at 5 Hz"),
