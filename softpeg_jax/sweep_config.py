@@ -228,6 +228,7 @@ class SweepConfig:
         if not isinstance(data, dict):
             raise ValueError(f"expected a JSON object of sweep settings, got {type(data).__name__}")
         data = dict(data)
+        data.pop("session_params", None)  # the randomisation's draws, a record (derived from randomise)
         fields = {f.name for f in dataclasses.fields(cls)}
         unknown = set(data) - fields - set(_FLAT_KEYS) - {"seed"}
         if unknown:

@@ -102,7 +102,8 @@ def test_a_randomised_run_is_reproducible_and_records_its_values(tmp_path):
     assert a["session_params"] == b["session_params"] == want
     with open(tmp_path / "a" / "results.json") as f:
         assert json.load(f)["session_params"] == want
-    assert SweepConfig.from_json(RunFolder(str(tmp_path / "a")).read_config()) == RANDOM
+    stored = RunFolder(str(tmp_path / "a")).read_config()
+    assert stored["session_params"] == want and SweepConfig.from_json(stored) == RANDOM
     assert json.dumps(a["results"]) == json.dumps(b["results"])
     assert json.dumps(a["evaluation"]) == json.dumps(b["evaluation"])
 

@@ -70,6 +70,15 @@ def session_params_json(config: SweepConfig) -> dict[str, list[float]]:
     return {name: [float(v) for v in values] for name, values in session_values(config).items()}
 
 
+def config_record(config: SweepConfig) -> dict:
+    """config.json of a run: :meth:`SweepConfig.to_json`, with a randomisation also its
+    draws (``"session_params"``, a record: :meth:`SweepConfig.from_json` drops it)."""
+    doc = config.to_json()
+    if config.randomise:
+        doc["session_params"] = session_params_json(config)
+    return doc
+
+
 def per_session(env_params) -> bool:
     """Whether ``env_params`` holds one parameter set per session (batched leaves)."""
     return params_batch_shape(env_params) != ()

@@ -25,7 +25,7 @@ from softpeg_jax import checkpoint as ckpt
 from softpeg_jax import distributed as dist
 from softpeg_jax.trainer.train import TrialMetrics
 from softpeg_jax.sweep.background import BackgroundCompiler
-from softpeg_jax.sweep.design import place_params, sweep_params
+from softpeg_jax.sweep.design import config_record, place_params, sweep_params
 from softpeg_jax.sweep.evaluate import evaluate_policies, evaluation_chunk
 from softpeg_jax.sweep.programs import PrimitivePrograms, previous_policies, programs_for, session_keys, sweep_env
 from softpeg_jax.sweep.results import SweepResults, assemble_results, devices_line
@@ -194,7 +194,7 @@ def start_sweep(config: SweepConfig, out_dir: str, resume: bool, parallel, progr
         if main:
             run.check_writable()
     elif main:
-        run.create(config.to_json())
+        run.create(config_record(config))
     dist.barrier("softpeg-run-folder")
     env = sweep_env(config)
     dist.localise_env_model(env)
