@@ -117,9 +117,8 @@ def run_episodes(env, env_params, groups: Sequence[EpisodeGroup], with_steps: bo
             raise ValueError("run_episodes: groups must share the step schedule (same primitive and protocol)")
     sizes = [int(g.k_start.shape[0]) for g in groups]
     offsets = np.cumsum([0] + sizes)
-    groups_params, all_params, ax = episode_params(env_params, sizes)
-    starts = [jax.vmap(g.plan.start, in_axes=(0, 0, ax))(g.k_start, g.k_ep, gp)
-              for g, gp in zip(groups, groups_params)]
+    all_params, ax = episode_params(env_params, sizes)
+    starts = [jax.vmap(g.plan.start, in_axes=(0, 0, ax))(g.k_start, g.k_ep, env_params) for g in groups]
     state = _concat([s for s, _ in starts])
     k_obs, k_act, k_end = (jnp.swapaxes(k, 0, 1) for k in _concat([ks for _, ks in starts]))
     env_params = all_params
@@ -154,18 +153,18 @@ def run_episodes(env, env_params, groups: Sequence[EpisodeGroup], with_steps: bo
 
 
 def episode_params(env_params, sizes: Sequence[int]):
-    """:func:`run_episodes`' parameters: ``(per group, for all the groups' episodes
-    together, vmap axis)``. One shared set: itself everywhere, axis None. One set per
-    session (leading axis B): each group's B sets, those repeated for every group
-    (concatenated as the groups' episodes are), axis 0; ValueError unless every
-    group has B sessions."""
+    """:func:`run_episodes`' parameters for all the groups' episodes together, and
+    their vmap axis (a group's own episodes take ``env_params`` as given). One shared
+    set: itself, axis None. One set per session (leading axis B): the B sets
+    repeated for every group (concatenated as the groups' episodes are), axis 0;
+    ValueError unless every group has B sessions."""
     batch = params_batch_shape(env_params)
     if batch == ():
-        return [env_params] * len(sizes), env_params, None
+        return env_params, None
     if len(batch) != 1 or any(n != batch[0] for n in sizes):
         raise ValueError(f"run_episodes: per-session env_params of batch shape {batch} for groups of "
                          f"{list(sizes)} sessions (each group needs one set per session)")
-    return [env_params] * len(sizes), _concat([env_params] * len(sizes)), 0
+    return _concat([env_params] * len(sizes)), 0
 
 
 def left_operating_range(plan: EpisodePlan, specs: Sequence, before, after):
