@@ -3,7 +3,8 @@ clearance change what PILCO learns, on fit and align, both dimensional variants.
 
     python -m sweeps.wrist_design --out runs/wrist_design [--preset quick]
                                   [--rot-stiffness 0.1,0.2,0.4,0.8,1.6] [--clearance 1e-4,2.5e-4,5e-4,1e-3]
-                                  [--seeds 4] [--master-seeds 0] [--precompile]
+                                  [--seeds 4] [--master-seeds 0] [--variants low,full]
+                                  [--precompile]
 
 One sweep over the grid rotational stiffness × clearance (``softpeg sweep
 --vary``): every cell's sessions of both variants train together, each cell
@@ -37,7 +38,7 @@ def _values(name: str):
 
 def parse_args(argv=None) -> argparse.Namespace:
     from softpeg_jax.cli import DefaultsHelpFormatter, positive_int
-    from softpeg_jax.sweep.cli import PRESET_NAMES, seed_list
+    from softpeg_jax.sweep.cli import PRESET_NAMES, VARIANTS, choice_list, seed_list
 
     ap = argparse.ArgumentParser(prog="python -m sweeps.wrist_design",
                                  description=" ".join(__doc__.split("\n\n")[0].split()),
@@ -52,18 +53,22 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--seeds", type=positive_int, help="sessions per variant and cell (default: the preset's)")
     ap.add_argument("--master-seeds", type=seed_list, default=(0,), metavar="S1,S2,...",
                     help="master seeds, each with --seeds sessions per cell")
+    ap.add_argument("--variants", type=choice_list(VARIANTS), metavar="V1,V2,...",
+                    help="dimensional variants (default: the preset's)")
     ap.add_argument("--precompile", action="store_true", help="compile ahead in background threads")
     return ap.parse_args(argv)
 
 
 def study_config(args: argparse.Namespace):
-    """The study's SweepConfig: the preset (both its variants, its protocol) with fit and
-    align and the grid rotational stiffness × clearance."""
+    """The study's SweepConfig: the preset (its variants unless ``--variants``, its
+    protocol) with fit and align and the grid rotational stiffness × clearance."""
     from softpeg_jax.sweep import PRESETS
 
     config = dataclasses.replace(
         PRESETS[args.preset], primitives=("fit", "align"), seeds=args.master_seeds,
         design=(("wrist_rot_stiffness", args.rot_stiffness), ("clearance", args.clearance)))
+    if args.variants is not None:
+        config = dataclasses.replace(config, variants=args.variants)
     return config if args.seeds is None else dataclasses.replace(config, n_seeds=args.seeds)
 
 

@@ -229,6 +229,11 @@ def test_the_wrist_design_script_checks_its_arguments(capsys):
     assert config.primitives == ("fit", "align") and config.variants == ("low", "full")
     assert config.design == (("wrist_rot_stiffness", (0.2, 0.8)), ("clearance", (2.5e-4,)))
     assert config.n_cells == 2 and config.n_sessions == 6
+    low = wrist_design.study_config(wrist_design.parse_args(["--out", "x", "--variants", "low"]))
+    assert low.variants == ("low",) and low.design[0][1] == (0.1, 0.2, 0.4, 0.8, 1.6)
+    with pytest.raises(SystemExit) as e:
+        wrist_design.main(["--out", "unused", "--variants", "low,sideways"])
+    assert e.value.code == 2 and "sideways" in capsys.readouterr().err
 
 
 @pytest.mark.slow

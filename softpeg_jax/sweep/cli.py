@@ -14,7 +14,8 @@ from softpeg_jax.names import LEARNED, VARIANTS
 PRESET_NAMES = ("quick", "paper", "robot")
 
 
-def _csv(choices: tuple[str, ...]):
+def choice_list(choices: tuple[str, ...]):
+    """argparse type: a comma-separated, non-empty subset of ``choices``."""
     def parse(text: str) -> tuple[str, ...]:
         items = tuple(t.strip() for t in text.split(",") if t.strip())
         bad = [t for t in items if t not in choices]
@@ -42,8 +43,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "that the interrupted run in --out has finished (evaluates their policies)")
     p.add_argument("--seeds", type=positive_int, help="sessions per variant (overrides the preset)")
     p.add_argument("--trials", type=positive_int, help="learning trials (overrides the preset)")
-    p.add_argument("--primitives", type=_csv(LEARNED))
-    p.add_argument("--variants", type=_csv(VARIANTS))
+    p.add_argument("--primitives", type=choice_list(LEARNED))
+    p.add_argument("--variants", type=choice_list(VARIANTS))
     p.add_argument("--protocol", choices=("direct", "sequential"))
     p.add_argument("--master-seeds", type=seed_list, metavar="S1,S2,...",
                    help="master seeds, each with --seeds sessions per variant, all trained together "
