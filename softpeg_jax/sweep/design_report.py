@@ -167,6 +167,15 @@ def design_png(results: dict) -> bytes:
     return buf.getvalue()
 
 
+def axis_labels(name: str, values) -> tuple[str, list[str]]:
+    """A heat map axis of design parameter ``name``: its label with the unit and its tick
+    labels; lengths (unit m) in mm, which is how clearances and peg widths are quoted."""
+    unit, scale = DESIGN_PARAMS[name].unit, 1.0
+    if unit == "m":
+        unit, scale = "mm", 1e3
+    return (f"{name} [{unit}]" if unit else name), [f"{x * scale:.4g}" for x in values]
+
+
 def _heat_panel(ax, grid: np.ndarray, names: list[str], values: list, cmap: str,
                 limits: tuple[float, float] | None) -> None:
     """One heat map (rows: the first parameter, columns: the second; one row when the
@@ -178,12 +187,13 @@ def _heat_panel(ax, grid: np.ndarray, names: list[str], values: list, cmap: str,
     im = ax.imshow(np.ma.masked_invalid(grid), cmap=cmap, aspect="auto",
                    vmin=None if limits is None else limits[0], vmax=None if limits is None else limits[1])
     ax.figure.colorbar(im, ax=ax, fraction=0.046)
-    label = lambda n: f"{n} [{DESIGN_PARAMS[n].unit}]" if DESIGN_PARAMS[n].unit else n  # noqa: E731
-    cols, rows = (values[1], values[0]) if len(values) > 1 else (values[0], ())
-    ax.set_xticks(range(len(cols)), [f"{x:g}" for x in cols], fontsize=7)
-    ax.set_xlabel(label(names[1] if len(names) > 1 else names[0]), fontsize=8)
-    ax.set_yticks(range(len(rows)), [f"{x:g}" for x in rows], fontsize=7)
-    ax.set_ylabel(label(names[0]) if len(names) > 1 else "", fontsize=8)
+    (col_name, cols), rows = ((names[1], values[1]), values[0]) if len(values) > 1 else ((names[0], values[0]), ())
+    col_label, col_ticks = axis_labels(col_name, cols)
+    ax.set_xticks(range(len(cols)), col_ticks, fontsize=7, rotation=45 if len(cols) > 4 else 0)
+    ax.set_xlabel(col_label, fontsize=8)
+    row_label, row_ticks = axis_labels(names[0], rows)
+    ax.set_yticks(range(len(rows)), row_ticks, fontsize=7)
+    ax.set_ylabel(row_label if len(names) > 1 else "", fontsize=8)
     for (i, j), x in np.ndenumerate(grid):
         r, g, b, _ = im.cmap(im.norm(x)) if np.isfinite(x) else (1.0, 1.0, 1.0, 1.0)
         ax.text(j, i, "—" if not np.isfinite(x) else f"{x:.3g}", ha="center", va="center", fontsize=7,
