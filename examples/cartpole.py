@@ -11,13 +11,16 @@ of the squared distance of the pole's tip to upright above x = 0,
 
 The dynamics GP is FITC with 200 inducing inputs drawn from the data (the
 exact GP while there are at most 200 transitions, i.e. the first 5 learning
-trials); the policy takes 300 Adam steps per trial, warm-started from the
-previous trial's.
+trials); the policy search is L-BFGS (optax, zoom line search), 150 iterations a
+trial, warm-started from the previous trial's policy, as MATLAB PILCO's conjugate
+gradients with 150 line searches (``--optimiser adam --opt-steps 300``: the
+earlier Adam search, which solves far fewer seeds; examples/README.md).
 
 Solved: |θ − π| < 0.2 rad (mod 2π) and |x| < 0.2 m at every step of the last
 second of the episode.
 
     python examples/cartpole.py [--trials 10] [--horizon 40] [--seed 0] [--seeds 1] [--gp fitc] [--inducing 200]
+                                [--optimiser lbfgs] [--opt-steps 150]
 
 ``--seeds K`` runs K independent sessions (seeds seed..seed+K−1) vmapped: each
 learning trial of all K is one jitted call.
@@ -80,7 +83,7 @@ def solved(states, last=10, tol=0.2):
     return bool(np.all(err < tol) and np.all(np.abs(states[-last:, 0]) < tol))
 
 
-def make(horizon=40, trials=10, n_basis=10, gp_steps=100, opt_steps=300, opt_restarts=1, optimiser="adam",
+def make(horizon=40, trials=10, n_basis=10, gp_steps=100, opt_steps=150, opt_restarts=1, optimiser="lbfgs",
          learning_rate=0.05, gp_optimiser="adam", gp_restarts=2, width=0.25, centre_cov=0.1, policy_ls=1.0,
          sparse=GP, n_inducing=N_INDUCING):
     """The learner and the task; ``sparse``: None/"exact" (exact GP), 'vfe' or 'fitc' with
@@ -159,9 +162,12 @@ if __name__ == "__main__":
     p.add_argument("--gp", choices=("exact", "vfe", "fitc"), default=GP,
                    help=f"dynamics GP (default {GP}; vfe/fitc: sparse, --inducing M inputs)")
     p.add_argument("--inducing", type=positive_int, default=N_INDUCING, help="inducing inputs of a sparse GP")
+    p.add_argument("--optimiser", choices=("lbfgs", "adam"), default="lbfgs",
+                   help="policy search (default lbfgs; adam: learning rate 0.05)")
+    p.add_argument("--opt-steps", type=positive_int, default=150, help="policy search iterations a trial")
     a = p.parse_args()
     log = main(a.trials, a.horizon, a.seed, a.seeds, sparse=None if a.gp == "exact" else a.gp,
-               n_inducing=a.inducing)
+               n_inducing=a.inducing, optimiser=a.optimiser, opt_steps=a.opt_steps)
     rows = summary(log, a.seed)
     for r in rows:
         print(f"seed {r['seed']}: first solved at learning trial {r['first']} (after 1 random trial), "
