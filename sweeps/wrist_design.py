@@ -1,5 +1,5 @@
 """The wrist design study: how the compliant wrist's rotational stiffness and the hole's
-clearance change what PILCO learns, on fit and align, both dimensional variants.
+clearance change what PILCO learns, on fit and align, for the dimensional variants.
 
     python -m sweeps.wrist_design --out runs/wrist_design [--preset quick]
                                   [--rot-stiffness 0.1,0.2,0.4,0.8,1.6] [--clearance 1e-4,2.5e-4,5e-4,1e-3]
@@ -7,8 +7,14 @@ clearance change what PILCO learns, on fit and align, both dimensional variants.
                                   [--precompile]
 
 One sweep over the grid rotational stiffness × clearance (``softpeg sweep
---vary``): every cell's sessions of both variants train together, each cell
-with the same session seeds. Writes ``OUT/design.png`` (heat maps of the final
+--vary``): every cell's sessions of every variant train together, each cell
+with the same session seeds. The README's study (8 × 8 cells, 30 sessions,
+both variants; 205 s on one H100):
+
+    python -m sweeps.wrist_design --out DIR --seeds 30 --precompile \
+        --rot-stiffness 0.1,0.15,0.2,0.3,0.4,0.8,1.6,3.2 \
+        --clearance 5e-5,1e-4,1.5e-4,2.5e-4,3.5e-4,5e-4,7.5e-4,1e-3
+ Writes ``OUT/design.png`` (heat maps of the final
 error, the last-trial success rate and the trials to converge, one panel per
 variant), ``OUT/table.md`` (a table per cell, the best cell with its
 intervals) and ``OUT/results.json`` (``"cells"``); prints the best cells.
