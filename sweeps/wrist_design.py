@@ -14,9 +14,9 @@ both variants; 205 s on one H100):
     python -m sweeps.wrist_design --out DIR --seeds 30 --precompile \
         --rot-stiffness 0.1,0.15,0.2,0.3,0.4,0.8,1.6,3.2 \
         --clearance 5e-5,1e-4,1.5e-4,2.5e-4,3.5e-4,5e-4,7.5e-4,1e-3
- Writes ``OUT/design.png`` (heat maps of the final
-error, the last-trial success rate and the trials to converge, one panel per
-variant), ``OUT/table.md`` (a table per cell, the best cell with its
+
+Writes ``OUT/design.png`` (heat maps of the final error, the last-trial
+success rate and the trials to converge, one panel per variant), ``OUT/table.md`` (a table per cell, the best cell with its
 intervals) and ``OUT/results.json`` (``"cells"``); prints the best cells.
 A run folder that holds a run of the same study is resumed.
 """
